@@ -1,0 +1,1 @@
+from hjgym import dynamics, sets  # noqa
