@@ -1,1 +1,28 @@
-from hjgym import dynamics, sets  # noqa
+"""hjgym: Hamilton-Jacobi reachability safety and liveness filters for Gymnasium environments.
+
+The core (``dynamics``, ``sets``, ``reach``) is pure JAX; heavy or optional parts load lazily.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+__version__ = "0.1.0"
+
+__all__ = ["__version__", "dynamics", "problems", "reach", "sets", "value_function"]
+
+_SUBMODULES = {"dynamics", "problems", "reach", "sets"}
+
+
+def value_function(name, **kwargs):
+    """The cached value function of a named problem (``"dubins"``, ``"blimp"``); see
+    `hjgym.problems.value_function`."""
+    from hjgym.problems import value_function as _value_function
+
+    return _value_function(name, **kwargs)
+
+
+def __getattr__(name: str):
+    if name in _SUBMODULES:
+        return importlib.import_module(f"hjgym.{name}")
+    raise AttributeError(f"module 'hjgym' has no attribute {name!r}")

@@ -20,6 +20,7 @@ from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
+
 from hjgym.sets import InputSet
 
 __all__ = ["MODES", "ControlAffineDynamics", "mode_sign", "param"]

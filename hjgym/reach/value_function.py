@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import itertools
 import json
+from functools import partial
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from hjgym.reach.grid.grid import Grid
 
@@ -71,7 +73,7 @@ class ValueFunction(eqx.Module):
         return self._batched(self._time_derivative, x, t, ())
 
 
-def node_gradients(values: np.ndarray, grid: Grid, scheme: str = "central") -> np.ndarray:
+def node_gradients(values, grid: Grid, scheme: str = "central") -> jnp.ndarray:
     """Finite-difference gradients at the nodes, shape (n, *grid.shape).
 
     ``central`` by default; ``left`` / ``right`` are the one-sided differences of the paper's
@@ -80,22 +82,24 @@ def node_gradients(values: np.ndarray, grid: Grid, scheme: str = "central") -> n
     """
     if scheme not in GRADIENT_SCHEMES:
         raise ValueError(f"unknown gradient scheme {scheme!r}; expected one of {GRADIENT_SCHEMES}")
-    v = np.asarray(values, dtype=np.float32)
-    out = np.empty((grid.ndim, *v.shape), np.float32)
+    return _node_gradients(jnp.asarray(values, jnp.float32), grid, scheme)
+
+
+@partial(jax.jit, static_argnums=(1, 2))
+def _node_gradients(v, grid: Grid, scheme: str):
+    out = []
     for i, h in enumerate(grid.spacings):
         if grid.is_periodic[i]:
-            fwd = (np.roll(v, -1, axis=i) - v) / h
-            bwd = (v - np.roll(v, 1, axis=i)) / h
+            fwd = (jnp.roll(v, -1, axis=i) - v) / h
+            bwd = (v - jnp.roll(v, 1, axis=i)) / h
         else:
-            d = np.diff(v, axis=i) / h
-            pad_first = [(0, 0)] * v.ndim
-            pad_first[i] = (1, 0)
-            pad_last = [(0, 0)] * v.ndim
-            pad_last[i] = (0, 1)
-            bwd = np.pad(d, pad_first, mode="edge")  # (v_i - v_{i-1}) / h, first node uses the forward one
-            fwd = np.pad(d, pad_last, mode="edge")
-        out[i] = {"central": 0.5 * (fwd + bwd), "left": bwd, "right": fwd}[scheme]
-    return out
+            d = jnp.diff(v, axis=i) / h
+            first = lax.slice_in_dim(d, 0, 1, axis=i)
+            last = lax.slice_in_dim(d, d.shape[i] - 1, d.shape[i], axis=i)
+            bwd = jnp.concatenate([first, d], axis=i)  # (v_i - v_{i-1}) / h; the first node uses the forward one
+            fwd = jnp.concatenate([d, last], axis=i)
+        out.append({"central": 0.5 * (fwd + bwd), "left": bwd, "right": fwd}[scheme])
+    return jnp.stack(out)
 
 
 class GridValueFunction(ValueFunction):
@@ -141,7 +145,7 @@ class GridValueFunction(ValueFunction):
         self.grid = grid
         self.values = jnp.asarray(values)
         self.times = jnp.asarray(times)
-        self.gradients = jnp.asarray(np.stack([node_gradients(v, grid, gradient_scheme) for v in values]))
+        self.gradients = jnp.stack([node_gradients(v, grid, gradient_scheme) for v in values])
         self.time_invariant = bool(len(times) == 1 if time_invariant is None else time_invariant)
         self.gradient_scheme = gradient_scheme
         self.out_of_domain = out_of_domain

@@ -50,16 +50,18 @@ class GridCoefficients:
         return tuple(jnp.asarray(a) for a in flat if a is not None)
 
 
-def _entry_functions(dynamics: ControlAffineDynamics):
+def _all_entries(dynamics: ControlAffineDynamics, x):
+    """f1(x), f2(x), f3(x) flattened into one vector (drift, then control, then disturbance)."""
     n, m, k = dynamics.state_dim, dynamics.control_dim, dynamics.disturbance_dim
+    parts = [dynamics.drift(x).reshape(n), dynamics.control_matrix(x).reshape(n * m)]
+    if k:
+        parts.append(dynamics.disturbance_matrix(x).reshape(n * k))
+    return jnp.concatenate(parts).astype(jnp.float32)
 
-    def all_entries(x):
-        parts = [dynamics.drift(x).reshape(n), dynamics.control_matrix(x).reshape(n * m)]
-        if k:
-            parts.append(dynamics.disturbance_matrix(x).reshape(n * k))
-        return jnp.concatenate(parts).astype(jnp.float32)
 
-    return all_entries, n + n * m + n * k
+# module-level jits: the dynamics object is an argument, so repeated solves reuse the compilation
+_entries_batch = jax.jit(jax.vmap(_all_entries, in_axes=(None, 0)))
+_entries_jacobian = jax.jit(jax.vmap(jax.jacfwd(_all_entries, argnums=1), in_axes=(None, 0)))
 
 
 def sample_dynamics(dynamics: ControlAffineDynamics, grid: Grid, seed: int = 0) -> GridCoefficients:
@@ -67,16 +69,18 @@ def sample_dynamics(dynamics: ControlAffineDynamics, grid: Grid, seed: int = 0) 
         raise ValueError(f"grid has {grid.ndim} dimensions but {type(dynamics).__name__} has "
                          f"{dynamics.state_dim} states")
     n, m, k = dynamics.state_dim, dynamics.control_dim, dynamics.disturbance_dim
-    fn, count = _entry_functions(dynamics)
+    count = n + n * m + n * k
     rng = np.random.default_rng(seed)
     lo, hi = np.asarray(grid.lo), np.asarray(grid.hi)
     probe = (lo + (hi - lo) * rng.random((16, n))).astype(np.float32)
-    jac = np.abs(np.asarray(jax.vmap(jax.jacfwd(fn))(jnp.asarray(probe)))).max(axis=0)  # (count, n)
+    jac = np.abs(np.asarray(_entries_jacobian(dynamics, jnp.asarray(probe)))).max(axis=0)  # (count, n)
     depends = jac > 0
 
     coords = grid.coordinate_vectors()
     center = np.array([c[len(c) // 2] for c in coords], dtype=np.float32)
-    eval_batch = jax.jit(jax.vmap(fn))
+    def eval_batch(states):
+        return _entries_batch(dynamics, states)
+
     entries: list[np.ndarray] = [None] * count  # type: ignore[list-item]
     # Group entries by their dependence pattern and evaluate each group on its sub-grid.
     for pattern in {tuple(row) for row in depends}:

@@ -207,5 +207,7 @@ def build_advance(spec: KernelSpec):
 
 
 @jax.jit
-def max_abs_difference(a, b):
-    return jnp.max(jnp.abs(a - b))
+def max_abs_difference(a, b, band):
+    """max |a - b| over the nodes where |a| or |b| is below ``band`` (everywhere if band is inf)."""
+    near = (jnp.abs(a) < band) | (jnp.abs(b) < band)
+    return jnp.max(jnp.where(near, jnp.abs(a - b), 0.0))

@@ -16,7 +16,6 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import jax.numpy as jnp
-from jax import lax
 
 __all__ = ["SCHEMES", "Scheme", "ghost_width", "get_scheme"]
 
@@ -46,23 +45,18 @@ def eno2(shift: Shift, inv_dx: float):
     return left, right
 
 
-def _rescale(b: list[jnp.ndarray]) -> list[jnp.ndarray]:
-    """Multiply the b_k by the power of two nearest 1 / max(b): exact, and no division.
-
-    The product-form WENO weights below multiply two or three smoothness indicators; this keeps
-    those products finite in float32 for indicators up to about 1e13 (gradients up to ~1e6).
-    """
-    m = b[0]
-    for x in b[1:]:
-        m = jnp.maximum(m, x)
-    bits = lax.bitcast_convert_type(m.astype(jnp.float32), jnp.int32)
-    scale = lax.bitcast_convert_type(jnp.int32(0x7F000000) - (bits & jnp.int32(0x7F800000)), jnp.float32)
-    return [x * scale for x in b]
+# Product-form weights multiply two squared indicators; capping b = S + eps at 4e9 keeps every
+# product below float32's maximum (3.4e38). Only data with gradient jumps above ~6e4 per grid cell
+# reach the cap, and there the capped stencils share the linear weights.
+_B_MAX = 4.0e9
 
 
 def _weno_combine(candidates, indicators, linear_weights):
-    """sum_k w_k phi_k with w_k = d_k / (S_k + eps)^2 normalised, in product form (one reciprocal)."""
-    b = _rescale([s + WENO_EPS for s in indicators])
+    """sum_k w_k phi_k with w_k = d_k / (S_k + eps)^2 normalised, in product form (one reciprocal).
+
+    w_1 : w_2 : w_3 = d_1 b_2^2 b_3^2 : d_2 b_1^2 b_3^2 : d_3 b_1^2 b_2^2 with b_k = S_k + eps.
+    """
+    b = [jnp.minimum(s + WENO_EPS, _B_MAX) for s in indicators]
     a = [x * x for x in b]
     if len(a) == 2:
         u = [linear_weights[0] * a[1], linear_weights[1] * a[0]]
@@ -83,27 +77,34 @@ def weno3(shift: Shift, inv_dx: float):
     return _weno3_side(d[-1], d[0], d[1]), _weno3_side(d[2], d[1], d[0])
 
 
-def _weno5_side(v1, v2, v3, v4, v5):
-    candidates = (
-        v1 * (1.0 / 3.0) - v2 * (7.0 / 6.0) + v3 * (11.0 / 6.0),
-        v2 * (-1.0 / 6.0) + v3 * (5.0 / 6.0) + v4 * (1.0 / 3.0),
-        v3 * (1.0 / 3.0) + v4 * (5.0 / 6.0) - v5 * (1.0 / 6.0),
-    )
-    s1a, s2a, s3a = v1 - 2.0 * v2 + v3, v2 - 2.0 * v3 + v4, v3 - 2.0 * v4 + v5
-    s1b, s2b, s3b = v1 - 4.0 * v2 + 3.0 * v3, v2 - v4, 3.0 * v3 - 4.0 * v4 + v5
-    c13, c14 = 13.0 / 12.0, 0.25
-    indicators = (
-        c13 * s1a * s1a + c14 * s1b * s1b,
-        c13 * s2a * s2a + c14 * s2b * s2b,
-        c13 * s3a * s3a + c14 * s3b * s3b,
-    )
-    return _weno_combine(candidates, indicators, (0.1, 0.6, 0.3))
+def _weno5_correction(a, b, c, d):
+    """Jiang & Peng's WENO5 correction Phi(a, b, c, d) of the central difference.
+
+    a..d are second differences divided by dx. Mathematically the same weights as Jiang & Shu's
+    WENO5 (Osher & Fedkiw eqs. 3.32-3.38), with smoothness indicators 12 times theirs, so the
+    epsilon is 12 * 1e-6; this form shares the central part between the two sides.
+    """
+    is0 = 13.0 * (a - b) ** 2 + 3.0 * (a - 3.0 * b) ** 2
+    is1 = 13.0 * (b - c) ** 2 + 3.0 * (b + c) ** 2
+    is2 = 13.0 * (c - d) ** 2 + 3.0 * (3.0 * c - d) ** 2
+    eps = 12.0 * WENO_EPS
+    b0, b1, b2 = (jnp.minimum(x + eps, _B_MAX) for x in (is0, is1, is2))
+    a0, a1, a2 = b0 * b0, b1 * b1, b2 * b2
+    # alpha_k = d_k / (eps + IS_k)^2 with d = (1, 6, 3), in product form: one reciprocal
+    u0 = a1 * a2
+    u2 = 3.0 * (a0 * a1)
+    total = u0 + 6.0 * (a0 * a2) + u2
+    return ((1.0 / 3.0) * u0 * (a - 2.0 * b + c) + (1.0 / 6.0) * (u2 - 0.5 * total) * (b - 2.0 * c + d)) * (
+        1.0 / total)
 
 
 def weno5(shift: Shift, inv_dx: float):
-    d = _differences(shift, inv_dx, -2, 3)
-    left = _weno5_side(d[-2], d[-1], d[0], d[1], d[2])
-    right = _weno5_side(d[3], d[2], d[1], d[0], d[-1])
+    phi = {k: shift(k) for k in range(-3, 4)}
+    # fourth-order central difference, shared by both sides
+    central = (phi[-2] - phi[2]) * (inv_dx / 12.0) + (phi[1] - phi[-1]) * (8.0 * inv_dx / 12.0)
+    second = {k: (phi[k + 1] - 2.0 * phi[k] + phi[k - 1]) * inv_dx for k in range(-2, 3)}
+    left = central - _weno5_correction(second[-2], second[-1], second[0], second[1])
+    right = central + _weno5_correction(second[2], second[1], second[0], second[-1])
     return left, right
 
 

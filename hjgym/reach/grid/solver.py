@@ -14,7 +14,9 @@ import math
 import time as _time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
+from functools import partial
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -97,24 +99,50 @@ class SolverSettings:
 
 @dataclass(frozen=True)
 class Convergence:
-    """Stop when max |V(tau) - V(tau - window)| < tol (tau is the time to go)."""
+    """Stop when max |V(tau) - V(tau - window)| < tol (tau is the time to go).
+
+    With ``band`` set, the change is measured only where |V| < band (at either time): the
+    zero level set, the BRT's boundary, is then what must have stopped moving. In a safety
+    problem V far from the obstacles keeps decreasing for as long as a trajectory needs to come
+    back around (for the Dubins car, a full turn, about 8 s), while the BRT settles much sooner.
+    """
 
     tol: float = 1e-3
     window: float = 0.1
+    band: float | None = None
 
     def __post_init__(self):
-        if not (self.tol > 0 and self.window > 0):
+        if not (self.tol > 0 and self.window > 0) or (self.band is not None and not self.band > 0):
             raise ValueError(f"convergence needs tol > 0 and window > 0; got {self}")
+
+
+class _StaticCallable(eqx.Module):
+    """A plain function as a (static) pytree, so that it can be passed to a jitted function."""
+
+    fn: Callable = eqx.field(static=True)
+
+    def __call__(self, x):
+        return self.fn(x)
+
+
+@partial(jax.jit, static_argnums=1)
+def _target_on_grid(target, grid: Grid):
+    axes = [jnp.asarray(c, jnp.float32) for c in grid.coordinate_vectors()]
+    states = jnp.stack(jnp.meshgrid(*axes, indexing="ij"), axis=-1)
+    fn = target
+    for _ in range(grid.ndim):
+        fn = jax.vmap(fn)
+    return fn(states)
 
 
 def evaluate_target(target, grid: Grid) -> np.ndarray:
     """l on the grid: from a callable of one state (vmapped), or an array of the grid's shape."""
     if callable(target):
-        states = jnp.asarray(grid.states().reshape(-1, grid.ndim))
-        values = np.asarray(jax.jit(jax.vmap(target))(states), dtype=np.float32)
-        if values.shape != (grid.size,):
-            raise ValueError(f"target must return a scalar per state; got shape {values.shape[1:]}")
-        values = values.reshape(grid.shape)
+        if not isinstance(target, eqx.Module):
+            target = _StaticCallable(target)
+        values = np.asarray(_target_on_grid(target, grid), dtype=np.float32)
+        if values.shape != grid.shape:
+            raise ValueError(f"target must return a scalar per state; got shape {values.shape[grid.ndim:]}")
     else:
         values = np.asarray(target, dtype=np.float32)
         if values.shape != grid.shape:
@@ -260,7 +288,8 @@ def solve(
             is_check = convergence is not None and (
                 abs(b / convergence.window - round(b / convergence.window)) < 1e-6 or b == horizon)
             if is_check:
-                last_change = float(max_abs_difference(w, reference))
+                last_change = float(max_abs_difference(
+                    w, reference, jnp.float32(np.inf if convergence.band is None else convergence.band)))
                 reference = w
             if bar is not None:
                 bar.update(tau - bar.n)

@@ -1,0 +1,206 @@
+"""The named reachability problems of the paper, and `value_function(name)` with its cache.
+
+Each problem holds one Dynamics object, the obstacle (or target) geometry, the grid and the
+solver settings; environments read the same geometry, so the world and the value function
+never disagree. `value_function("dubins")` solves once into the cache folder and loads after.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import warnings
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from hjgym.dynamics import Blimp4D, ControlAffineDynamics, Dubins3D
+from hjgym.reach import io
+from hjgym.reach.grid.grid import Grid
+from hjgym.reach.grid.solver import Convergence, SolverSettings, evaluate_target, solve
+from hjgym.sets import Complement, Rectangle, Sphere, TargetFunction, Union
+
+__all__ = ["BLIMP_LAYOUT", "brt_slice", "DUBINS_LAYOUT", "PROBLEMS", "BlimpLayout", "DubinsLayout", "ReachProblem",
+           "cache_dir", "get_problem", "value_function"]
+
+log = logging.getLogger(__name__)
+
+
+# ---- geometry -------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class DubinsLayout:
+    """The Turtlebot arena of the paper's hardware run (section VI), in metres.
+
+    Obstacles are circles (cx, cy, r) and boxes (x_lo, y_lo, x_hi, y_hi) between the start and
+    the goal; the robot is a disk of ``robot_radius``, so l(x) is the signed distance from the
+    robot's centre to the obstacles and walls inflated by that radius.
+    """
+
+    width: float = 2.0
+    length: float = 5.6
+    robot_radius: float = 0.17
+    circles: tuple[tuple[float, float, float], ...] = ((0.65, 1.9, 0.25), (1.35, 3.0, 0.25))
+    boxes: tuple[tuple[float, float, float, float], ...] = ((0.55, 3.95, 1.45, 4.25),)
+    start: tuple[float, float, float] = (1.0, 0.6, 0.0)
+    goal: tuple[float, float] = (1.0, 5.0)
+    goal_radius: float = 0.2
+
+    def obstacle_function(self) -> TargetFunction:
+        r = self.robot_radius
+        parts = [Sphere((cx, cy), cr + r, dims=(0, 1)) for cx, cy, cr in self.circles]
+        for x0, y0, x1, y1 in self.boxes:
+            parts.append(Rectangle((x0 - r, y0 - r), (x1 + r, y1 + r), dims=(0, 1)))
+        inner = Rectangle((r, r), (self.width - r, self.length - r), dims=(0, 1))
+        parts.append(Complement(inner))  # the walls: negative once the robot touches one
+        return Union(*parts)
+
+
+@dataclass(frozen=True)
+class BlimpLayout:
+    """The blimp's 10 x 10 x 5 m arena (paper section V): spheres (cx, cy, cz, r) block the
+    straight route from the starting region around (2, 2, 2) to the goal sphere at (7, 7, 3)."""
+
+    size: tuple[float, float, float] = (10.0, 10.0, 5.0)
+    spheres: tuple[tuple[float, float, float, float], ...] = (
+        (4.5, 4.5, 2.5, 1.3),
+        (3.0, 6.5, 2.0, 0.9),
+        (6.5, 3.0, 3.0, 0.9),
+        (6.0, 6.0, 1.0, 0.7),
+        (5.5, 7.8, 3.8, 0.6),
+    )
+    goal: tuple[float, float, float] = (7.0, 7.0, 3.0)
+    goal_radius: float = 0.5
+    start_region: tuple[tuple[float, float, float], tuple[float, float, float]] = ((1.0, 1.0, 1.5),
+                                                                                   (2.5, 2.5, 2.5))
+
+    def obstacle_function(self) -> TargetFunction:
+        return Union(*[Sphere((x, y, z), r, dims=(0, 1, 2)) for x, y, z, r in self.spheres])
+
+
+DUBINS_LAYOUT = DubinsLayout()
+BLIMP_LAYOUT = BlimpLayout()
+
+
+# ---- problems ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ReachProblem:
+    """Everything that determines a value function; its fingerprint keys the cache."""
+
+    name: str
+    dynamics: ControlAffineDynamics
+    grid: Grid
+    target: TargetFunction
+    horizon: float
+    mode: str
+    convergence: Convergence | None = None
+    times: int | None = None
+    settings: SolverSettings = field(default_factory=SolverSettings)
+
+    def with_grid(self, shape) -> ReachProblem:
+        shape = tuple(int(s) for s in shape)
+        if len(shape) != self.grid.ndim:
+            raise ValueError(f"{self.name}: grid shape {shape} must have {self.grid.ndim} entries")
+        return replace(self, grid=Grid(self.grid.lo, self.grid.hi, shape, self.grid.periodic_dims))
+
+    def with_accuracy(self, accuracy: str) -> ReachProblem:
+        base = asdict(self.settings)
+        preset = SolverSettings.with_accuracy(accuracy)
+        base.update(scheme=preset.scheme, integrator=preset.integrator)
+        return replace(self, settings=SolverSettings(**base))
+
+    def fingerprint(self) -> str:
+        target_values = evaluate_target(self.target, self.grid)
+        return io.fingerprint({
+            "dynamics": io.describe_pytree(self.dynamics),
+            "grid": self.grid.describe(),
+            "target_sha256": io.array_digest(target_values),
+            "horizon": self.horizon,
+            "mode": self.mode,
+            "convergence": None if self.convergence is None else asdict(self.convergence),
+            "times": self.times,
+            "settings": self.settings.describe(),
+        })
+
+    def solve(self, progress: bool = True):
+        return solve(self.dynamics, self.grid, self.target, self.horizon, self.mode, times=self.times,
+                     convergence=self.convergence, settings=self.settings, progress=progress,
+                     description=f"solving {self.name}")
+
+
+def _dubins() -> ReachProblem:
+    lay = DUBINS_LAYOUT
+    grid = Grid((0.0, 0.0, -math.pi), (lay.width, lay.length, math.pi), (101, 281, 181), periodic_dims=(2,))
+    # The BRT of this cluttered arena settles slowly (loops get squeezed): stop once its boundary
+    # moves by less than 2e-3 per 0.1 s, or at 5 s.
+    return ReachProblem("dubins", Dubins3D(), grid, lay.obstacle_function(), horizon=5.0, mode="safety",
+                        convergence=Convergence(tol=2e-3, window=0.1, band=0.05))
+
+
+def _blimp() -> ReachProblem:
+    lay = BLIMP_LAYOUT
+    sx, sy, sz = lay.size
+    grid = Grid((0.0, 0.0, 0.0, -math.pi), (sx, sy, sz, math.pi), (81, 81, 41, 21), periodic_dims=(3,))
+    return ReachProblem("blimp", Blimp4D(), grid, lay.obstacle_function(), horizon=2.0, mode="safety",
+                        convergence=Convergence(tol=1e-3, window=0.1, band=0.05))
+
+
+PROBLEMS = {"dubins": _dubins, "blimp": _blimp}
+
+
+def get_problem(name: str) -> ReachProblem:
+    if name not in PROBLEMS:
+        raise ValueError(f"unknown problem {name!r}; expected one of {sorted(PROBLEMS)}")
+    return PROBLEMS[name]()
+
+
+def cache_dir() -> Path:
+    """``$HJGYM_CACHE_DIR`` if set, else the platform's user cache folder for hjgym."""
+    env = os.environ.get("HJGYM_CACHE_DIR")
+    if env:
+        return Path(env)
+    import platformdirs
+
+    return Path(platformdirs.user_cache_dir("hjgym"))
+
+
+def value_function(name_or_problem: str | ReachProblem, *, grid_shape=None, accuracy: str | None = None,
+                   recompute: bool = False, progress: bool = True, directory: str | os.PathLike | None = None,
+                   **options):
+    """The value function of a named problem: loaded from the cache, or solved and cached.
+
+    A cached file whose checksum or fingerprint does not match is reported (a warning) and
+    recomputed, never used. ``options`` (``gradient_scheme``, ``out_of_domain``) go to the
+    `GridValueFunction`.
+    """
+    problem = get_problem(name_or_problem) if isinstance(name_or_problem, str) else name_or_problem
+    if grid_shape is not None:
+        problem = problem.with_grid(grid_shape)
+    if accuracy is not None:
+        problem = problem.with_accuracy(accuracy)
+    fp = problem.fingerprint()
+    folder = Path(directory) if directory is not None else cache_dir()
+    path = folder / f"{problem.name}-{fp[:16]}.npz"
+    if path.exists() and not recompute:
+        try:
+            vf = io.load(path, expected_fingerprint=fp, **options)
+            log.info("loaded %s from %s", problem.name, path)
+            return vf
+        except io.ValueFunctionFileError as exc:
+            warnings.warn(f"{exc}; recomputing", RuntimeWarning, stacklevel=2)
+    vf = problem.solve(progress=progress)
+    io.save(vf, path, fingerprint=fp)
+    return vf.with_options(**options) if options else vf
+
+
+def brt_slice(vf, fixed: dict[int, float]) -> np.ndarray:
+    """V on the grid with some coordinates fixed (nearest node), for plots."""
+    index = []
+    for i in range(vf.grid.ndim):
+        if i in fixed:
+            c = vf.grid.coordinate_vector(i)
+            index.append(int(np.argmin(np.abs(c - fixed[i]))))
+        else:
+            index.append(slice(None))
+    return np.asarray(vf.values[0][tuple(index)])
