@@ -268,6 +268,8 @@ def solve(
     if 0.0 in out_taus:
         snapshots[0.0] = l_grid.copy()
     tau, steps, converged_at, last_change = 0.0, 0, None, float("nan")
+    dt32 = jnp.float32(dt_max)
+    chunk = max(1, int(math.ceil(horizon / dt_max / 50))) if progress else 1 << 30
     reference = w  # V at the previous convergence check
     bar = None
     if progress:
@@ -282,7 +284,17 @@ def solve(
             last = interval - n_full * dt_max
             if last <= 1e-9 * max(interval, 1.0):
                 last = 0.0
-            w = advance(w, target_w, arrays, sets, n_full, jnp.float32(dt_max), jnp.float32(last))
+            # in pieces of at most `chunk` steps, so that the progress bar moves
+            done = 0
+            while True:
+                k = min(chunk, n_full - done)
+                final = done + k == n_full
+                w = advance(w, target_w, arrays, sets, k, dt32, jnp.float32(last if final else 0.0))
+                done += k
+                if bar is not None and not final:
+                    bar.update(tau + done * dt_max - bar.n)
+                if final:
+                    break
             steps += n_full + (1 if last > 0 else 0)
             tau = b
             is_check = convergence is not None and (

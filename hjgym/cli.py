@@ -1,0 +1,106 @@
+"""The ``hjgym`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+
+def _grid_shape(text: str) -> tuple[int, ...]:
+    try:
+        shape = tuple(int(s) for s in text.lower().replace("x", ",").split(",") if s.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"grid must be integers like 101,281,181; got {text!r}") from None
+    if not shape or any(s < 3 for s in shape):
+        raise argparse.ArgumentTypeError(f"grid needs >= 3 nodes per dimension; got {text!r}")
+    return shape
+
+
+def _cmd_solve(args) -> int:
+    from hjgym.problems import brt_slice, cache_dir, get_problem, value_function
+
+    problem = get_problem(args.problem)
+    if args.grid is not None:
+        problem = problem.with_grid(args.grid)
+    if args.accuracy is not None:
+        problem = problem.with_accuracy(args.accuracy)
+    print(f"{problem.name}: {type(problem.dynamics).__name__}, grid {'x'.join(map(str, problem.grid.shape))} "
+          f"({problem.grid.size:,} nodes), {problem.settings.scheme} + {problem.settings.integrator}, "
+          f"{problem.mode}, horizon up to {problem.horizon} s")
+    started = time.perf_counter()
+    vf = value_function(problem, recompute=args.recompute, directory=args.cache_dir, progress=not args.quiet)
+    elapsed = time.perf_counter() - started
+    stats = vf.metadata.get("stats", {})
+    solved = stats.get("wall_time_s")
+    conv = stats.get("converged_at")
+    print(f"value function ready in {elapsed:.2f} s"
+          + (f" (solve {solved:.2f} s, {stats.get('steps')} steps)" if solved is not None else ""))
+    if conv is not None:
+        print(f"converged at t = T - {conv:.2f} s (max |dV| {stats.get('last_change'):.2e} per window)")
+    elif problem.convergence is not None:
+        print(f"not converged by {problem.horizon} s (last max |dV| {stats.get('last_change')})")
+    print(f"BRT volume fraction {{V <= 0}}: {vf.brt_fraction():.4f}")
+    print(f"cache folder: {args.cache_dir or cache_dir()}")
+    if args.plot:
+        _plot_slice(vf, problem, args.plot, brt_slice)
+        print(f"wrote {args.plot}")
+    return 0
+
+
+def _plot_slice(vf, problem, path, brt_slice) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    grid = vf.grid
+    fixed = {i: 0.0 for i in range(2, grid.ndim)}
+    if problem.name == "blimp":
+        fixed = {2: 3.0, 3: 0.0}
+    v = brt_slice(vf, fixed)
+    from hjgym.reach.grid.solver import evaluate_target
+
+    l_grid = evaluate_target(problem.target, grid)
+    x, y = grid.coordinate_vector(0), grid.coordinate_vector(1)
+    fig, ax = plt.subplots(figsize=(5, 5 * (y[-1] - y[0]) / (x[-1] - x[0]) if problem.name == "dubins" else 5))
+    ax.contourf(x, y, v.T, levels=[float(v.min()) - 1.0, 0.0], colors=["#7fb3d5"])
+    ax.contour(x, y, v.T, levels=[0.0], colors="#1f4e79", linewidths=1.2)
+    index = tuple(slice(None) if i < 2 else int(np.argmin(np.abs(grid.coordinate_vector(i) - fixed[i])))
+                  for i in range(grid.ndim))
+    l_slice = l_grid[index]
+    ax.contourf(x, y, l_slice.T, levels=[float(l_slice.min()) - 1.0, 0.0], colors=["#808080"])
+    names = problem.dynamics.state_names
+    ax.set_xlabel(names[0])
+    ax.set_ylabel(names[1])
+    ax.set_aspect("equal")
+    fixed_txt = ", ".join(f"{names[i]} = {val:g}" for i, val in fixed.items())
+    ax.set_title(f"{problem.name}: BRT slice ({fixed_txt}); grey: obstacles")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="hjgym", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("solve", help="compute (or load) and cache a named value function")
+    p.add_argument("problem", choices=["dubins", "blimp"])
+    p.add_argument("--grid", type=_grid_shape, default=None, help="grid shape, e.g. 101,281,181")
+    p.add_argument("--accuracy", choices=["low", "medium", "high", "very_high"], default=None)
+    p.add_argument("--plot", metavar="FILE", default=None, help="save a figure of a BRT slice")
+    p.add_argument("--recompute", action="store_true", help="ignore the cache")
+    p.add_argument("--cache-dir", default=None, help="cache folder (default: $HJGYM_CACHE_DIR or the user cache)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_solve)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
