@@ -1,0 +1,74 @@
+"""Safety and liveness filters: a projection set plus a projection operator over a value function."""
+
+from __future__ import annotations
+
+from hjgym.filters.filters import (
+    BRANCHES,
+    ControlBarrierFunction,
+    Filter,
+    FilterInfo,
+    LeastRestrictive,
+    NoFilter,
+    ReachabilityController,
+    SmoothBlending,
+    SmoothLeastRestrictive,
+)
+from hjgym.filters.projection import ProjectionResult, project_ball, project_box, solve_projection
+
+__all__ = [
+    "BRANCHES",
+    "FILTERS",
+    "ControlBarrierFunction",
+    "Filter",
+    "FilterInfo",
+    "LeastRestrictive",
+    "NoFilter",
+    "ProjectionResult",
+    "ReachabilityController",
+    "SmoothBlending",
+    "SmoothLeastRestrictive",
+    "make_filter",
+    "project_ball",
+    "project_box",
+    "solve_projection",
+]
+
+#: filter names for `make_filter` (and SafetyFilterWrapper), with the parameters each takes
+FILTERS = {
+    "none": (NoFilter, ()),
+    "reach": (ReachabilityController, ()),
+    "least_restrictive": (LeastRestrictive, ("epsilon",)),
+    "smooth_least_restrictive": (SmoothLeastRestrictive, ("epsilon", "equality")),
+    "smooth_blending": (SmoothBlending, ("gamma",)),
+    "cbf": (ControlBarrierFunction, ("gain", "order")),
+}
+ALIASES = {"lr": "least_restrictive", "slr": "smooth_least_restrictive", "sb": "smooth_blending",
+           "pi_star": "reach", "default": "reach"}
+
+
+def make_filter(name: str, dynamics, value_function=None, *, mode: str = "safety", target=None, **params) -> Filter:
+    """Build a filter by name: ``none``, ``reach`` (pi*), ``least_restrictive`` (``lr``),
+    ``smooth_least_restrictive`` (``slr``), ``smooth_blending`` (``sb``) or ``cbf``.
+
+    Parameters a filter does not take raise a ValueError (so a typo is not silently ignored);
+    ``None`` values are dropped, so callers may pass every knob and let each filter pick its own.
+    """
+    key = ALIASES.get(name, name)
+    if key not in FILTERS:
+        raise ValueError(f"unknown filter {name!r}; expected one of {sorted(FILTERS)} (aliases {sorted(ALIASES)})")
+    cls, accepted = FILTERS[key]
+    params = {k: v for k, v in params.items() if v is not None}
+    unknown = sorted(set(params) - set(accepted))
+    if unknown:
+        raise ValueError(f"filter {key!r} takes parameters {list(accepted)}; got unexpected {unknown}")
+    if key == "none":
+        return NoFilter(dynamics, value_function)
+    if key == "cbf":
+        if target is None:
+            raise ValueError("the cbf filter needs the target function l(x) (target=...)")
+        if mode != "safety":
+            raise ValueError("the cbf baseline is a safety filter; mode must be 'safety'")
+        return ControlBarrierFunction(dynamics, target, **params)
+    if value_function is None:
+        raise ValueError(f"filter {key!r} needs a value function")
+    return cls(dynamics, value_function, mode, **params)

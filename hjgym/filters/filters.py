@@ -1,0 +1,244 @@
+"""Safety and liveness filters (paper, sections IV-V): a projection set plus the l2 projection.
+
+Every filter maps (x, u_nom, t) to (u, FilterInfo), is a pure function of its inputs given a
+Dynamics and a ValueFunction, and is jit- and vmap-able. The constraints are linear in u for
+control-affine dynamics (paper section IV-A):
+
+    dV/dt along f(x, u, d*) = D_t V + grad V . (f1 + f3 d*) + grad V . f2 u = alpha + beta . u,
+
+with d* the optimal (worst-case) disturbance for grad V. Safety keeps V > 0 (the BRT {V <= 0} is
+unsafe), liveness keeps V <= 0 (the BRT is where the target can still be reached).
+
+* `ReachabilityController` -- pi*, the default controller (argmax / argmin of the Hamiltonian).
+* `LeastRestrictive` -- u_nom, or pi* once V crosses the switching margin epsilon (VII-A).
+* `SmoothLeastRestrictive` -- u_nom, or, past epsilon, the action closest to u_nom with
+  alpha + beta . u >= 0 (safety; <= 0 liveness). ``equality=True`` is the paper's literal
+  constraint alpha + beta . u = 0.
+* `SmoothBlending` -- at every step the action closest to u_nom with alpha + beta . u >= -gamma V
+  (safety; <= -gamma V liveness).
+* `ControlBarrierFunction` -- the CBF-QP baseline: the same projection built from l(x) instead of
+  V, with a class-K gain, of order 1 or 2 (a high-order CBF). It may be infeasible or unsafe:
+  it reports that, it does not hide it.
+
+When a projection set is empty (possible off the boundary with a discretised V, and for the
+CBF), the filter falls back to pi* and sets ``fallback``. The action is always in the control set.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from hjgym.dynamics.base import ControlAffineDynamics, mode_sign
+from hjgym.filters.projection import solve_projection
+from hjgym.reach.value_function import ValueFunction
+
+__all__ = [
+    "BRANCHES",
+    "ControlBarrierFunction",
+    "Filter",
+    "FilterInfo",
+    "LeastRestrictive",
+    "NoFilter",
+    "ReachabilityController",
+    "SmoothBlending",
+    "SmoothLeastRestrictive",
+]
+
+#: codes of FilterInfo.branch
+BRANCHES = {0: "nominal", 1: "projection", 2: "reachability_controller", 3: "fallback"}
+NOMINAL, PROJECTION, OPTIMAL, FALLBACK = 0, 1, 2, 3
+
+
+class FilterInfo(eqx.Module):
+    """Diagnostics of one filter decision (arrays; batched under vmap)."""
+
+    value: jnp.ndarray  # V(x, t) (l(x) for the CBF)
+    intervened: jnp.ndarray  # the applied action differs from the nominal one
+    branch: jnp.ndarray  # int code, see BRANCHES
+    fallback: jnp.ndarray  # the projection set was empty and pi* was applied
+    constraint: jnp.ndarray  # alpha + beta . u of the applied action (the total derivative of V)
+
+
+def _is_concrete(v) -> bool:
+    return not isinstance(v, jax.core.Tracer)
+
+
+def _changed(u, u_nom):
+    scale = 1.0 + jnp.max(jnp.abs(u_nom))
+    return jnp.any(jnp.abs(u - u_nom) > 1e-6 * scale)
+
+
+class Filter(eqx.Module):
+    """Abstract filter: ``filter(x, u_nom, t=None) -> (u, FilterInfo)``."""
+
+    dynamics: eqx.AbstractVar[ControlAffineDynamics]
+
+    def decide(self, x, u_nom, t) -> tuple[jnp.ndarray, FilterInfo]:
+        raise NotImplementedError
+
+    def __call__(self, x, u_nom, t=None):
+        x = jnp.asarray(x, jnp.float32)
+        u_nom = jnp.asarray(u_nom, jnp.float32)
+        t = jnp.zeros((), jnp.float32) if t is None else jnp.asarray(t, jnp.float32)
+        n, m = self.dynamics.state_dim, self.dynamics.control_dim
+        if x.shape[-1:] != (n,) or u_nom.shape[-1:] != (m,) or x.shape[:-1] != u_nom.shape[:-1]:
+            raise ValueError(f"filter expects states (..., {n}) and actions (..., {m}) with the same batch shape; "
+                             f"got {x.shape} and {u_nom.shape}")
+        if x.ndim == 1:
+            return self.decide(x, u_nom, t)
+        lead = x.shape[:-1]
+        t = jnp.broadcast_to(t, lead).reshape(-1)
+        u, info = jax.vmap(self.decide)(x.reshape(-1, n), u_nom.reshape(-1, m), t)
+        return u.reshape(*lead, m), jax.tree_util.tree_map(lambda a: a.reshape(*lead, *a.shape[1:]), info)
+
+
+class NoFilter(Filter):
+    """The identity: the nominal action, with the value reported when a value function is given."""
+
+    dynamics: ControlAffineDynamics
+    value_function: ValueFunction | None = None
+
+    def decide(self, x, u_nom, t):
+        value = jnp.zeros(()) if self.value_function is None else self.value_function.value(x, t)
+        info = FilterInfo(value, jnp.array(False), jnp.array(NOMINAL), jnp.array(False), jnp.zeros(()))
+        return u_nom, info
+
+
+class _ValueFilter(Filter):
+    """Shared machinery: V, grad V, D_t V, d*, pi* and the linear constraint alpha + beta . u."""
+
+    dynamics: ControlAffineDynamics
+    value_function: ValueFunction
+    mode: str = eqx.field(static=True, default="safety")
+
+    def __check_init__(self):
+        mode_sign(self.mode)
+        if self.value_function.state_dim != self.dynamics.state_dim:
+            raise ValueError(f"value function has {self.value_function.state_dim} states, dynamics "
+                             f"{self.dynamics.state_dim}")
+
+    def linearise(self, x, t):
+        """V, pi*(x, t), and (alpha, beta) with dV/dt = alpha + beta . u under d*."""
+        vf, dyn = self.value_function, self.dynamics
+        value = vf.value(x, t)
+        grad = vf.gradient(x, t)
+        d_star = dyn.optimal_disturbance(x, grad, self.mode)
+        alpha = vf.time_derivative(x, t) + grad @ dyn.drift(x)
+        if dyn.disturbance_set is not None:
+            alpha = alpha + grad @ (dyn.disturbance_matrix(x) @ d_star)
+        beta = grad @ dyn.control_matrix(x)
+        u_star = dyn.optimal_control(x, grad, self.mode)
+        return value, u_star, alpha, beta
+
+    def triggered(self, value, epsilon):
+        """Safety: V <= epsilon; liveness: V >= epsilon (the paper's eq. for the epsilon margin)."""
+        return value <= epsilon if self.mode == "safety" else value >= epsilon
+
+    def project(self, u_nom, alpha, beta, bound, equality=False):
+        """Closest action to u_nom with alpha + beta . u >= bound (safety) or <= bound (liveness)."""
+        s = mode_sign(self.mode)
+        # safety: -beta . u <= alpha - bound; liveness: beta . u <= bound - alpha
+        return solve_projection(u_nom, -s * beta, s * (alpha - bound), self.dynamics.control_set, equality)
+
+
+class ReachabilityController(_ValueFilter):
+    """pi*: the optimal control of the Hamiltonian (paper, default liveness and safety controllers)."""
+
+    def decide(self, x, u_nom, t):
+        value, u_star, alpha, beta = self.linearise(x, t)
+        info = FilterInfo(value, _changed(u_star, u_nom), jnp.array(OPTIMAL), jnp.array(False),
+                          alpha + beta @ u_star)
+        return u_star, info
+
+
+class LeastRestrictive(_ValueFilter):
+    """u_nom while V > epsilon (safety; V < epsilon for liveness), pi* otherwise."""
+
+    epsilon: jnp.ndarray = eqx.field(default=0.0, converter=lambda v: jnp.asarray(v, jnp.float32))
+
+    def decide(self, x, u_nom, t):
+        value, u_star, alpha, beta = self.linearise(x, t)
+        trig = self.triggered(value, self.epsilon)
+        u = jnp.where(trig, u_star, u_nom)
+        info = FilterInfo(value, _changed(u, u_nom), jnp.where(trig, OPTIMAL, NOMINAL), jnp.array(False),
+                          alpha + beta @ u)
+        return u, info
+
+
+class SmoothLeastRestrictive(_ValueFilter):
+    """u_nom while V > epsilon (safety), else the closest action keeping dV/dt >= 0 (<= 0 liveness)."""
+
+    epsilon: jnp.ndarray = eqx.field(default=0.0, converter=lambda v: jnp.asarray(v, jnp.float32))
+    equality: bool = eqx.field(static=True, default=False)
+
+    def decide(self, x, u_nom, t):
+        value, u_star, alpha, beta = self.linearise(x, t)
+        trig = self.triggered(value, self.epsilon)
+        proj = self.project(u_nom, alpha, beta, 0.0, self.equality)
+        filtered = jnp.where(proj.feasible, proj.action, u_star)
+        u = jnp.where(trig, filtered, u_nom)
+        fallback = trig & ~proj.feasible
+        branch = jnp.where(trig, jnp.where(proj.feasible, PROJECTION, FALLBACK), NOMINAL)
+        return u, FilterInfo(value, _changed(u, u_nom), branch, fallback, alpha + beta @ u)
+
+
+class SmoothBlending(_ValueFilter):
+    """At every step the closest action with dV/dt >= -gamma V (safety; <= -gamma V liveness)."""
+
+    gamma: jnp.ndarray = eqx.field(default=1.0, converter=lambda v: jnp.asarray(v, jnp.float32))
+
+    def __check_init__(self):
+        if _is_concrete(self.gamma) and not float(self.gamma) >= 0:
+            raise ValueError(f"smooth blending needs gamma >= 0; got {float(self.gamma)}")
+
+    def decide(self, x, u_nom, t):
+        value, u_star, alpha, beta = self.linearise(x, t)
+        proj = self.project(u_nom, alpha, beta, -self.gamma * value)
+        u = jnp.where(proj.feasible, proj.action, u_star)
+        branch = jnp.where(proj.feasible, PROJECTION, FALLBACK)
+        return u, FilterInfo(value, _changed(u, u_nom), branch, ~proj.feasible, alpha + beta @ u)
+
+
+class ControlBarrierFunction(Filter):
+    """The CBF-QP baseline (paper section V's comparison): the projection built from l(x).
+
+    Order 1: grad l . f(x, u, d*) >= -gain * l. Order 2 (a high-order CBF for an l whose control
+    enters at the second derivative, like the blimp's heading): psi_1 = grad l . f1 + gain * l and
+    grad psi_1 . f(x, u, d*) >= -gain * psi_1. d* is the worst disturbance for the constraint.
+    Infeasible constraints fall back to the action that maximises the constraint's left side.
+    """
+
+    dynamics: ControlAffineDynamics
+    target: Callable = eqx.field(static=False)
+    gain: jnp.ndarray = eqx.field(default=1.0, converter=lambda v: jnp.asarray(v, jnp.float32))
+    order: int = eqx.field(static=True, default=1)
+
+    def __check_init__(self):
+        if self.order not in (1, 2):
+            raise ValueError(f"CBF order must be 1 or 2; got {self.order}")
+        if _is_concrete(self.gain) and not float(self.gain) > 0:
+            raise ValueError(f"CBF gain must be > 0; got {float(self.gain)}")
+
+    def barrier(self, x):
+        if self.order == 1:
+            return self.target(x)
+        grad = jax.grad(self.target)(x)
+        return grad @ self.dynamics.drift(x) + self.gain * self.target(x)
+
+    def decide(self, x, u_nom, t):
+        dyn = self.dynamics
+        h, grad = jax.value_and_grad(self.barrier)(x)
+        d_star = dyn.optimal_disturbance(x, grad, "safety")
+        alpha = grad @ dyn.drift(x)
+        if dyn.disturbance_set is not None:
+            alpha = alpha + grad @ (dyn.disturbance_matrix(x) @ d_star)
+        beta = grad @ dyn.control_matrix(x)
+        proj = solve_projection(u_nom, -beta, alpha + self.gain * h, dyn.control_set)
+        u_best = dyn.optimal_control(x, grad, "safety")
+        u = jnp.where(proj.feasible, proj.action, u_best)
+        branch = jnp.where(proj.feasible, PROJECTION, FALLBACK)
+        return u, FilterInfo(self.target(x), _changed(u, u_nom), branch, ~proj.feasible, alpha + beta @ u)
