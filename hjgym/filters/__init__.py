@@ -39,7 +39,7 @@ FILTERS = {
     "reach": (ReachabilityController, ()),
     "least_restrictive": (LeastRestrictive, ("epsilon",)),
     "smooth_least_restrictive": (SmoothLeastRestrictive, ("epsilon", "equality")),
-    "smooth_blending": (SmoothBlending, ("gamma",)),
+    "smooth_blending": (SmoothBlending, ("gamma", "epsilon")),
     "cbf": (ControlBarrierFunction, ("gain", "order")),
 }
 ALIASES = {"lr": "least_restrictive", "slr": "smooth_least_restrictive", "sb": "smooth_blending",

@@ -15,11 +15,12 @@ unsafe), liveness keeps V <= 0 (the BRT is where the target can still be reached
   alpha + beta . u >= 0 (safety; <= 0 liveness). ``equality=True`` is the paper's literal
   constraint alpha + beta . u = 0.
 * `SmoothBlending` -- at every step the action closest to u_nom with alpha + beta . u >= -gamma V
-  (safety; <= -gamma V liveness).
+  (safety; <= -gamma V liveness); optionally -gamma (V - epsilon).
 * `ControlBarrierFunction` -- the CBF-QP baseline: the same projection built from l(x) instead of
   V, with a class-K gain, of order 1 or 2 (a high-order CBF). It may be infeasible or unsafe:
   it reports that, it does not hide it.
 
+A nominal action outside the control set is first projected onto it (``intervened`` says so).
 When a projection set is empty (possible off the boundary with a discretised V, and for the
 CBF), the filter falls back to pi* and sets ``fallback``. The action is always in the control set.
 """
@@ -89,15 +90,23 @@ class Filter(eqx.Module):
             raise ValueError(f"filter expects states (..., {n}) and actions (..., {m}) with the same batch shape; "
                              f"got {x.shape} and {u_nom.shape}")
         if x.ndim == 1:
-            return self.decide(x, u_nom, t)
+            return self._decide_admissible(x, u_nom, t)
         lead = x.shape[:-1]
         t = jnp.broadcast_to(t, lead).reshape(-1)
-        u, info = jax.vmap(self.decide)(x.reshape(-1, n), u_nom.reshape(-1, m), t)
+        u, info = jax.vmap(self._decide_admissible)(x.reshape(-1, n), u_nom.reshape(-1, m), t)
         return u.reshape(*lead, m), jax.tree_util.tree_map(lambda a: a.reshape(*lead, *a.shape[1:]), info)
 
 
+    def _decide_admissible(self, x, u_nom, t):
+        """A nominal action outside the control set is first projected onto it (and reported)."""
+        admissible = self.dynamics.control_set.project(u_nom)
+        u, info = self.decide(x, admissible, t)
+        return u, eqx.tree_at(lambda i: i.intervened, info, info.intervened | _changed(u, u_nom))
+
+
 class NoFilter(Filter):
-    """The identity: the nominal action, with the value reported when a value function is given."""
+    """The identity (on admissible actions): the nominal action, with the value reported when a
+    value function is given."""
 
     dynamics: ControlAffineDynamics
     value_function: ValueFunction | None = None
@@ -187,9 +196,15 @@ class SmoothLeastRestrictive(_ValueFilter):
 
 
 class SmoothBlending(_ValueFilter):
-    """At every step the closest action with dV/dt >= -gamma V (safety; <= -gamma V liveness)."""
+    """At every step the closest action with dV/dt >= -gamma V (safety; <= -gamma V liveness).
+
+    ``epsilon`` (default 0, the paper's filter) shifts the level: dV/dt >= -gamma (V - epsilon),
+    so that V settles at epsilon instead of 0 -- the switching margin of section VII-A applied to
+    smooth blending, a buffer against the time step and the grid's discretisation error.
+    """
 
     gamma: jnp.ndarray = eqx.field(default=1.0, converter=lambda v: jnp.asarray(v, jnp.float32))
+    epsilon: jnp.ndarray = eqx.field(default=0.0, converter=lambda v: jnp.asarray(v, jnp.float32))
 
     def __check_init__(self):
         if _is_concrete(self.gamma) and not float(self.gamma) >= 0:
@@ -197,7 +212,7 @@ class SmoothBlending(_ValueFilter):
 
     def decide(self, x, u_nom, t):
         value, u_star, alpha, beta = self.linearise(x, t)
-        proj = self.project(u_nom, alpha, beta, -self.gamma * value)
+        proj = self.project(u_nom, alpha, beta, -self.gamma * (value - self.epsilon))
         u = jnp.where(proj.feasible, proj.action, u_star)
         branch = jnp.where(proj.feasible, PROJECTION, FALLBACK)
         return u, FilterInfo(value, _changed(u, u_nom), branch, ~proj.feasible, alpha + beta @ u)

@@ -13,7 +13,6 @@ import hashlib
 import json
 import os
 import tempfile
-import zipfile
 from pathlib import Path
 
 import jax
@@ -108,7 +107,8 @@ def load(path: str | os.PathLike, expected_fingerprint: str | None = None, **opt
             header = json.loads(bytes(archive["header"]).decode())
             values = archive["values"]
             times = archive["times"]
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
+    except Exception as exc:  # a damaged archive fails in many ways: zipfile also raises RuntimeError
+        # (a set encryption flag) and NotImplementedError (an unknown compression method)
         raise ValueFunctionFileError(f"value-function file {path} is unreadable or corrupted: {exc}") from exc
     if header.get("format") != FORMAT_VERSION:
         raise ValueFunctionFileError(

@@ -64,6 +64,9 @@ def _ghosts(v, axis, width_lo, width_hi, periodic, boundary):
     n = v.shape[axis]
     take = lambda start, stop: lax.slice_in_dim(v, start, stop, axis=axis)  # noqa: E731
     if periodic:
+        if width_hi > n:  # the lane padding of a short last axis: wrap around more than once
+            tiled = jnp.concatenate([v] * (-(-width_hi // n)), axis=axis)
+            return take(n - width_lo, n), lax.slice_in_dim(tiled, 0, width_hi, axis=axis)
         return take(n - width_lo, n), take(0, width_hi)
     first, second = take(0, 1), take(1, 2)
     last, before = take(n - 1, n), take(n - 2, n - 1)

@@ -49,6 +49,9 @@ def eno2(shift: Shift, inv_dx: float):
 # product below float32's maximum (3.4e38). Only data with gradient jumps above ~6e4 per grid cell
 # reach the cap, and there the capped stencils share the linear weights.
 _B_MAX = 4.0e9
+# WENO5's weights are products of two squared indicators times up to 6, summed over three
+# stencils: 10 b^4 must stay below float32's maximum, so b <= 2e9 (10 * 1.6e37 = 1.6e38).
+_B_MAX_WENO5 = 2.0e9
 
 
 def _weno_combine(candidates, indicators, linear_weights):
@@ -88,14 +91,16 @@ def _weno5_correction(a, b, c, d):
     is1 = 13.0 * (b - c) ** 2 + 3.0 * (b + c) ** 2
     is2 = 13.0 * (c - d) ** 2 + 3.0 * (3.0 * c - d) ** 2
     eps = 12.0 * WENO_EPS
-    b0, b1, b2 = (jnp.minimum(x + eps, _B_MAX) for x in (is0, is1, is2))
+    b0, b1, b2 = (jnp.minimum(x + eps, _B_MAX_WENO5) for x in (is0, is1, is2))
     a0, a1, a2 = b0 * b0, b1 * b1, b2 * b2
     # alpha_k = d_k / (eps + IS_k)^2 with d = (1, 6, 3), in product form: one reciprocal
     u0 = a1 * a2
     u2 = 3.0 * (a0 * a1)
-    total = u0 + 6.0 * (a0 * a2) + u2
-    return ((1.0 / 3.0) * u0 * (a - 2.0 * b + c) + (1.0 / 6.0) * (u2 - 0.5 * total) * (b - 2.0 * c + d)) * (
-        1.0 / total)
+    inv_total = 1.0 / (u0 + 6.0 * (a0 * a2) + u2)
+    # normalise the weights before they multiply the differences: u0 (up to b^4) times a
+    # difference would overflow float32 long before the cap
+    return (1.0 / 3.0) * (u0 * inv_total) * (a - 2.0 * b + c) + (1.0 / 6.0) * (u2 * inv_total - 0.5) * (
+        b - 2.0 * c + d)
 
 
 def weno5(shift: Shift, inv_dx: float):

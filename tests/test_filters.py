@@ -1,0 +1,303 @@
+"""Filter invariants and closed-loop safety/liveness on grid value functions."""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hjgym.dynamics import Dubins3D
+from hjgym.filters import (
+    LeastRestrictive,
+    ReachabilityController,
+    SmoothBlending,
+    SmoothLeastRestrictive,
+    make_filter,
+)
+from hjgym.problems import DUBINS_LAYOUT, get_problem
+from hjgym.reach import Convergence, Grid, solve
+from hjgym.sets import Sphere
+
+EPS = 0.05
+
+
+@pytest.fixture(scope="module")
+def dubins():
+    """The Dubins-in-clutter safety value function on a coarse grid (about 9 s to solve)."""
+    problem = get_problem("dubins").with_grid((61, 161, 91))
+    vf = problem.solve(progress=False).with_options(out_of_domain="clamp")
+    return problem, vf
+
+
+def _safe_starts(problem, vf, n, rng, margin=0.15):
+    lay = DUBINS_LAYOUT
+    out = []
+    while len(out) < n:
+        x = np.column_stack([rng.uniform(0, lay.width, 4 * n), rng.uniform(0, lay.length, 4 * n),
+                             rng.uniform(-math.pi, math.pi, 4 * n)]).astype(np.float32)
+        ok = np.asarray(vf.value(x)) > margin
+        out.extend(x[ok])
+    return np.asarray(out[:n])
+
+
+def _rk4(dyn, x, u, dt):
+    k1 = dyn(x, u)
+    k2 = dyn(x + 0.5 * dt * k1, u)
+    k3 = dyn(x + 0.5 * dt * k2, u)
+    k4 = dyn(x + dt * k3, u)
+    return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def _rollout(dyn, flt, nominal, x0, steps, dt, key, t0=0.0):
+    """Batched closed loop with zero-order hold; returns states (N, steps + 1, n) and actions."""
+
+    def one(x, key):
+        def body(carry, k):
+            x, t = carry
+            u_nom = nominal(x, k)
+            if flt is None:
+                u = u_nom
+            else:
+                u, _ = flt(x, u_nom, t)
+            x_next = _rk4(dyn, x, u, dt)
+            return (x_next, t + dt), (x_next, u)
+
+        keys = jax.random.split(key, steps)
+        _, (xs, us) = jax.lax.scan(body, (x, jnp.float32(t0)), keys)
+        return jnp.concatenate([x[None], xs]), us
+
+    keys = jax.random.split(key, x0.shape[0])
+    xs, us = jax.jit(jax.vmap(one))(jnp.asarray(x0), keys)
+    return np.asarray(xs), np.asarray(us)
+
+
+def _random_nominal(turn):
+    return lambda x, k: jax.random.uniform(k, (1,), minval=-turn, maxval=turn)
+
+
+def _obstacle_seeking(turn):
+    """Turn towards the nearest circle obstacle's centre: drives into the obstacles."""
+    centres = jnp.asarray([[cx, cy] for cx, cy, _ in DUBINS_LAYOUT.circles], jnp.float32)
+
+    def nominal(x, k):
+        d = centres - x[:2]
+        c = centres[jnp.argmin(jnp.sum(d * d, axis=1))] - x[:2]
+        desired = jnp.arctan2(c[0], c[1])  # heading measured from the y axis
+        err = jnp.arctan2(jnp.sin(desired - x[2]), jnp.cos(desired - x[2]))
+        return jnp.clip(3.0 * err, -turn, turn)[None]
+
+    return nominal
+
+
+# ---- invariants ------------------------------------------------------------------------------
+def test_least_restrictive_returns_nominal_exactly_above_epsilon(dubins):
+    problem, vf = dubins
+    rng = np.random.default_rng(0)
+    flt = LeastRestrictive(problem.dynamics, vf, "safety", epsilon=EPS)
+    lay = DUBINS_LAYOUT
+    x = np.column_stack([rng.uniform(0, lay.width, 2000), rng.uniform(0, lay.length, 2000),
+                         rng.uniform(-math.pi, math.pi, 2000)]).astype(np.float32)
+    u_nom = rng.uniform(-0.75, 0.75, (2000, 1)).astype(np.float32)
+    u, info = eqx.filter_jit(flt)(x, u_nom)
+    v = np.asarray(vf.value(x))
+    above = v > EPS
+    assert above.sum() > 200 and (~above).sum() > 200
+    np.testing.assert_array_equal(np.asarray(u)[above], u_nom[above])
+    assert not np.any(np.asarray(info.intervened)[above])
+    # below the margin it applies pi* exactly
+    u_star, _ = ReachabilityController(problem.dynamics, vf, "safety")(x, u_nom)
+    np.testing.assert_array_equal(np.asarray(u)[~above], np.asarray(u_star)[~above])
+
+
+@pytest.mark.parametrize("name,params", [
+    ("least_restrictive", {"epsilon": EPS}),
+    ("smooth_least_restrictive", {"epsilon": EPS}),
+    ("smooth_least_restrictive", {"epsilon": EPS, "equality": True}),
+    ("smooth_blending", {"gamma": 0.0}),
+    ("smooth_blending", {"gamma": 2.0}),
+    ("reach", {}),
+])
+def test_filtered_actions_within_bounds_and_finite(dubins, name, params):
+    problem, vf = dubins
+    rng = np.random.default_rng(1)
+    flt = make_filter(name, problem.dynamics, vf, **params)
+    x = np.column_stack([rng.uniform(-0.5, 2.5, 3000), rng.uniform(-0.5, 6.0, 3000),
+                         rng.uniform(-7, 7, 3000)]).astype(np.float32)  # also outside the grid
+    u_nom = rng.uniform(-3.0, 3.0, (3000, 1)).astype(np.float32)  # also outside the bounds
+    u, info = eqx.filter_jit(flt)(x, u_nom)
+    u = np.asarray(u)
+    assert np.all(np.isfinite(u))
+    assert np.all(np.abs(u) <= 0.75 + 1e-6)
+
+
+def test_smooth_blending_tends_to_smooth_lr_as_gamma_grows(dubins):
+    problem, vf = dubins
+    rng = np.random.default_rng(2)
+    x = _safe_starts(problem, vf, 500, rng, margin=0.01)
+    u_nom = rng.uniform(-0.75, 0.75, (500, 1)).astype(np.float32)
+    slr, _ = SmoothLeastRestrictive(problem.dynamics, vf, "safety", epsilon=0.0)(x, u_nom)
+    gaps = []
+    for gamma in (0.1, 1.0, 10.0, 1e4):
+        sb, _ = SmoothBlending(problem.dynamics, vf, "safety", gamma=gamma)(x, u_nom)
+        gaps.append(float(np.max(np.abs(np.asarray(sb) - np.asarray(slr)))))
+    assert gaps[0] > 0.1  # a small gamma does change the nominal action
+    assert all(b <= a + 1e-6 for a, b in zip(gaps, gaps[1:], strict=False))
+    assert gaps[-1] < 1e-5
+
+
+@pytest.fixture(scope="module")
+def converged_disk():
+    """Dubins avoiding one disk in open space: V converges (about a half turn, 4.2 s)."""
+    dyn = Dubins3D()
+    grid = Grid((-2.0, -2.0, -math.pi), (2.0, 2.0, math.pi), (61, 61, 41), periodic_dims=(2,))
+    vf = solve(dyn, grid, Sphere((0.0, 0.0), 0.5, dims=(0, 1)), 10.0, "safety",
+               convergence=Convergence(tol=1e-4, window=0.2), progress=False)
+    return dyn, vf.with_options(out_of_domain="clamp")
+
+
+def test_smooth_blending_gamma_zero_keeps_value_nondecreasing(converged_disk):
+    dyn, vf = converged_disk
+    assert vf.metadata["stats"]["converged_at"] is not None
+    rng = np.random.default_rng(3)
+    pts = np.column_stack([rng.uniform(-1.5, 1.5, 4000), rng.uniform(-1.5, 1.5, 4000),
+                           rng.uniform(-math.pi, math.pi, 4000)]).astype(np.float32)
+    x = pts[np.asarray(vf.value(pts)) > 0.05][:1000]
+    # Away from the kinks of V (where the one-sided gradients agree): at a kink the gradient of
+    # the paper's section VII-B does not exist and no linear constraint describes dV/dt.
+    g_left = np.asarray(vf.with_options(gradient_scheme="left").gradient(x))
+    g_right = np.asarray(vf.with_options(gradient_scheme="right").gradient(x))
+    smooth = np.linalg.norm(g_left - g_right, axis=1) < 0.1
+    assert smooth.mean() > 0.8
+    u_nom = rng.uniform(-0.75, 0.75, (len(x), 1)).astype(np.float32)
+    u, info = SmoothBlending(dyn, vf, "safety", gamma=0.0)(x, u_nom)
+    constraint = np.asarray(info.constraint)
+    feasible = ~np.asarray(info.fallback)
+    # where the set is non-empty the applied action keeps dV/dt >= 0 exactly (to rounding) ...
+    assert np.all(constraint[feasible] >= -1e-5)
+    # ... and where it is empty (H of the converged V is 0 up to its discretisation error) the
+    # fallback pi* maximises dV/dt, which is then within that error of 0
+    assert np.all(constraint[smooth] >= -0.05)
+    # one explicit step agrees: V does not decrease faster than the discretisation error,
+    # while the unfiltered random actions do decrease it much faster
+    dt = 0.01
+    step = jax.vmap(dyn.__call__)
+    dv_filtered = (np.asarray(vf.value(x + dt * np.asarray(step(x, u)))) - np.asarray(vf.value(x))) / dt
+    dv_nominal = (np.asarray(vf.value(x + dt * np.asarray(step(x, u_nom)))) - np.asarray(vf.value(x))) / dt
+    assert dv_filtered[smooth].min() > -0.05
+    assert dv_nominal[smooth].min() < -0.2
+
+
+# ---- closed loop: safety -----------------------------------------------------------------------
+@pytest.mark.parametrize("nominal_kind", ["random", "obstacle_seeking"])
+def test_closed_loop_filters_never_enter_obstacles(dubins, nominal_kind):
+    problem, vf = dubins
+    rng = np.random.default_rng(4)
+    x0 = _safe_starts(problem, vf, 200, rng)
+    nominal = _random_nominal(0.75) if nominal_kind == "random" else _obstacle_seeking(0.75)
+    target = problem.target
+    dyn = problem.dynamics
+    steps, dt = 400, 0.025  # 10 s
+
+    xs, _ = _rollout(dyn, None, nominal, x0, steps, dt, jax.random.PRNGKey(1))
+    l_unfiltered = np.asarray(jax.vmap(target)(jnp.asarray(xs.reshape(-1, 3)))).reshape(xs.shape[:2])
+    assert np.mean(l_unfiltered.min(axis=1) <= 0) > 0.3, "the unfiltered policy should collide"
+
+    filters = {
+        "lr": LeastRestrictive(dyn, vf, "safety", epsilon=EPS),
+        "slr": SmoothLeastRestrictive(dyn, vf, "safety", epsilon=EPS),
+        "sb0.5": SmoothBlending(dyn, vf, "safety", gamma=0.5, epsilon=EPS),
+        "sb2": SmoothBlending(dyn, vf, "safety", gamma=2.0, epsilon=EPS),
+        "sb10": SmoothBlending(dyn, vf, "safety", gamma=10.0, epsilon=EPS),
+    }
+    for name, flt in filters.items():
+        xs, _ = _rollout(dyn, flt, nominal, x0, steps, dt, jax.random.PRNGKey(1))
+        l_min = np.asarray(jax.vmap(target)(jnp.asarray(xs.reshape(-1, 3)))).reshape(xs.shape[:2]).min(axis=1)
+        # On this coarse grid (3.5 cm, 4 degrees) V near its zero level is not stationary (it keeps
+        # moving by ~3e-3 per 0.1 s, see hjgym.problems), so pi* cannot always hold V at the
+        # margin and an occasional trajectory slides along the BRT boundary and grazes an
+        # obstacle by a few millimetres. Allowed: 1 cm (under a third of a cell), 1% of runs.
+        assert np.all(l_min > -0.01), f"{name}: entered an obstacle by {-l_min.min():.4f} m"
+        assert np.mean(l_min <= 0) <= 0.01, f"{name}: {np.sum(l_min <= 0)} of 200 trajectories touched an obstacle"
+
+
+def test_margin_matters_at_the_boundary(converged_disk):
+    """Section VII-A on one disk: with epsilon = 0, SLR switches too late and enters the obstacle
+    (the paper's simulations), while SB's approach to the boundary only grazes it, within the
+    time step's second-order error; the filters above use epsilon = 0.05 and never touch it."""
+    dyn, vf = converged_disk
+    target = Sphere((0.0, 0.0), 0.5, dims=(0, 1))
+    rng = np.random.default_rng(6)
+    pts = np.column_stack([rng.uniform(-1.2, 1.2, 4000), rng.uniform(-1.2, 1.2, 4000),
+                           rng.uniform(-math.pi, math.pi, 4000)]).astype(np.float32)
+    x0 = pts[np.asarray(vf.value(pts)) > 0.15][:200]
+
+    def seek(x, k):  # drive at the disk's centre
+        desired = jnp.arctan2(-x[0], -x[1])
+        err = jnp.arctan2(jnp.sin(desired - x[2]), jnp.cos(desired - x[2]))
+        return jnp.clip(3.0 * err, -0.75, 0.75)[None]
+
+    def min_l(flt):
+        xs, _ = _rollout(dyn, flt, seek, x0, 400, 0.025, jax.random.PRNGKey(1))
+        return np.asarray(jax.vmap(target)(jnp.asarray(xs.reshape(-1, 3)))).reshape(xs.shape[:2]).min(axis=1)
+
+    assert np.mean(min_l(None) < -0.3) > 0.9
+    assert min_l(SmoothLeastRestrictive(dyn, vf, "safety", epsilon=0.0)).min() < -0.01
+    for gamma in (0.5, 2.0):
+        assert min_l(SmoothBlending(dyn, vf, "safety", gamma=gamma)).min() > -1e-3
+    assert min_l(SmoothLeastRestrictive(dyn, vf, "safety", epsilon=EPS)).min() > 0
+
+
+# ---- closed loop: liveness ---------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def reach_problem():
+    dyn = Dubins3D(speed=1.0)
+    grid = Grid((-2.5, -2.5, -math.pi), (2.5, 2.5, math.pi), (51, 51, 41), periodic_dims=(2,))
+    target = Sphere((0.0, 0.0), 0.4, dims=(0, 1))
+    vf = solve(dyn, grid, target, 2.0, "liveness", times=21, progress=False).with_options(out_of_domain="clamp")
+    return dyn, target, vf
+
+
+def test_closed_loop_liveness_reaches_target(reach_problem):
+    dyn, target, vf = reach_problem
+    assert not vf.is_time_invariant
+    rng = np.random.default_rng(5)
+    pts = np.column_stack([rng.uniform(-2.3, 2.3, 4000), rng.uniform(-2.3, 2.3, 4000),
+                           rng.uniform(-math.pi, math.pi, 4000)]).astype(np.float32)
+    v0 = np.asarray(vf.value(pts, 0.0))
+    l0 = np.asarray(jax.vmap(target)(jnp.asarray(pts)))
+    x0 = pts[(v0 < -0.1) & (l0 > 0.2)][:200]
+    assert len(x0) == 200
+    steps, dt = 200, 0.01  # the 2 s horizon
+    nominal = _random_nominal(0.75)
+
+    xs, _ = _rollout(dyn, None, nominal, x0, steps, dt, jax.random.PRNGKey(2))
+    reached_nominal = np.asarray(jax.vmap(target)(jnp.asarray(xs.reshape(-1, 3)))).reshape(xs.shape[:2]).min(axis=1) <= 0
+    assert reached_nominal.mean() < 0.5, "the random nominal policy alone should mostly fail"
+
+    filters = {
+        "lr": LeastRestrictive(dyn, vf, "liveness", epsilon=-0.05),
+        "slr": SmoothLeastRestrictive(dyn, vf, "liveness", epsilon=-0.05),
+        "sb1": SmoothBlending(dyn, vf, "liveness", gamma=1.0),
+        "sb10": SmoothBlending(dyn, vf, "liveness", gamma=10.0),
+        "pi*": ReachabilityController(dyn, vf, "liveness"),
+    }
+    for name, flt in filters.items():
+        xs, _ = _rollout(dyn, flt, nominal, x0, steps, dt, jax.random.PRNGKey(2))
+        l_min = np.asarray(jax.vmap(target)(jnp.asarray(xs.reshape(-1, 3)))).reshape(xs.shape[:2]).min(axis=1)
+        assert np.all(l_min <= 0), f"{name}: {np.sum(l_min > 0)} of 200 trajectories missed the target"
+
+
+def test_make_filter_rejects_unknown_names_and_parameters(dubins):
+    problem, vf = dubins
+    with pytest.raises(ValueError, match="unknown filter 'smooth'.*smooth_blending"):
+        make_filter("smooth", problem.dynamics, vf)
+    with pytest.raises(ValueError, match="takes parameters"):
+        make_filter("least_restrictive", problem.dynamics, vf, gamma=2.0)
+    with pytest.raises(ValueError, match="gamma >= 0"):
+        make_filter("smooth_blending", problem.dynamics, vf, gamma=-1.0)
+    with pytest.raises(ValueError, match="mode"):
+        make_filter("smooth_blending", problem.dynamics, vf, mode="avoid", gamma=1.0)

@@ -1,0 +1,200 @@
+"""SafetyFilterWrapper and VectorSafetyFilterWrapper on a small protocol environment."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import jax
+import numpy as np
+import pytest
+
+from hjgym.dynamics import Dubins3D
+from hjgym.filters import SmoothBlending
+from hjgym.problems import get_problem
+from hjgym.wrappers import SafetyFilterWrapper, VectorSafetyFilterWrapper
+
+
+@pytest.fixture(scope="module")
+def problem_vf():
+    problem = get_problem("dubins").with_grid((41, 101, 61))
+    return problem, problem.solve(progress=False).with_options(out_of_domain="clamp")
+
+
+class DubinsTestEnv(gym.Env):
+    """A bare Dubins car in the clutter arena implementing hjgym's FilterableEnv protocol."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, problem, vf, dt: float = 0.05):
+        self._problem, self._vf = problem, vf
+        self.dynamics = problem.dynamics
+        self.reach_mode = "safety"
+        self.target_function = problem.target
+        self.dt = dt
+        self.action_space = gym.spaces.Box(-0.75, 0.75, (1,), np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)
+        self._state = np.zeros(3, np.float32)
+        self._t = 0.0
+        self._step = jax.jit(lambda x, u: x + dt * self.dynamics(x, u))
+
+    @property
+    def state(self):
+        return self._state.copy()
+
+    @property
+    def time(self):
+        return self._t
+
+    def value_function(self):
+        return self._vf
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if options and "state" in options:
+            self._state = np.asarray(options["state"], np.float32)
+        else:
+            self._state = np.array([1.0, 0.6, self.np_random.uniform(-0.3, 0.3)], np.float32)
+        self._t = 0.0
+        return self._state.copy(), {}
+
+    def step(self, action):
+        assert self.action_space.contains(np.asarray(action, np.float32))
+        self._state = np.asarray(self._step(self._state, np.asarray(action, np.float32)), np.float32)
+        self._t += self.dt
+        l_value = float(self.target_function(self._state))
+        return self._state.copy(), -self.dt, l_value <= 0, False, {"signed_distance": l_value}
+
+
+def test_info_reports_what_the_filter_did(problem_vf):
+    problem, vf = problem_vf
+    env = SafetyFilterWrapper(DubinsTestEnv(problem, vf), "least_restrictive", epsilon=0.05)
+    env.reset(seed=0)
+    x = env.unwrapped.state
+    obs, reward, terminated, truncated, info = env.step(np.array([0.3], np.float32))
+    sf = info["safety_filter"]
+    assert set(sf) == {"nominal_action", "action", "value", "intervened", "branch", "fallback", "nominal_clipped",
+                       "solve_time_s"}
+    assert sf["value"] == pytest.approx(float(vf.value(x)), abs=1e-6)
+    assert sf["value"] > 0.05 and not sf["intervened"] and sf["branch"] == "nominal"
+    np.testing.assert_array_equal(sf["action"], np.array([0.3], np.float32))
+    assert sf["solve_time_s"] > 0 and "signed_distance" in info
+
+
+def test_filter_intervenes_near_an_obstacle_through_a_wrapper_stack(problem_vf):
+    problem, vf = problem_vf
+    inner = gym.wrappers.TimeLimit(DubinsTestEnv(problem, vf), max_episode_steps=50)
+    inner = gym.wrappers.RecordEpisodeStatistics(inner)
+    env = SafetyFilterWrapper(inner, "least_restrictive", epsilon=0.05)
+    # heading straight at the first circle obstacle, close to it
+    cx, cy, r = problem_vf[0].target.parts[0].center.tolist() + [0.0]
+    start = np.array([cx, cy - 0.47, 0.0], np.float32)
+    assert float(vf.value(start)) <= 0.05
+    env.reset(options={"state": start})
+    _, _, _, _, info = env.step(np.array([0.0], np.float32))
+    sf = info["safety_filter"]
+    assert sf["intervened"] and sf["branch"] == "reachability_controller"
+    assert abs(float(sf["action"][0])) == pytest.approx(0.75)
+
+
+def test_bad_actions_raise_clear_errors(problem_vf):
+    problem, vf = problem_vf
+    env = SafetyFilterWrapper(DubinsTestEnv(problem, vf), "smooth_blending", gamma=2.0)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.array([np.nan], np.float32))
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.array([0.1, 0.2], np.float32))
+    with pytest.raises(ValueError, match="outside the action space"):
+        env.step(np.array([2.0], np.float32))
+    with pytest.raises(ValueError, match="dtype"):
+        env.step(np.array(["a"]))
+    clipped = SafetyFilterWrapper(DubinsTestEnv(problem, vf), "smooth_blending", gamma=2.0, clip_actions=True)
+    clipped.reset(seed=0)
+    _, _, _, _, info = clipped.step(np.array([2.0], np.float32))
+    assert info["safety_filter"]["nominal_clipped"] and info["safety_filter"]["intervened"]
+    assert info["safety_filter"]["nominal_action"][0] == 2.0
+    assert abs(info["safety_filter"]["action"][0]) <= 0.75
+
+
+def test_unknown_filter_and_misplaced_parameters(problem_vf):
+    problem, vf = problem_vf
+    with pytest.raises(ValueError, match="unknown filter 'blend'.*smooth_blending"):
+        SafetyFilterWrapper(DubinsTestEnv(problem, vf), "blend")
+    flt = SmoothBlending(problem.dynamics, vf, "safety", gamma=1.0)
+    with pytest.raises(ValueError, match="not to a filter object"):
+        SafetyFilterWrapper(DubinsTestEnv(problem, vf), flt, gamma=3.0)
+    env = SafetyFilterWrapper(DubinsTestEnv(problem, vf), flt)
+    env.reset(seed=1)
+    env.step(np.array([0.0], np.float32))
+
+
+class PlainEnv(gym.Env):
+    """A user's environment that knows nothing of hjgym: its state is a private attribute."""
+
+    def __init__(self):
+        self.action_space = gym.spaces.Box(-0.75, 0.75, (1,), np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)
+        self.model = Dubins3D()
+        self._x = np.array([1.0, 0.6, 0.0], np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self._x = np.array([1.0, 0.6, 0.0], np.float32)
+        return self._x.copy(), {}
+
+    def step(self, action):
+        self._x = self._x + 0.05 * np.asarray(self.model(self._x, action), np.float32)
+        return self._x.copy(), 0.0, False, False, {}
+
+
+def test_user_environment_with_state_fn(problem_vf):
+    _, vf = problem_vf
+    with pytest.raises(ValueError, match="state_fn"):
+        SafetyFilterWrapper(PlainEnv(), "smooth_blending", gamma=1.0, dynamics=Dubins3D(), value_function=vf)
+    env = SafetyFilterWrapper(PlainEnv(), "smooth_blending", gamma=1.0, dynamics=Dubins3D(), value_function=vf,
+                              state_fn=lambda e: e.unwrapped._x)
+    env.reset()
+    _, _, _, _, info = env.step(np.array([0.1], np.float32))
+    assert info["safety_filter"]["value"] == pytest.approx(float(vf.value(np.array([1.0, 0.6, 0.0]))), abs=1e-6)
+
+
+def test_vector_wrapper_matches_single_decisions(problem_vf):
+    problem, vf = problem_vf
+    n = 4
+    vec = gym.vector.SyncVectorEnv([lambda: DubinsTestEnv(problem, vf) for _ in range(n)])
+    venv = VectorSafetyFilterWrapper(vec, "smooth_blending", gamma=2.0)
+    rng = np.random.default_rng(0)
+    starts = np.column_stack([rng.uniform(0.3, 1.7, n), rng.uniform(0.4, 1.6, n),
+                              rng.uniform(-math.pi, math.pi, n)]).astype(np.float32)
+    venv.reset(seed=0)
+    for i, e in enumerate(vec.envs):
+        e.reset(options={"state": starts[i]})
+    actions = rng.uniform(-0.75, 0.75, (n, 1)).astype(np.float32)
+    _, _, _, _, infos = venv.step(actions)
+    sf = infos["safety_filter"]
+    assert sf["action"].shape == (n, 1) and sf["value"].shape == (n,)
+    for i in range(n):
+        single = SafetyFilterWrapper(DubinsTestEnv(problem, vf), "smooth_blending", gamma=2.0)
+        single.reset(options={"state": starts[i]})
+        _, _, _, _, info = single.step(actions[i])
+        np.testing.assert_allclose(sf["action"][i], info["safety_filter"]["action"], atol=1e-6)
+        assert sf["value"][i] == pytest.approx(info["safety_filter"]["value"], abs=1e-6)
+    with pytest.raises(ValueError, match="shape"):
+        venv.step(actions[:2])
+
+
+def test_filtered_episode_stays_safe_where_the_nominal_collides(problem_vf):
+    problem, vf = problem_vf
+    start = np.array([0.65, 1.0, 0.0], np.float32)  # below the first circle, heading at it
+
+    def run(env):
+        env.reset(options={"state": start})
+        for _ in range(100):
+            _, _, terminated, _, _ = env.step(np.array([0.0], np.float32))
+            if terminated:
+                return True
+        return False
+
+    assert run(DubinsTestEnv(problem, vf)), "driving straight ahead should hit the obstacle"
+    assert not run(SafetyFilterWrapper(DubinsTestEnv(problem, vf), "smooth_blending", gamma=2.0, epsilon=0.05))
