@@ -282,7 +282,7 @@ def test_closed_loop_liveness_reaches_target(reach_problem):
         "lr": LeastRestrictive(dyn, vf, "liveness", epsilon=-0.05),
         "slr": SmoothLeastRestrictive(dyn, vf, "liveness", epsilon=-0.05),
         "sb1": SmoothBlending(dyn, vf, "liveness", gamma=1.0),
-        "sb10": SmoothBlending(dyn, vf, "liveness", gamma=10.0),
+        "sb10": SmoothBlending(dyn, vf, "liveness", gamma=10.0, epsilon=-0.05),
         "pi*": ReachabilityController(dyn, vf, "liveness"),
     }
     for name, flt in filters.items():
