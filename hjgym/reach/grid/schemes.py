@@ -93,14 +93,14 @@ def _weno5_correction(a, b, c, d):
     eps = 12.0 * WENO_EPS
     b0, b1, b2 = (jnp.minimum(x + eps, _B_MAX_WENO5) for x in (is0, is1, is2))
     a0, a1, a2 = b0 * b0, b1 * b1, b2 * b2
-    # alpha_k = d_k / (eps + IS_k)^2 with d = (1, 6, 3), in product form: one reciprocal
+    # alpha_k = d_k / (eps + IS_k)^2 with d = (1, 6, 3), in product form
     u0 = a1 * a2
     u2 = 3.0 * (a0 * a1)
-    inv_total = 1.0 / (u0 + 6.0 * (a0 * a2) + u2)
-    # normalise the weights before they multiply the differences: u0 (up to b^4) times a
-    # difference would overflow float32 long before the cap
-    return (1.0 / 3.0) * (u0 * inv_total) * (a - 2.0 * b + c) + (1.0 / 6.0) * (u2 * inv_total - 0.5) * (
-        b - 2.0 * c + d)
+    total = u0 + 6.0 * (a0 * a2) + u2
+    # normalise the weights before they multiply the differences: u0 (up to b^4) times a second
+    # difference overflows float32 (inf, then NaN) for gradient jumps of ~1e4 per cell, well below
+    # the cap. Two divisions cost ~5% of a Dubins solve over the single reciprocal.
+    return (1.0 / 3.0) * (u0 / total) * (a - 2.0 * b + c) + (1.0 / 6.0) * (u2 / total - 0.5) * (b - 2.0 * c + d)
 
 
 def weno5(shift: Shift, inv_dx: float):

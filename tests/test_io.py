@@ -1,0 +1,335 @@
+"""Saving and verified loading of value functions, fingerprints, and the problem cache."""
+
+from __future__ import annotations
+
+import io as _io
+import json
+import math
+import warnings
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from hjgym import problems
+from hjgym.dynamics import Dubins3D
+from hjgym.problems import ReachProblem
+from hjgym.reach import Convergence, Grid, GridValueFunction, SolverSettings, io
+from hjgym.reach.io import ValueFunctionFileError
+from hjgym.sets import Sphere
+
+GRID = Grid((0.0, -1.0), (1.0, 2.0), (5, 6))
+
+
+def small_vf():
+    rng = np.random.default_rng(0)
+    return GridValueFunction(GRID, rng.standard_normal((2, 5, 6)), [0.0, 1.5],
+                             metadata={"mode": "safety", "stats": {"steps": 3}, "nested": [1, 2.5, None]})
+
+
+def assert_same(a, b, recomputed=False):
+    """Identical value functions; a recomputed one differs only in its timing statistics."""
+    np.testing.assert_array_equal(np.asarray(a.values), np.asarray(b.values))
+    np.testing.assert_array_equal(np.asarray(a.times), np.asarray(b.times))
+    assert a.grid == b.grid
+    if recomputed:
+        strip = [{**m, "stats": {**m["stats"], "wall_time_s": None}} for m in (a.metadata, b.metadata)]
+        assert strip[0] == strip[1]
+    else:
+        assert a.metadata == b.metadata
+    assert a.is_time_invariant == b.is_time_invariant
+
+
+def test_round_trip(tmp_path):
+    vf = small_vf()
+    path = io.save(vf, tmp_path / "sub" / "v.npz", fingerprint="f" * 64)
+    assert path == tmp_path / "sub" / "v.npz" and path.exists()
+    assert sorted(p.name for p in path.parent.iterdir()) == ["v.npz"]  # no temporary file left behind
+    loaded = io.load(path)
+    assert_same(vf, loaded)
+    assert not loaded.is_time_invariant
+    assert io.load(path, expected_fingerprint="f" * 64).metadata == vf.metadata
+    # constructor options are passed through
+    clamp = io.load(path, out_of_domain="clamp", gradient_scheme="left")
+    assert (clamp.out_of_domain, clamp.gradient_scheme) == ("clamp", "left")
+    # a periodic grid and a time-invariant value function round-trip too
+    grid = Grid((0.0, -math.pi), (1.0, math.pi), (4, 8), periodic_dims=(1,))
+    vf2 = GridValueFunction(grid, np.ones((4, 8)), [0.0], time_invariant=True)
+    assert_same(vf2, io.load(io.save(vf2, tmp_path / "p.npz")))
+
+
+def test_overwrite_is_atomic_and_replaces(tmp_path):
+    path = tmp_path / "v.npz"
+    io.save(small_vf(), path)
+    other = GridValueFunction(GRID, np.zeros((5, 6)), [0.0])
+    io.save(other, path)
+    assert_same(other, io.load(path))
+
+
+def test_wrong_fingerprint_raises(tmp_path):
+    path = io.save(small_vf(), tmp_path / "v.npz", fingerprint="a" * 64)
+    with pytest.raises(ValueFunctionFileError, match="another problem"):
+        io.load(path, expected_fingerprint="b" * 64)
+    unfingerprinted = io.save(small_vf(), tmp_path / "w.npz")
+    with pytest.raises(ValueFunctionFileError, match="another problem"):
+        io.load(unfingerprinted, expected_fingerprint="b" * 64)
+
+
+def load_outcome(path, reference):
+    """'error' for a ValueFunctionFileError, 'same' when the file still loads to identical content."""
+    try:
+        vf = io.load(path)
+    except ValueFunctionFileError:
+        return "error"
+    assert_same(vf, reference)
+    return "same"
+
+
+def test_every_flipped_byte_is_detected_or_harmless(tmp_path):
+    """Flip each byte of a file (and every fifth one completely): loading raises ValueFunctionFileError (never
+    another exception) or, for bytes zip does not use (timestamps, ...), gives the same content."""
+    vf = small_vf()
+    data = io.save(vf, tmp_path / "v.npz").read_bytes()
+    bad = tmp_path / "bad.npz"
+    outcomes = {"error": 0, "same": 0}
+    for mask, positions in ((0x01, range(len(data))), (0xFF, range(0, len(data), 5))):
+        for i in positions:
+            b = bytearray(data)
+            b[i] ^= mask
+            bad.write_bytes(bytes(b))
+            outcomes[load_outcome(bad, vf)] += 1
+    assert outcomes["error"] > 0.7 * sum(outcomes.values())
+
+
+def test_flipped_bytes_in_the_arrays_are_detected(tmp_path):
+    vf = small_vf()
+    data = io.save(vf, tmp_path / "v.npz").read_bytes()
+    start = data.index(np.asarray(vf.values).tobytes()[:16])
+    bad = tmp_path / "bad.npz"
+    for i in (start, start + 7, start + 100):
+        b = bytearray(data)
+        b[i] ^= 0x40
+        bad.write_bytes(bytes(b))
+        with pytest.raises(ValueFunctionFileError, match="corrupted"):
+            io.load(bad)
+
+
+def test_truncated_files_raise(tmp_path):
+    data = io.save(small_vf(), tmp_path / "v.npz").read_bytes()
+    bad = tmp_path / "bad.npz"
+    for n in [*range(0, len(data) - 64, 5), *range(len(data) - 64, len(data))]:
+        bad.write_bytes(data[:n])
+        with pytest.raises(ValueFunctionFileError):
+            io.load(bad)
+
+
+@pytest.mark.parametrize("size", [0, 1, 22, 100, 5000])
+def test_junk_and_missing_files_raise(tmp_path, size):
+    bad = tmp_path / "junk.npz"
+    bad.write_bytes(np.random.default_rng(size).integers(0, 256, size, dtype=np.uint8).tobytes())
+    with pytest.raises(ValueFunctionFileError):
+        io.load(bad)
+    with pytest.raises(ValueFunctionFileError, match="no value-function file"):
+        io.load(tmp_path / "missing.npz")
+
+
+def rewrite(path, **changes):
+    """Rewrite a value-function archive with some members replaced (a valid zip, so no CRC error)."""
+    with np.load(path) as archive:
+        members = {k: archive[k] for k in archive.files}
+    members.update(changes)
+    buffer = _io.BytesIO()
+    np.savez(buffer, **members)
+    path.write_bytes(buffer.getvalue())
+
+
+def header_of(path):
+    with np.load(path) as archive:
+        return json.loads(bytes(archive["header"]).decode())
+
+
+def test_tampered_but_well_formed_files_raise(tmp_path):
+    vf = small_vf()
+    path = io.save(vf, tmp_path / "v.npz")
+    rewrite(path, values=np.asarray(vf.values) + 1e-3)  # values changed, checksum not
+    with pytest.raises(ValueFunctionFileError, match="checksum"):
+        io.load(path)
+    path = io.save(vf, tmp_path / "v.npz")
+    rewrite(path, times=np.array([0.0, 2.0], np.float32))
+    with pytest.raises(ValueFunctionFileError, match="checksum"):
+        io.load(path)
+    path = io.save(vf, tmp_path / "v.npz")
+    header = header_of(path)
+    header["format"] = io.FORMAT_VERSION + 1
+    rewrite(path, header=np.frombuffer(json.dumps(header).encode(), np.uint8))
+    with pytest.raises(ValueFunctionFileError, match="format"):
+        io.load(path)
+    path = io.save(vf, tmp_path / "v.npz")
+    with np.load(path) as archive:
+        members = {k: archive[k] for k in archive.files if k != "header"}
+    buffer = _io.BytesIO()
+    np.savez(buffer, **members)
+    path.write_bytes(buffer.getvalue())
+    with pytest.raises(ValueFunctionFileError):
+        io.load(path)
+
+
+# ---- fingerprints ----------------------------------------------------------------------------------------
+
+
+def small_problem(**changes) -> ReachProblem:
+    grid = Grid((-1.5, -1.5, -math.pi), (1.5, 1.5, math.pi), (21, 21, 16), periodic_dims=(2,))
+    base = ReachProblem("tiny", Dubins3D.with_turn_rate(1.0, speed=1.0), grid, Sphere((0.0, 0.0), 0.55, dims=(0, 1)),
+                        horizon=0.5, mode="safety", settings=SolverSettings(scheme="eno2", integrator="rk2"))
+    return replace(base, **changes)
+
+
+def test_fingerprint_is_deterministic_and_sensitive():
+    fp = small_problem().fingerprint()
+    assert fp == small_problem().fingerprint() and len(fp) == 64
+    variants = {
+        "speed": small_problem(dynamics=Dubins3D.with_turn_rate(1.0, speed=1.01)),
+        "turn rate": small_problem(dynamics=Dubins3D.with_turn_rate(0.9, speed=1.0)),
+        "grid": small_problem().with_grid((21, 23, 16)),
+        "domain": small_problem(grid=Grid((-1.5, -1.5, -math.pi), (1.6, 1.5, math.pi), (21, 21, 16), (2,))),
+        "target": small_problem(target=Sphere((0.0, 0.0), 0.6, dims=(0, 1))),
+        "target centre": small_problem(target=Sphere((0.1, 0.0), 0.55, dims=(0, 1))),
+        "horizon": small_problem(horizon=0.6),
+        "mode": small_problem(mode="liveness"),
+        "convergence": small_problem(convergence=Convergence(1e-3, 0.1)),
+        "times": small_problem(times=3),
+        "settings": small_problem(settings=SolverSettings(scheme="eno2", integrator="rk2", cfl=0.5)),
+        "accuracy": small_problem().with_accuracy("low"),
+    }
+    fingerprints = {name: p.fingerprint() for name, p in variants.items()}
+    for name, other in fingerprints.items():
+        assert other != fp, name
+    assert len(set(fingerprints.values())) == len(fingerprints)
+    assert io.fingerprint({"a": 1, "b": [1, 2]}) == io.fingerprint({"b": [1, 2], "a": 1})
+
+
+def test_with_accuracy_keeps_the_other_settings():
+    p = small_problem(settings=SolverSettings(cfl=0.5, semantics="hj_reachability")).with_accuracy("high")
+    assert (p.settings.scheme, p.settings.integrator, p.settings.cfl, p.settings.semantics) == (
+        "weno3", "rk3", 0.5, "hj_reachability")
+    with pytest.raises(ValueError, match="grid shape"):
+        small_problem().with_grid((21, 21))
+
+
+# ---- the cache ---------------------------------------------------------------------------------------------
+
+
+class SolveCounter:
+    def __init__(self, monkeypatch):
+        self.calls = 0
+        original = ReachProblem.solve
+
+        def counting(problem, progress=True):
+            self.calls += 1
+            return original(problem, progress=False)
+
+        monkeypatch.setattr(ReachProblem, "solve", counting)
+
+
+def forbid_solve(monkeypatch):
+    def fail(*args, **kwargs):
+        raise AssertionError("solve was called: the cache was not used")
+
+    monkeypatch.setattr(ReachProblem, "solve", fail)
+
+
+def cached_files(folder):
+    return sorted(p.name for p in folder.iterdir())
+
+
+def test_value_function_computes_once_then_loads(tmp_path, monkeypatch):
+    counter = SolveCounter(monkeypatch)
+    problem = small_problem()
+    first = problems.value_function(problem, directory=tmp_path, progress=False)
+    assert counter.calls == 1
+    files = cached_files(tmp_path)
+    assert files == [f"tiny-{problem.fingerprint()[:16]}.npz"]
+    forbid_solve(monkeypatch)
+    second = problems.value_function(problem, directory=tmp_path, progress=False, out_of_domain="clamp")
+    assert_same(first, second)
+    assert second.out_of_domain == "clamp"
+    # a different problem is a different file, and is computed
+    monkeypatch.undo()
+    counter = SolveCounter(monkeypatch)
+    problems.value_function(small_problem(horizon=0.4), directory=tmp_path, progress=False)
+    assert counter.calls == 1 and len(cached_files(tmp_path)) == 2
+    # recompute=True ignores the cache
+    problems.value_function(problem, directory=tmp_path, progress=False, recompute=True)
+    assert counter.calls == 2
+
+
+def corrupt_data(path):
+    data = bytearray(path.read_bytes())
+    data[len(data) // 3] ^= 0x55
+    path.write_bytes(bytes(data))
+
+
+def set_encryption_flag(path):
+    """Mark the first member 'encrypted' in the zip central directory (zipfile: RuntimeError)."""
+    data = bytearray(path.read_bytes())
+    data[data.index(b"PK\x01\x02") + 8] |= 0x01
+    path.write_bytes(bytes(data))
+
+
+def truncate(path):
+    path.write_bytes(path.read_bytes()[:100])
+
+
+@pytest.mark.parametrize("damage", [corrupt_data, set_encryption_flag, truncate])
+def test_corrupted_cache_is_reported_and_recomputed(tmp_path, monkeypatch, damage):
+    problem = small_problem()
+    reference = problems.value_function(problem, directory=tmp_path, progress=False)
+    (path,) = tmp_path.iterdir()
+    damage(path)
+    counter = SolveCounter(monkeypatch)
+    with pytest.warns(RuntimeWarning, match="recomputing"):
+        again = problems.value_function(problem, directory=tmp_path, progress=False)
+    assert counter.calls == 1
+    assert_same(reference, again, recomputed=True)
+    # the file was rewritten: the next call loads it silently
+    forbid_solve(monkeypatch)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert_same(again, problems.value_function(problem, directory=tmp_path, progress=False))
+
+
+def test_cache_file_of_another_problem_is_not_used(tmp_path, monkeypatch):
+    """A file at the expected path with another fingerprint (e.g. a 16-hex prefix collision)."""
+    problem = small_problem()
+    path = tmp_path / f"tiny-{problem.fingerprint()[:16]}.npz"
+    io.save(GridValueFunction(problem.grid, np.zeros(problem.grid.shape), [0.0]), path, fingerprint="0" * 64)
+    counter = SolveCounter(monkeypatch)
+    with pytest.warns(RuntimeWarning, match="another problem"):
+        vf = problems.value_function(problem, directory=tmp_path, progress=False)
+    assert counter.calls == 1
+    assert np.any(np.asarray(vf.values) != 0)
+
+
+def test_cache_dir_follows_the_environment(tmp_path, monkeypatch):
+    monkeypatch.setenv("HJGYM_CACHE_DIR", str(tmp_path / "cache"))
+    assert problems.cache_dir() == tmp_path / "cache"
+    monkeypatch.delenv("HJGYM_CACHE_DIR")
+    assert "hjgym" in str(problems.cache_dir())
+
+
+def test_named_dubins_problem_on_a_small_grid(tmp_path, monkeypatch):
+    vf = problems.value_function("dubins", grid_shape=(21, 51, 16), directory=tmp_path, progress=False)
+    assert vf.grid.shape == (21, 51, 16)
+    assert vf.metadata["mode"] == "safety"
+    assert 0.0 < vf.brt_fraction() < 1.0
+    # near the walls and inside obstacles is unsafe, the start state of the layout is safe
+    lay = problems.DUBINS_LAYOUT
+    assert float(vf.value(np.array([*lay.start[:2], lay.start[2]]))) > 0
+    assert float(vf.value(np.array([lay.circles[0][0], lay.circles[0][1], 0.0]))) < 0
+    forbid_solve(monkeypatch)
+    assert_same(vf, problems.value_function("dubins", grid_shape=(21, 51, 16), directory=tmp_path, progress=False))
+
+
+def test_unknown_problem_lists_names():
+    with pytest.raises(ValueError, match=r"unknown problem 'car'.*blimp.*dubins"):
+        problems.get_problem("car")

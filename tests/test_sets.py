@@ -1,0 +1,216 @@
+"""Input sets (support functions, maximisers, projections) and target functions."""
+
+from __future__ import annotations
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hjgym.sets import Ball, Box, Complement, Intersection, Rectangle, Sphere, Union
+
+SETTINGS = settings(max_examples=30, deadline=None)
+
+
+@st.composite
+def boxes(draw):
+    dim = draw(st.integers(1, 4))
+    rng = np.random.default_rng(draw(st.integers(0, 2**31 - 1)))
+    lo = rng.uniform(-3, 1, dim)
+    hi = lo + rng.uniform(0, 3, dim) * (rng.random(dim) > 0.1)  # some degenerate (lo == hi) sides
+    return Box(lo.astype(np.float32), hi.astype(np.float32)), rng
+
+
+@st.composite
+def balls(draw):
+    dim = draw(st.integers(1, 4))
+    rng = np.random.default_rng(draw(st.integers(0, 2**31 - 1)))
+    return Ball(rng.uniform(-2, 2, dim).astype(np.float32), float(rng.uniform(0, 3))), rng
+
+
+def directions(rng, dim, n=8):
+    c = rng.standard_normal((n, dim)) * rng.choice([0.01, 1.0, 100.0], size=(n, 1))
+    c[0] = 0.0
+    if dim > 1:
+        c[1, 0] = 0.0  # one zero component
+    return c.astype(np.float32)
+
+
+@SETTINGS
+@given(boxes())
+def test_box_support_argmax_vs_vertices(box_rng):
+    box, rng = box_rng
+    lo, hi = np.asarray(box.lo, np.float64), np.asarray(box.hi, np.float64)
+    vertices = np.array(list(itertools.product(*zip(lo, hi, strict=True))))
+    inside = lo + (hi - lo) * rng.random((500, box.dim))
+    c = directions(rng, box.dim)
+    h = np.asarray(box.support(c), np.float64)
+    scale = 1e-5 * (1 + np.abs(h))
+    assert np.all(np.abs(h - (c @ vertices.T).max(axis=1)) <= scale)
+    assert np.all(c @ inside.T <= (h + 10 * scale)[:, None])
+    u = np.asarray(box.argmax(c), np.float64)
+    assert np.all(np.asarray(box.contains(u)))
+    assert np.all(np.abs(np.einsum("ij,ij->i", u, c) - h) <= scale)
+    # the centre where c is zero
+    np.testing.assert_allclose(np.asarray(box.argmax(np.zeros(box.dim))), (lo + hi) / 2, rtol=1e-6)
+    assert float(box.support(c[2])) == pytest.approx(h[2], rel=1e-6, abs=1e-6)  # one direction
+    np.testing.assert_allclose(np.asarray(box.max_magnitudes()), np.maximum(abs(lo), abs(hi)), rtol=1e-6)
+
+
+@SETTINGS
+@given(balls())
+def test_ball_support_argmax_vs_samples(ball_rng):
+    ball, rng = ball_rng
+    center, r = np.asarray(ball.center, np.float64), float(ball.radius)
+    d = rng.standard_normal((20000, ball.dim))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    surface = center + r * d
+    c = directions(rng, ball.dim)
+    h = np.asarray(ball.support(c), np.float64)
+    cn = np.linalg.norm(c.astype(np.float64), axis=1)
+    scale = 1e-5 * (1 + np.abs(h))
+    assert np.all(np.abs(h - (c @ center + r * cn)) <= scale)
+    best = (c @ surface.T).max(axis=1)
+    assert np.all(best <= h + 10 * scale)
+    assert np.all(best >= h - 0.2 * r * cn - scale)  # the samples get close
+    u = np.asarray(ball.argmax(c), np.float64)
+    assert np.all(np.asarray(ball.contains(u, atol=1e-4)))
+    assert np.all(np.abs(np.einsum("ij,ij->i", u, c) - h) <= scale)
+    assert float(ball.support(c[2])) == pytest.approx(h[2], rel=1e-6, abs=1e-6)
+    np.testing.assert_allclose(np.asarray(ball.argmax(np.zeros(ball.dim))), center, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(ball.max_magnitudes()), abs(center) + r, rtol=1e-6)
+
+
+@SETTINGS
+@given(st.one_of(boxes(), balls()))
+def test_project_is_the_nearest_point(set_rng):
+    s, rng = set_rng
+    u = rng.uniform(-6, 6, (50, s.dim)).astype(np.float32)
+    q = np.asarray(s.project(u))
+    assert np.all(np.asarray(s.contains(q, atol=1e-4)))
+    # points of the set: none is nearer to u than its projection
+    if isinstance(s, Box):
+        lo, hi = np.asarray(s.lo), np.asarray(s.hi)
+        others = lo + (hi - lo) * rng.random((300, s.dim))
+    else:
+        d = rng.standard_normal((300, s.dim))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        others = np.asarray(s.center) + float(s.radius) * d * rng.random((300, 1)) ** (1 / s.dim)
+    dist_q = np.linalg.norm(u - q, axis=1)
+    dist_others = np.linalg.norm(u[:, None] - others[None], axis=2).min(axis=1)
+    assert np.all(dist_q <= dist_others + 1e-4)
+    # points inside do not move
+    np.testing.assert_allclose(np.asarray(s.project(others.astype(np.float32))), others, atol=1e-5)
+
+
+def test_contains_boundary_and_outside():
+    box = Box([-1.0, 0.0], [1.0, 2.0])
+    pts = np.array([[1.0, 2.0], [0.0, 1.0], [1.001, 1.0], [0.0, -0.01], [1.0 + 5e-7, 2.0]], np.float32)
+    np.testing.assert_array_equal(np.asarray(box.contains(pts)), [True, True, False, False, True])
+    ball = Ball([1.0, 1.0], 2.0)
+    pts = np.array([[3.0, 1.0], [1.0, 1.0], [3.01, 1.0], [2.5, 2.5]], np.float32)
+    np.testing.assert_array_equal(np.asarray(ball.contains(pts)), [True, True, False, False])
+    assert bool(ball.contains(np.array([3.01, 1.0]), atol=0.02))
+
+
+def test_symmetric_and_centered_constructors():
+    box = Box.symmetric([1.0, 2.0])
+    np.testing.assert_array_equal(np.asarray(box.lo), [-1.0, -2.0])
+    np.testing.assert_array_equal(np.asarray(box.hi), [1.0, 2.0])
+    assert Box.symmetric(0.5).dim == 1
+    ball = Ball.centered(3, 2.0)
+    assert ball.dim == 3
+    assert float(ball.support(np.array([0.0, 3.0, 4.0]))) == pytest.approx(10.0)
+
+
+def test_sets_are_jittable_pytrees():
+    @jax.jit
+    def support(s, c):
+        return s.support(c)
+
+    c = jnp.array([1.0, -2.0])
+    assert float(support(Box([-1.0, -1.0], [2.0, 1.0]), c)) == pytest.approx(4.0)
+    assert float(support(Box([-1.0, -3.0], [2.0, 1.0]), c)) == pytest.approx(8.0)
+    assert support._cache_size() == 1
+
+
+# ---- target functions --------------------------------------------------------------------------
+
+
+def test_sphere_values_and_dims():
+    s = Sphere((1.0, 2.0), 0.5, dims=(0, 1))
+    assert float(s(np.array([4.0, 6.0, 9.0]))) == pytest.approx(4.5)  # distance 5 minus 0.5
+    assert float(s(np.array([1.0, 2.0, -3.0]))) == pytest.approx(-0.5)
+    s3 = Sphere((1.0,), 0.25, dims=(2,))
+    assert float(s3(np.array([9.0, 9.0, 0.0]))) == pytest.approx(0.75)
+    batch = np.array([[[4.0, 6.0, 0.0], [1.0, 2.5, 0.0]]])
+    np.testing.assert_allclose(np.asarray(s(batch)), [[4.5, 0.0]], atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("point", "exact", "chebyshev"),
+    [
+        ((0.5, 1.0), -0.5, -0.5),  # inside: minus the distance to the nearest face (x faces)
+        ((0.9, 1.0), -0.1, -0.1),
+        ((0.5, 1.8), -0.2, -0.2),
+        ((2.0, 1.0), 1.0, 1.0),  # outside a face
+        ((2.0, 3.0), np.sqrt(2.0), 1.0),  # outside a corner: Euclidean vs Chebyshev
+        ((-3.0, -4.0), 5.0, 4.0),
+        ((1.0, 0.5), 0.0, 0.0),  # on the boundary
+    ],
+)
+def test_rectangle_exact_and_chebyshev(point, exact, chebyshev):
+    lo, hi = (0.0, 0.0), (1.0, 2.0)
+    x = np.array(point, np.float32)
+    assert float(Rectangle(lo, hi, dims=(0, 1))(x)) == pytest.approx(exact, abs=1e-6)
+    assert float(Rectangle(lo, hi, dims=(0, 1), exact=False)(x)) == pytest.approx(chebyshev, abs=1e-6)
+
+
+def test_rectangle_on_selected_dims_and_batches():
+    r = Rectangle((-1.0,), (1.0,), dims=(1,))
+    xs = np.array([[100.0, 0.0], [0.0, 3.0], [-7.0, -1.5]], np.float32)
+    np.testing.assert_allclose(np.asarray(r(xs)), [-1.0, 2.0, 0.5], atol=1e-6)
+
+
+def test_union_intersection_complement():
+    a = Sphere((0.0, 0.0), 1.0, dims=(0, 1))
+    b = Sphere((3.0, 0.0), 1.0, dims=(0, 1))
+    x = np.array([[0.0, 0.0], [3.0, 0.0], [1.5, 0.0], [5.0, 0.0]], np.float32)
+    la, lb = np.array([-1.0, 2.0, 0.5, 4.0]), np.array([2.0, -1.0, 0.5, 1.0])
+    np.testing.assert_allclose(np.asarray(Union(a, b)(x)), np.minimum(la, lb), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(Intersection(a, b)(x)), np.maximum(la, lb), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(Complement(a)(x)), -la, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(Union(a)(x)), la, atol=1e-6)
+    # the free space between two obstacles inside a wall: nesting works
+    inner = Rectangle((-2.0, -2.0), (6.0, 2.0), dims=(0, 1))
+    obstacles = Union(a, b, Complement(inner))
+    np.testing.assert_allclose(np.asarray(obstacles(x)), [-1.0, -1.0, 0.5, 1.0], atol=1e-6)
+    # targets are jittable and vmappable
+    np.testing.assert_allclose(np.asarray(jax.jit(jax.vmap(obstacles))(x)), [-1.0, -1.0, 0.5, 1.0], atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: Box([1.0, 0.0], [0.0, 1.0]),  # lo > hi
+        lambda: Box([0.0, 0.0], [1.0, 1.0, 1.0]),  # shapes differ
+        lambda: Box([0.0], [np.inf]),  # not finite
+        lambda: Box([np.nan], [1.0]),
+        lambda: Ball([0.0, 0.0], -1.0),  # negative radius
+        lambda: Ball([0.0, 0.0], np.nan),
+        lambda: Sphere((0.0, 0.0), 1.0, dims=(0,)),  # dims vs centre
+        lambda: Sphere((0.0, 0.0), 1.0, dims=(0, 1, 2)),
+        lambda: Rectangle((0.0, 0.0), (1.0,), dims=(0, 1)),  # mismatched dims
+        lambda: Rectangle((0.0, 0.0), (1.0, 1.0), dims=(0,)),
+        lambda: Rectangle((0.0, 2.0), (1.0, 1.0), dims=(0, 1)),  # lo > hi
+        lambda: Union(),
+        lambda: Intersection(),
+    ],
+)
+def test_bad_inputs_raise_value_error(make):
+    with pytest.raises(ValueError):
+        make()
