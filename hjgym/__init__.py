@@ -9,9 +9,9 @@ import importlib
 
 __version__ = "0.1.0"
 
-__all__ = ["__version__", "dynamics", "problems", "reach", "sets", "value_function"]
+__all__ = ["__version__", "dynamics", "envs", "problems", "reach", "sets", "value_function"]
 
-_SUBMODULES = {"dynamics", "problems", "reach", "sets"}
+_SUBMODULES = {"dynamics", "envs", "problems", "reach", "sets"}
 
 
 def value_function(name, **kwargs):
@@ -26,3 +26,13 @@ def __getattr__(name: str):
     if name in _SUBMODULES:
         return importlib.import_module(f"hjgym.{name}")
     raise AttributeError(f"module 'hjgym' has no attribute {name!r}")
+
+
+def _register_envs() -> None:
+    # string entry points only: this loads gymnasium's registry, not JAX or pymunk
+    from hjgym.envs import register_envs
+
+    register_envs()
+
+
+_register_envs()

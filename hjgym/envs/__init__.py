@@ -1,0 +1,42 @@
+"""hjgym's Gymnasium environments, registered as ``hjgym/<Name>-v<k>`` by ``import hjgym``.
+
+Registration uses string entry points, so importing this package loads neither JAX nor pymunk;
+the environment classes load on first use (``hjgym.envs.DubinsClutterEnv`` or ``gym.make``).
+Every id has a native vector entry point: ``gym.make_vec(id, num_envs=N,
+vectorization_mode="vector_entry_point")`` steps N environments in one array call.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+__all__ = ["ENVIRONMENTS", "BlimpEnv", "BlimpVectorEnv", "DubinsClutterEnv", "DubinsClutterPhysicsEnv",
+           "DubinsClutterPhysicsVectorEnv", "DubinsClutterVectorEnv", "RocketLandingEnv", "RocketLandingVectorEnv",
+           "register_envs"]
+
+#: id -> (module, single-environment class, vector-environment class)
+ENVIRONMENTS = {
+    "hjgym/DubinsClutter-v0": ("hjgym.envs.dubins", "DubinsClutterEnv", "DubinsClutterVectorEnv"),
+    "hjgym/DubinsClutterPhysics-v0": ("hjgym.envs.dubins_physics", "DubinsClutterPhysicsEnv",
+                                      "DubinsClutterPhysicsVectorEnv"),
+    "hjgym/Blimp-v0": ("hjgym.envs.blimp", "BlimpEnv", "BlimpVectorEnv"),
+    "hjgym/RocketLanding-v0": ("hjgym.envs.rocket", "RocketLandingEnv", "RocketLandingVectorEnv"),
+}
+
+_CLASSES = {name: module for module, *names in ENVIRONMENTS.values() for name in names}
+
+
+def register_envs() -> None:
+    """Register every id with Gymnasium (idempotent). Episode lengths come from each
+    environment's ``horizon`` in seconds (the step length depends on its arguments)."""
+    from gymnasium.envs.registration import register, registry
+
+    for env_id, (module, single, vector) in ENVIRONMENTS.items():
+        if env_id not in registry:
+            register(id=env_id, entry_point=f"{module}:{single}", vector_entry_point=f"{module}:{vector}")
+
+
+def __getattr__(name: str):
+    if name in _CLASSES:
+        return getattr(importlib.import_module(_CLASSES[name]), name)
+    raise AttributeError(f"module 'hjgym.envs' has no attribute {name!r}")

@@ -1,0 +1,251 @@
+"""The shared engine of hjgym's environments: a batched simulation core and its integrator.
+
+A `Core` simulates ``num_envs`` copies of one system on arrays of shape ``(num_envs, ...)``; a
+single environment (`hjgym.envs.single.HJEnv`) drives a core of one and a native vector environment
+(`hjgym.envs.vector.HJVectorEnv`) a core of N, so both step the same code. The integrator is a
+zero-order-hold RK4 of the core's Dynamics object -- the one that the solver, the value function
+and the filters use -- compiled once per core (`rk4_stepper`). Every core holds one random
+generator per environment, so environment ``i`` of a vector environment seeded with ``s`` draws
+exactly what a single environment seeded with ``s + i`` draws.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["INFO_KEYS", "ActionCheck", "Core", "check_action", "rk4_stepper", "summary_vector", "wrap_angles"]
+
+INFO_KEYS = ("signed_distance", "cost", "is_success", "collision", "out_of_arena")
+
+
+def wrap_angles(states: np.ndarray, dims) -> np.ndarray:
+    """Wrap the angle components ``dims`` of ``states`` (..., n) into [-pi, pi), as float32."""
+    out = np.array(states, dtype=np.float32)
+    if dims:
+        a = out[..., list(dims)].astype(np.float64)
+        w = np.mod(a + math.pi, 2 * math.pi) - math.pi
+        w = w.astype(np.float32)
+        w[w >= np.float32(math.pi)] = -np.float32(math.pi)
+        out[..., list(dims)] = w
+    return out
+
+
+class ActionCheck:
+    """Validates actions against the bounds [low, high] for a batch shape (see `check_action`)."""
+
+    def __init__(self, low: np.ndarray, high: np.ndarray, batch: tuple[int, ...] = (), tolerance: float = 1e-6):
+        self.low, self.high = np.asarray(low, np.float32), np.asarray(high, np.float32)
+        slack = tolerance * np.maximum(self.high - self.low, 1.0)
+        self._lo, self._hi = self.low - slack, self.high + slack
+        self.shape = (*batch, *self.low.shape)
+        self.size = int(np.prod(self.shape))
+
+    def __call__(self, action) -> np.ndarray:
+        try:
+            a = np.asarray(action, dtype=np.float32)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"action {action!r} is not an array of real numbers") from exc
+        if a.shape != self.shape:
+            if a.size != self.size:
+                raise ValueError(f"action {action!r} has shape {a.shape}; expected {self.shape}")
+            a = a.reshape(self.shape)
+        if not ((a >= self._lo).all() and (a <= self._hi).all()):  # also fails for NaN
+            if not np.isfinite(a).all():
+                raise ValueError(f"action {action!r} contains NaN or inf")
+            raise ValueError(f"action {action!r} lies outside the action space [{self.low}, {self.high}]")
+        return np.minimum(np.maximum(a, self.low), self.high)
+
+
+def check_action(action, low, high, batch: tuple[int, ...] = (), tolerance: float = 1e-6) -> np.ndarray:
+    """The action as float32 of shape ``(*batch, m)``, or a ValueError that names the bad value.
+
+    Nothing is clipped beyond float round-off (``tolerance`` times the range): an action outside
+    the bounds, NaN or inf is an error (stable-baselines3 clips Box actions itself).
+    """
+    return ActionCheck(low, high, batch, tolerance)(action)
+
+
+def rk4_stepper(dynamics, h: float, substeps: int, summary):
+    """A jitted, batched zero-order-hold RK4 of ``dynamics``: ``(x, u, d) -> [x', summary(x', u)]``.
+
+    ``x`` (N, n), ``u`` (N, m) and ``d`` (N, k) are held over ``substeps`` RK4 steps of ``h``
+    seconds; the angles of ``dynamics.angle_dims`` are wrapped into [-pi, pi) at the end, and
+    ``summary`` (see `Core.summary`) is evaluated there, in the same compiled call. The result is
+    one (N, n + 5) float32 array.
+    """
+    import jax
+    import jax.numpy as jnp
+    from jax import lax
+
+    dims = list(dynamics.angle_dims)
+    pi = np.float32(math.pi)
+
+    def one(x, u, d):
+        def f(y):
+            return dynamics(y, u, d)
+
+        def body(_, y):
+            k1 = f(y)
+            k2 = f(y + (0.5 * h) * k1)
+            k3 = f(y + (0.5 * h) * k2)
+            k4 = f(y + h * k3)
+            return y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+        y = lax.fori_loop(0, substeps, body, x)
+        if dims:
+            a = jnp.mod(y[jnp.array(dims)] + pi, 2 * pi) - pi
+            y = y.at[jnp.array(dims)].set(jnp.where(a >= pi, -pi, a))
+        return jnp.concatenate([y, summary(y, u)])
+
+    return jax.jit(jax.vmap(one))
+
+
+def summary_vector(l_value, success, collision, outside, reward_rate):
+    """The five numbers `Core.summary` returns, as one float32 JAX vector."""
+    import jax.numpy as jnp
+
+    return jnp.stack([jnp.asarray(v, jnp.float32) for v in (l_value, success, collision, outside, reward_rate)])
+
+
+class Core:
+    """Abstract batched simulator. Subclasses set the system and implement the marked hooks.
+
+    Attributes set by ``_setup``: ``dynamics``, ``target_function``, ``reach_mode``, ``dt`` (the
+    environment step), ``substeps``, ``horizon`` (seconds), ``obs_low``/``obs_high`` and
+    ``states`` (num_envs, n), the true states.
+    """
+
+    problem_name: str = ""
+    value_grid: tuple[int, ...] | None = None
+    value_progress: bool = True
+
+    def _setup(self, num_envs: int, dynamics, target_function, reach_mode: str, dt: float, substeps: int,
+               horizon: float | None, obs_low, obs_high, *, terminate_on_collision: bool = True,
+               violation_penalty: float = 0.0, value_function=None, integrator: bool = True):
+        import jax
+
+        if not (dt > 0 and math.isfinite(dt)):
+            raise ValueError(f"dt must be a positive number of seconds; got {dt}")
+        if int(substeps) != substeps or substeps < 1:
+            raise ValueError(f"substeps must be a positive integer; got {substeps}")
+        if horizon is not None and not horizon > 0:
+            raise ValueError(f"horizon must be > 0 seconds or None; got {horizon}")
+        self.num_envs = int(num_envs)
+        self.dynamics, self.target_function, self.reach_mode = dynamics, target_function, reach_mode
+        self.dt, self.substeps, self.horizon = float(dt), int(substeps), horizon
+        self.horizon_steps = None if horizon is None else max(1, int(math.ceil(horizon / dt - 1e-9)))
+        self.obs_low = np.asarray(obs_low, np.float32)
+        self.obs_high = np.asarray(obs_high, np.float32)
+        self.action_low = np.asarray(dynamics.control_set.lo, np.float32)
+        self.action_high = np.asarray(dynamics.control_set.hi, np.float32)
+        self.angle_dims = tuple(dynamics.angle_dims)
+        self.terminate_on_collision = bool(terminate_on_collision)
+        self.violation_penalty = float(violation_penalty)
+        self._vf = value_function
+        n = dynamics.state_dim
+        self.states = np.zeros((self.num_envs, n), np.float32)
+        self._no_disturbance = np.zeros((self.num_envs, dynamics.disturbance_dim), np.float32)
+        self._no_action = np.zeros((self.num_envs, dynamics.control_dim), np.float32)
+        self._step = rk4_stepper(dynamics, self.dt / self.substeps, self.substeps, self.summary) if integrator else None
+        self._summary_fn = jax.jit(jax.vmap(self.summary))
+
+    # ---- hooks -------------------------------------------------------------------------------
+    def summary(self, x, u):
+        """JAX, one state after a step and the action: `summary_vector` of l(x), success,
+        collision, out-of-arena (as 0/1) and the reward rate (the reward is ``dt`` times it)."""
+        raise NotImplementedError
+
+    def sample_start(self, rng: np.random.Generator) -> np.ndarray:
+        """A start state (n,) drawn with ``rng``."""
+        raise NotImplementedError
+
+    def render(self, state: np.ndarray, path: np.ndarray, time: float) -> np.ndarray:
+        raise NotImplementedError
+
+    def disturbances(self, rngs, active: np.ndarray) -> np.ndarray:
+        """d for this step (N, k), held over the step; none by default."""
+        return self._no_disturbance
+
+    def integrate(self, actions: np.ndarray, d: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """[x', summary] (N, n + 5) from the current states (rows not ``active`` are discarded)."""
+        return np.asarray(self._step(self.states, actions, d))
+
+    def ground_truth(self, l_values: np.ndarray, collision: np.ndarray):
+        """Replace l(x) and the collision flags by a simulator's own (pymunk in the Dubins world)."""
+        return l_values, collision
+
+    def cost(self, collision, success, terminated, truncated) -> np.ndarray:
+        """1.0 where the constraint is violated at this step (Safety-Gymnasium's cost)."""
+        return collision.astype(np.float64)
+
+    def value_function(self):
+        """The value function given to the constructor, else solved (or loaded from the cache)
+        through `hjgym.problems.value_function` on first use, on ``self.value_grid``."""
+        if self._vf is None:
+            from hjgym.problems import value_function
+
+            self._vf = value_function(self.problem_name, grid_shape=self.value_grid, progress=self.value_progress,
+                                      out_of_domain="clamp")
+        return self._vf
+
+    @property
+    def cached_value_function(self):
+        """The value function if already at hand (never triggers a solve; for rendering)."""
+        return self._vf
+
+    def observe(self, rngs, rows: np.ndarray | None = None) -> np.ndarray:
+        """The observations (N, n) after updating ``rows`` (a bool mask; all when None): the true
+        states, clipped into the observation space (which only bites at the last step of an
+        episode that leaves the arena). Noisy cores draw noise for ``rows`` only."""
+        return np.minimum(np.maximum(self.states, self.obs_low), self.obs_high)
+
+    # ---- shared machinery ----------------------------------------------------------------------
+    def set_state(self, i: int, x) -> None:
+        x = np.asarray(x, np.float64).reshape(-1)
+        if x.shape != (self.dynamics.state_dim,) or not np.all(np.isfinite(x)):
+            raise ValueError(f"state {x.tolist()} must be {self.dynamics.state_dim} finite numbers "
+                             f"({', '.join(self.dynamics.state_names)})")
+        self.states[i] = wrap_angles(x, self.angle_dims)
+
+    def _outcome(self, s: np.ndarray) -> dict[str, np.ndarray]:
+        l_values, collision = self.ground_truth(s[:, 0].astype(np.float64), s[:, 2] > 0.5)
+        success = (s[:, 1] > 0.5) & ~collision
+        return dict(signed_distance=l_values, is_success=success, collision=collision, out_of_arena=s[:, 3] > 0.5,
+                    reward=s[:, 4].astype(np.float64) * self.dt)
+
+    def transition(self, actions, rngs, active: np.ndarray, steps: np.ndarray) -> dict[str, np.ndarray]:
+        """One step of the ``active`` rows; ``steps`` counts steps taken after it. Arrays (N,)."""
+        out = self.integrate(actions, self.disturbances(rngs, active), active)
+        n = self.states.shape[1]
+        if active.all():
+            self.states[:] = out[:, :n]
+        else:
+            self.states[active] = out[active, :n]
+        data = self._outcome(out[:, n:])
+        terminated = data["is_success"] | data["out_of_arena"]
+        if self.terminate_on_collision:
+            terminated = terminated | data["collision"]
+        if self.horizon_steps is None:
+            truncated = np.zeros(self.num_envs, bool)
+        else:
+            truncated = steps >= self.horizon_steps
+        data["cost"] = self.cost(data["collision"], data["is_success"], terminated, truncated)
+        if self.violation_penalty:
+            data["reward"] = data["reward"] - self.violation_penalty * data["cost"]
+        data.update(terminated=terminated, truncated=truncated)
+        return data
+
+    def reset_rows(self, rows: np.ndarray, rngs, states=None) -> dict[str, np.ndarray]:
+        """Start the ``rows`` (bool mask) from ``states`` (n,) or (N, n), else from `sample_start`."""
+        given = None if states is None else np.asarray(states, np.float64)
+        for i in np.flatnonzero(rows):
+            if given is None:
+                x = self.sample_start(rngs[i])
+            else:
+                x = given if given.ndim == 1 else given[i]
+            self.set_state(i, x)
+        data = self._outcome(np.asarray(self._summary_fn(self.states, self._no_action)))
+        data["cost"] = np.zeros(self.num_envs)
+        return data

@@ -1,0 +1,144 @@
+"""Pictures of the environments with matplotlib's Agg canvas (loaded only when rendering).
+
+A `Scene` draws its static background (arena, obstacles, target) once and caches it; each frame
+restores it and redraws only the dynamic artists (robot, path, BRT slice, text), which keeps a
+frame at a few milliseconds. `Window` shows frames for ``render_mode="human"``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["BRT_COLOR", "Scene", "Window", "values_on"]
+
+BRT_COLOR = (0.20, 0.45, 0.85, 0.35)  # the BRT slice {V <= 0}, translucent blue
+OBSTACLE_COLOR = "0.35"
+GOAL_COLOR = (0.95, 0.55, 0.70)
+PATH_COLOR = (0.10, 0.10, 0.55)
+_VALUE = None
+
+
+def _require_matplotlib():
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError as exc:  # pragma: no cover - matplotlib is an optional dependency
+        raise ImportError("rendering hjgym environments needs matplotlib: pip install 'hjgym[plot]'") from exc
+
+
+def values_on(vf, points: np.ndarray, t: float) -> np.ndarray:
+    """V at a batch of states (one compiled call per value function type and batch shape)."""
+    global _VALUE
+    import equinox as eqx
+
+    if _VALUE is None:
+        _VALUE = eqx.filter_jit(lambda f, x, s: f.value(x, s))
+    return np.asarray(_VALUE(vf, np.asarray(points, np.float32), np.float32(t)))
+
+
+class Scene:
+    """A figure with a cached static background and blitted dynamic artists."""
+
+    def __init__(self, figsize: tuple[float, float], dpi: int = 100):
+        _require_matplotlib()
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        self.fig = Figure(figsize=figsize, dpi=dpi)
+        self.canvas = FigureCanvasAgg(self.fig)
+        self._dynamic: list = []
+        self._background = None
+
+    def axes(self, rect, xlim, ylim, xlabel: str, ylabel: str, title: str | None = None):
+        ax = self.fig.add_axes(rect)
+        ax.set_xlim(*xlim)
+        ax.set_ylim(*ylim)
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_xlabel(xlabel, fontsize=8)
+        ax.set_ylabel(ylabel, fontsize=8)
+        ax.tick_params(labelsize=7)
+        if title:
+            ax.set_title(title, fontsize=9)
+        return ax
+
+    def animated(self, artist):
+        """Register a dynamic artist (drawn every frame, never into the cached background)."""
+        artist.set_animated(True)
+        self._dynamic.append(artist)
+        return artist
+
+    def path(self, ax, **kw):
+        (line,) = ax.plot([], [], color=kw.pop("color", PATH_COLOR), lw=kw.pop("lw", 1.2), **kw)
+        return self.animated(line)
+
+    def text(self, ax, x=0.02, y=0.98):
+        return self.animated(ax.text(x, y, "", transform=ax.transAxes, fontsize=8, va="top", ha="left",
+                                     bbox=dict(facecolor="white", alpha=0.7, edgecolor="none", pad=1.5)))
+
+    def brt_image(self, ax, extent):
+        """An overlay for a BRT slice: call ``set_mask`` on the returned object with a (rows, cols)
+        boolean array whose row 0 is the bottom edge of ``extent`` (x0, x1, y0, y1)."""
+        image = ax.imshow(np.zeros((2, 2, 4)), extent=extent, origin="lower", interpolation="nearest", zorder=1)
+        self.animated(image)
+        image.set_visible(False)
+        return _Overlay(image)
+
+    def frame(self) -> np.ndarray:
+        """The picture as an RGB uint8 array (height, width, 3)."""
+        if self._background is None:
+            self.canvas.draw()
+            self._background = self.canvas.copy_from_bbox(self.fig.bbox)
+        else:
+            self.canvas.restore_region(self._background)
+        for artist in self._dynamic:
+            if artist.get_visible():
+                artist.axes.draw_artist(artist)
+        return np.asarray(self.canvas.buffer_rgba())[..., :3].copy()
+
+
+class _Overlay:
+    def __init__(self, image):
+        self.image = image
+
+    def set_mask(self, mask: np.ndarray | None):
+        if mask is None:
+            self.image.set_visible(False)
+            return
+        rgba = np.zeros((*mask.shape, 4), np.float32)
+        rgba[mask] = BRT_COLOR
+        self.image.set_data(rgba)
+        self.image.set_visible(True)
+
+
+class Window:
+    """A pyplot window showing frames (``render_mode="human"``)."""
+
+    def __init__(self, title: str):
+        _require_matplotlib()
+        self.title = title
+        self.fig = None
+        self.image = None
+
+    def show(self, frame: np.ndarray, fps: float):
+        import matplotlib.pyplot as plt
+
+        if self.fig is None:
+            h, w = frame.shape[:2]
+            self.fig = plt.figure(self.title, figsize=(w / 100, h / 100), dpi=100)
+            ax = self.fig.add_axes((0, 0, 1, 1))
+            ax.axis("off")
+            self.image = ax.imshow(frame)
+            if plt.get_backend().lower() != "agg":
+                plt.show(block=False)
+        else:
+            self.image.set_data(frame)
+        self.fig.canvas.draw_idle()
+        self.fig.canvas.flush_events()
+        if plt.get_backend().lower() != "agg":
+            plt.pause(1.0 / fps)
+
+    def close(self):
+        if self.fig is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self.fig)
+            self.fig = None
