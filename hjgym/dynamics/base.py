@@ -98,10 +98,11 @@ class ControlAffineDynamics(eqx.Module):
 
     def optimal_disturbance(self, x, p, mode: str) -> jnp.ndarray:
         """d*: argmin (safety) or argmax (liveness) of p . f3(x) d; an empty array without one."""
+        sign = mode_sign(mode)
         if self.disturbance_set is None:
             return jnp.zeros((0,), dtype=jnp.float32)
         gamma = jnp.asarray(p) @ self.disturbance_matrix(x)
-        return self.disturbance_set.argmax(-mode_sign(mode) * gamma)
+        return self.disturbance_set.argmax(-sign * gamma)
 
     def hamiltonian(self, x, p, mode: str) -> jnp.ndarray:
         """H(x, p): max_u min_d p . f (safety) or min_u max_d p . f (liveness)."""

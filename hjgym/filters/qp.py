@@ -25,10 +25,19 @@ for the identity weight.
 ProxQP (proxsuite) needs its settings tightened: at its defaults it returns wrong optima while
 reporting success on a sizeable fraction of these small problems (its duality-gap tolerance is
 1e-4 absolute and the gap is not checked), and with tight tolerances its infeasibility detection
-still calls about 1-2 % of feasible problems infeasible. `PROXQP_SETTINGS` (the default for
-``solver="proxqp"``) checks the duality gap at 1e-10 absolute, starts from no initial guess and
-solves the closest feasible problem instead of stopping at a (possibly spurious) infeasibility
-verdict; the KKT check then decides feasibility. See bench/_filters_results.md for the evidence.
+still calls about 1-2 % of feasible problems infeasible. The duality gap is quadratic in the
+error where a bound is weakly active (u0 on a bound, zero multiplier), so a gap of 1e-10 still
+leaves errors of ~1e-5 in u: `PROXQP_SETTINGS` (the default for ``solver="proxqp"``) checks the
+gap at 1e-14 absolute, starts from no initial guess and solves the closest feasible problem
+instead of stopping at a (possibly spurious) infeasibility verdict (capped at 1000 iterations,
+which is where a truly infeasible problem ends); the KKT check then decides feasibility. On
+well-posed problems it then agrees with an exact solver to ~2e-8; on degenerate ones (a feasible
+set without interior, zero-width box sides) it can still run to its iteration limit and fail the
+check (reported as empty). See bench/_filters_results.md for the evidence.
+
+What the check certifies is a backward error: the point is the exact projection for constraint
+data perturbed by about ``tol`` (relative). The forward error in u is that times the problem's
+conditioning, large when a tiny component of a carries the constraint (|a_i| << |a|).
 """
 
 from __future__ import annotations
@@ -50,14 +59,17 @@ __all__ = [
     "qp_project",
 ]
 
-#: tolerances of ProxQP that make it agree with an exact active-set solver to ~1e-8 on these problems
+#: settings of ProxQP that make it agree with an exact active-set solver to ~2e-8 on well-posed problems
 PROXQP_SETTINGS = {
     "eps_abs": 1e-10,
     "eps_rel": 0.0,
     "check_duality_gap": True,
-    "eps_duality_gap_abs": 1e-10,
+    "eps_duality_gap_abs": 1e-14,
     "eps_duality_gap_rel": 0.0,
     "primal_infeasibility_solving": True,
+    # solving "the closest feasible problem" of a truly infeasible one runs to the iteration limit:
+    # 10000 outer iterations (~1.5 s) by default, ~3 ms at 1000; feasible ones take ~10-20
+    "max_iter": 1000,
 }
 
 #: DAQP (an exact active-set method) with its feasibility and optimality tolerances tightened from 1e-6
@@ -122,42 +134,57 @@ def _check_solver(solver: str) -> None:
         raise ValueError(f"unknown or uninstalled QP solver {solver!r}; installed qpsolvers backends: {available}")
 
 
-def kkt_check(u, u0, weight, lo, hi, G, h, A, b, tol: float = 1e-7, weight_norm: float | None = None):
+def kkt_check(u, u0, weight, lo, hi, G, h, A, b, tol: float = 1e-7, weight_norm: float | None = None,
+              scale: float | None = None):
     """Primal violation, stationarity residual and multipliers of a candidate ``u``.
 
     Rows of ``G`` (inequalities ``G u <= h``) and ``A`` (equalities ``A u = b``) are used as given
-    (normalise them first for distances). Returns ``(ok, violation, residual, mu_G, mu_A)``.
+    (normalise them first for distances). ``scale`` defaults to 1 + the largest of |lo|, |hi|,
+    |u0|; ``weight_norm`` to the spectral norm of ``weight``. Returns
+    ``(ok, violation, residual, mu_G, mu_A)``.
     """
     u = np.asarray(u, dtype=np.float64)
-    scale_u = 1.0 + max(np.abs(lo).max(), np.abs(hi).max(), np.abs(u0).max())
-    feas_tol = tol * scale_u
-    slack_g = h - G @ u if G.shape[0] else np.zeros(0)
-    viol = max(0.0, float(np.max(lo - u)), float(np.max(u - hi)))
-    if G.shape[0]:
-        viol = max(viol, float(np.max(-slack_g)))
-    if A.shape[0]:
-        viol = max(viol, float(np.max(np.abs(A @ u - b))))
-    m = u.shape[0]
+    if scale is None:
+        scale = 1.0 + max(np.abs(lo).max(), np.abs(hi).max(), np.abs(u0).max())
+    feas_tol = tol * scale
+    m, ng, na = u.shape[0], G.shape[0], A.shape[0]
+    slack_g = h - G @ u
+    res_a = A @ u - b
+    below, above = u - lo, hi - u
+    viol = max(0.0, -below.min(), -above.min(), -slack_g.min(initial=0.0), np.abs(res_a).max(initial=0.0))
+    # candidate multiplier columns: inequalities, equalities (+ and -: a free sign through nnls),
+    # lower and upper bounds; the active ones enter the fit
     eye = np.eye(m)
-    act_g = np.flatnonzero(slack_g <= feas_tol)
-    at_lo = np.flatnonzero(u - lo <= feas_tol)
-    at_hi = np.flatnonzero(hi - u <= feas_tol)
-    # columns: active inequalities, equalities (+ and -, free sign through nnls), active bounds
-    cols = [G[act_g].T, A.T, -A.T, -eye[:, at_lo], eye[:, at_hi]]
-    J = np.concatenate(cols, axis=1)
+    columns = np.concatenate([G, A, -A, -eye, eye])
+    active = np.concatenate([slack_g <= feas_tol, np.ones(2 * na, bool), below <= feas_tol, above <= feas_tol])
     grad = weight @ (u - u0)
+    J = columns[active].T
     if J.shape[1]:
-        mu, residual = nnls(J, -grad)
+        mu_active, residual = nnls(J, -grad)
     else:
-        mu, residual = np.zeros(0), float(np.linalg.norm(grad))
+        mu_active, residual = np.zeros(0), float(np.sqrt(grad @ grad))
     w_norm = np.linalg.norm(weight, 2) if weight_norm is None else weight_norm
-    stat_tol = tol * w_norm * scale_u
-    ok = bool(viol <= feas_tol and residual <= stat_tol and np.all(np.isfinite(u)))
-    mu_g = np.zeros(G.shape[0])
-    mu_g[act_g] = mu[: act_g.size]
-    k = act_g.size
-    mu_a = mu[k: k + A.shape[0]] - mu[k + A.shape[0]: k + 2 * A.shape[0]]
-    return ok, viol, float(residual), mu_g, mu_a
+    ok = bool(viol <= feas_tol and residual <= tol * w_norm * scale and np.isfinite(u).all())
+    mu = np.zeros(active.shape[0])
+    mu[active] = mu_active
+    return ok, float(viol), float(residual), mu[:ng], mu[ng: ng + na] - mu[ng + na: ng + 2 * na]
+
+
+_BOUNDS: dict[int, tuple] = {}
+
+
+def _box_bounds(box: Box):
+    """float64 bounds of a Box and their largest magnitude, converted once per Box object."""
+    hit = _BOUNDS.get(id(box))
+    if hit is not None and hit[0] is box:
+        return hit[1], hit[2], hit[3]
+    lo = np.asarray(box.lo, dtype=np.float64)
+    hi = np.asarray(box.hi, dtype=np.float64)
+    if len(_BOUNDS) >= 64:
+        _BOUNDS.clear()
+    bound = float(max(np.abs(lo).max(), np.abs(hi).max()))
+    _BOUNDS[id(box)] = (box, lo, hi, bound)  # the Box is kept, so its id is not reused meanwhile
+    return lo, hi, bound
 
 
 def qp_project(u0, a, c, control_set: InputSet, *, weight=None, equality: bool = False, extra_G=None, extra_h=None,
@@ -172,15 +199,14 @@ def qp_project(u0, a, c, control_set: InputSet, *, weight=None, equality: bool =
                          f"{type(control_set).__name__}. For a Ball with the identity weight use "
                          f"hjgym.filters.projection.project_ball (exact).")
     _check_solver(solver)
-    lo = np.asarray(control_set.lo, dtype=np.float64)
-    hi = np.asarray(control_set.hi, dtype=np.float64)
+    lo, hi, bound = _box_bounds(control_set)
     m = lo.shape[0]
     u0 = np.asarray(u0, dtype=np.float64).reshape(-1)
     a = np.asarray(a, dtype=np.float64).reshape(-1)
     c = float(c)
     if u0.shape != (m,) or a.shape != (m,):
         raise ValueError(f"u0 and a must have shape ({m},) for this box; got {u0.shape} and {a.shape}")
-    if not (np.all(np.isfinite(u0)) and np.all(np.isfinite(a)) and np.isfinite(c)):
+    if not (np.isfinite(u0).all() and np.isfinite(a).all() and np.isfinite(c)):
         raise ValueError("u0, a and c must be finite")
     W, w_norm = _check_weight(weight, m)
     if (extra_G is None) != (extra_h is None):
@@ -195,7 +221,7 @@ def qp_project(u0, a, c, control_set: InputSet, *, weight=None, equality: bool =
         if not (np.all(np.isfinite(Gx)) and np.all(np.isfinite(hx))):
             raise ValueError("extra_G and extra_h must be finite")
 
-    scale_u = 1.0 + max(np.abs(lo).max(), np.abs(hi).max(), np.abs(u0).max())
+    scale_u = 1.0 + max(bound, float(np.abs(u0).max()))
 
     def result(action, feasible, status, found=False, viol=np.nan, res=np.nan, mult=np.nan, extra=None):
         action = np.clip(np.where(np.isfinite(action), action, u0), lo, hi)
@@ -223,23 +249,32 @@ def qp_project(u0, a, c, control_set: InputSet, *, weight=None, equality: bool =
         G, h = rows_n[keep], rhs_n[keep]
     # with no extra rows, emptiness is decidable exactly: the box must reach the constraint
     if extra_G is None and not zero[0]:
-        lo_val = np.sum(np.minimum(rows_n[0] * lo, rows_n[0] * hi))
-        hi_val = np.sum(np.maximum(rows_n[0] * lo, rows_n[0] * hi))
+        ends = np.stack([rows_n[0] * lo, rows_n[0] * hi])
+        lo_val, hi_val = ends.min(axis=0).sum(), ends.max(axis=0).sum()
         if lo_val > rhs_n[0] + tol * scale_u or (equality and hi_val < rhs_n[0] - tol * scale_u):
             return result(u0, False, "empty")
 
-    options = {**default_solver_options(solver), **solver_options}
     problem = qpsolvers.Problem(W, -W @ u0, G if G.shape[0] else None, h if G.shape[0] else None,
                                 A if A.shape[0] else None, b if A.shape[0] else None, lo, hi)
-    try:
-        sol = qpsolvers.solve_problem(problem, solver=solver, **options)
-    except qpsolvers.SolverError:
-        return result(u0, False, "no_solution")
-    found = bool(sol.found)
-    x = None if sol.x is None else np.asarray(sol.x, dtype=np.float64)
-    if x is None or x.shape != (m,) or not np.all(np.isfinite(x)):
+
+    def attempt(options):
+        try:
+            sol = qpsolvers.solve_problem(problem, solver=solver, **options)
+        except qpsolvers.SolverError:
+            return False, None
+        x = None if sol.x is None else np.asarray(sol.x, dtype=np.float64)
+        if x is not None and (x.shape != (m,) or not np.all(np.isfinite(x))):
+            x = None
+        return bool(sol.found), x
+
+    found, x = attempt({**default_solver_options(solver), **solver_options})
+    if x is None and default_solver_options(solver):
+        # the tightened defaults can make a solver give up on a degenerate problem (DAQP at 1e-12
+        # on a feasible set reduced to a point): once more at the solver's own settings
+        found, x = attempt(dict(solver_options))
+    if x is None:
         return result(u0, False, "no_solution", found)
-    ok, viol, res, mu_g, mu_a = kkt_check(x, u0, W, lo, hi, G, h, A, b, tol, w_norm)
+    ok, viol, res, mu_g, mu_a = kkt_check(x, u0, W, lo, hi, G, h, A, b, tol, w_norm, scale_u)
     if not ok:
         return result(x, False, "failed_check", found, viol, res)
     # the multipliers of the original (unnormalised) rows

@@ -119,6 +119,10 @@ def load(path: str | os.PathLike, expected_fingerprint: str | None = None, **opt
         raise ValueFunctionFileError(
             f"value-function file {path} was computed for another problem (fingerprint "
             f"{str(header.get('fingerprint'))[:12]}..., expected {expected_fingerprint[:12]}...)")
-    g = header["grid"]
-    grid = Grid(g["lo"], g["hi"], tuple(g["shape"]), tuple(g["periodic_dims"]))
-    return GridValueFunction(grid, values, times, header["time_invariant"], header["metadata"], **options)
+    try:
+        g = header["grid"]
+        grid = Grid(g["lo"], g["hi"], tuple(g["shape"]), tuple(g["periodic_dims"]))
+        time_invariant, metadata = header["time_invariant"], header["metadata"]
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise ValueFunctionFileError(f"value-function file {path} has a malformed header: {exc!r}") from exc
+    return GridValueFunction(grid, values, times, time_invariant, metadata, **options)

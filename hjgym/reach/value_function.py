@@ -62,15 +62,28 @@ class ValueFunction(eqx.Module):
 
     def value(self, x, t=None) -> jnp.ndarray:
         """V(x, t)."""
-        return self._batched(self._value, x, t, ())
+        return _query(self, "_value", *_as_arrays(x, t))
 
     def gradient(self, x, t=None) -> jnp.ndarray:
         """The spatial gradient of V at (x, t), shape (..., n)."""
-        return self._batched(self._gradient, x, t, (self.state_dim,))
+        return _query(self, "_gradient", *_as_arrays(x, t))
 
     def time_derivative(self, x, t=None) -> jnp.ndarray:
         """D_t V(x, t) (zero for a time-invariant value function)."""
-        return self._batched(self._time_derivative, x, t, ())
+        return _query(self, "_time_derivative", *_as_arrays(x, t))
+
+
+def _as_arrays(x, t):
+    # arrays, not Python floats: a float would be a static argument and recompile for each t
+    return jnp.asarray(x, dtype=jnp.float32), None if t is None else jnp.asarray(t, dtype=jnp.float32)
+
+
+@eqx.filter_jit
+def _query(vf: ValueFunction, method: str, x, t):
+    """One compiled evaluation per (value function structure, batch shape): the eager path is
+    op-by-op and slow; inside a caller's jit this is inlined."""
+    tail = (vf.state_dim,) if method == "_gradient" else ()
+    return vf._batched(getattr(vf, method), x, t, tail)
 
 
 def node_gradients(values, grid: Grid, scheme: str = "central") -> jnp.ndarray:
