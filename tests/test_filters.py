@@ -75,6 +75,12 @@ def _rollout(dyn, flt, nominal, x0, steps, dt, key, t0=0.0):
     return np.asarray(xs), np.asarray(us)
 
 
+def _min_l(target, xs):
+    """The smallest l(x) along each trajectory of a (N, steps + 1, n) batch."""
+    n = xs.shape[-1]
+    return np.asarray(jax.vmap(target)(jnp.asarray(xs.reshape(-1, n)))).reshape(xs.shape[:2]).min(axis=1)
+
+
 def _random_nominal(turn):
     return lambda x, k: jax.random.uniform(k, (1,), minval=-turn, maxval=turn)
 
@@ -203,8 +209,7 @@ def test_closed_loop_filters_never_enter_obstacles(dubins, nominal_kind):
     steps, dt = 400, 0.025  # 10 s
 
     xs, _ = _rollout(dyn, None, nominal, x0, steps, dt, jax.random.PRNGKey(1))
-    l_unfiltered = np.asarray(jax.vmap(target)(jnp.asarray(xs.reshape(-1, 3)))).reshape(xs.shape[:2])
-    assert np.mean(l_unfiltered.min(axis=1) <= 0) > 0.3, "the unfiltered policy should collide"
+    assert np.mean(_min_l(target, xs) <= 0) > 0.3, "the unfiltered policy should collide"
 
     filters = {
         "lr": LeastRestrictive(dyn, vf, "safety", epsilon=EPS),
@@ -215,7 +220,7 @@ def test_closed_loop_filters_never_enter_obstacles(dubins, nominal_kind):
     }
     for name, flt in filters.items():
         xs, _ = _rollout(dyn, flt, nominal, x0, steps, dt, jax.random.PRNGKey(1))
-        l_min = np.asarray(jax.vmap(target)(jnp.asarray(xs.reshape(-1, 3)))).reshape(xs.shape[:2]).min(axis=1)
+        l_min = _min_l(target, xs)
         # On this coarse grid (3.5 cm, 4 degrees) V near its zero level is not stationary (it keeps
         # moving by ~3e-3 per 0.1 s, see hjgym.problems), so pi* cannot always hold V at the
         # margin and an occasional trajectory slides along the BRT boundary and grazes an
@@ -242,7 +247,7 @@ def test_margin_matters_at_the_boundary(converged_disk):
 
     def min_l(flt):
         xs, _ = _rollout(dyn, flt, seek, x0, 400, 0.025, jax.random.PRNGKey(1))
-        return np.asarray(jax.vmap(target)(jnp.asarray(xs.reshape(-1, 3)))).reshape(xs.shape[:2]).min(axis=1)
+        return _min_l(target, xs)
 
     assert np.mean(min_l(None) < -0.3) > 0.9
     assert min_l(SmoothLeastRestrictive(dyn, vf, "safety", epsilon=0.0)).min() < -0.01
@@ -275,7 +280,7 @@ def test_closed_loop_liveness_reaches_target(reach_problem):
     nominal = _random_nominal(0.75)
 
     xs, _ = _rollout(dyn, None, nominal, x0, steps, dt, jax.random.PRNGKey(2))
-    reached_nominal = np.asarray(jax.vmap(target)(jnp.asarray(xs.reshape(-1, 3)))).reshape(xs.shape[:2]).min(axis=1) <= 0
+    reached_nominal = _min_l(target, xs) <= 0
     assert reached_nominal.mean() < 0.5, "the random nominal policy alone should mostly fail"
 
     filters = {
@@ -287,7 +292,7 @@ def test_closed_loop_liveness_reaches_target(reach_problem):
     }
     for name, flt in filters.items():
         xs, _ = _rollout(dyn, flt, nominal, x0, steps, dt, jax.random.PRNGKey(2))
-        l_min = np.asarray(jax.vmap(target)(jnp.asarray(xs.reshape(-1, 3)))).reshape(xs.shape[:2]).min(axis=1)
+        l_min = _min_l(target, xs)
         assert np.all(l_min <= 0), f"{name}: {np.sum(l_min > 0)} of 200 trajectories missed the target"
 
 
