@@ -145,8 +145,8 @@ class HJVectorEnv(VectorEnv):
             self._steps[restart] = 0
             for key in INFO_KEYS:
                 data[key] = np.where(restart, start[key], data[key])
-            data["reward"] = np.where(restart, 0.0, data["reward"])
-            if mode == AutoresetMode.NEXT_STEP:
+            if mode == AutoresetMode.NEXT_STEP:  # the reset step of an env that ended the step before
+                data["reward"] = np.where(restart, 0.0, data["reward"])
                 data["terminated"] = data["terminated"] & active
                 data["truncated"] = data["truncated"] & active
         self._record(restart, step_rows=active & ~restart)
