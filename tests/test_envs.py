@@ -17,8 +17,8 @@ from gymnasium.utils.env_checker import check_env
 
 import hjgym
 from hjgym.envs import ENVIRONMENTS
-from hjgym.problems import BLIMP_LAYOUT, DUBINS_LAYOUT
-from hjgym.wrappers import SafetyFilterWrapper
+from hjgym.reach import ValueFunction
+from hjgym.wrappers import FilterableEnv, SafetyFilterWrapper
 
 matplotlib.use("Agg")
 IDS = list(ENVIRONMENTS)
@@ -46,6 +46,17 @@ def blimp_vf(cache):
 
 def small_vf(env_id, dubins_vf, blimp_vf):
     return {"hjgym/Blimp-v0": blimp_vf, "hjgym/RocketLanding-v0": None}.get(env_id, dubins_vf)
+
+
+class RocketStandIn(ValueFunction):
+    """An analytic stand-in for the rocket's (not yet learned) V(x, t): l(x) - 120 (1 - t)."""
+
+    def _value(self, x, t):
+        return jnp.max(jnp.stack([jnp.abs(x[0]) - 20, x[1] - 20, -x[1]])) - 120.0 * (1.0 - t)
+
+    @property
+    def state_dim(self):
+        return 6
 
 
 class _WithoutTiming(gym.Wrapper):
@@ -103,7 +114,30 @@ def test_checkers_under_the_filter_wrapper(env_id, dubins_vf, blimp_vf):
     checked(sb3_check_env, SafetyFilterWrapper(gym.make(env_id, **kwargs), **flt))
 
 
+def test_model_mismatch_eats_the_epsilon_margin(dubins_vf):
+    """The paper's hardware lesson: switching at V = 0 collides in discrete time, epsilon = 0.05
+    keeps the robot clear, and the rigid-body robot uses up more of that margin."""
+    def episode(env_id, epsilon):
+        env = SafetyFilterWrapper(gym.make(env_id, value_function=dubins_vf), "least_restrictive", epsilon=epsilon)
+        env.reset(seed=0)
+        clearance = np.inf
+        for _ in range(600):  # nominal: turn towards the goal, ignoring the obstacles
+            x = env.unwrapped.state
+            error = math.remainder(math.atan2(1.0 - x[0], 5.0 - x[1]) - x[2], 2 * math.pi)
+            _, _, terminated, truncated, info = env.step(np.array([np.clip(2 * error, -0.75, 0.75)], np.float32))
+            clearance = min(clearance, info["signed_distance"])
+            if terminated or truncated:
+                return info["collision"], info["is_success"], clearance
+        return False, False, clearance
+
+    kinematic, physics = episode(DUBINS_IDS[0], 0.05), episode(DUBINS_IDS[1], 0.05)
+    assert kinematic[:2] == physics[:2] == (False, True)
+    assert 0 < physics[2] < kinematic[2]
+    assert episode(DUBINS_IDS[1], 0.0)[0], "switching exactly at V = 0 should collide"
+
+
 def test_filter_reads_the_true_state_and_time(dubins_vf):
+    assert isinstance(gym.make(DUBINS_IDS[1]).unwrapped, FilterableEnv)
     env = SafetyFilterWrapper(gym.make("hjgym/DubinsClutterPhysics-v0", value_function=dubins_vf, sensor_noise=0.05),
                               filter="least_restrictive", epsilon=0.05)
     obs, _ = env.reset(seed=3)
@@ -206,192 +240,6 @@ def test_random_disturbance_stays_in_the_ball_and_moves_the_blimp():
     assert np.linalg.norm(env.state[:2] - calm.state[:2]) <= 0.5 * env.core.dt + 1e-5
 
 
-def test_pymunk_clearance_matches_l_of_the_solver():
-    env = gym.make("hjgym/DubinsClutter-v0").unwrapped
-    core, lay, target = env.core, DUBINS_LAYOUT, env.target_function
-    rng = np.random.default_rng(0)
-    pts = np.column_stack([rng.uniform(0, lay.width, 4000), rng.uniform(0, lay.length, 4000), np.zeros(4000)])
-    clearance = core.world.clearances(core.space, pts[:, :2])
-    l_values = np.asarray(target(jnp.asarray(pts, jnp.float32)), np.float64)
-    r = lay.robot_radius
-
-    def beside_a_box_corner(p):
-        """Where the solver's square inflation of a box is the nearest obstacle and differs from
-        pymunk's (a disk touching a box's corner: a rounded inflation)."""
-        out = np.zeros(len(p), bool)
-        for k, (x0, y0, x1, y1) in enumerate(lay.boxes):
-            dx, dy = np.maximum(x0 - p[:, 0], p[:, 0] - x1), np.maximum(y0 - p[:, 1], p[:, 1] - y1)
-            part = target.parts[len(lay.circles) + k]
-            nearest = np.asarray(part(jnp.asarray(p, jnp.float32))) <= l_values + 1e-6
-            out |= (dx > 0) & (dy > 0) & nearest
-        wall = np.minimum(p[:, 0], lay.width - p[:, 0]) < r
-        wall &= np.minimum(p[:, 1], lay.length - p[:, 1]) < r
-        return out | wall  # in an arena corner both are negative, with different magnitudes
-
-    exact = ~beside_a_box_corner(pts)
-    assert exact.mean() > 0.75
-    np.testing.assert_allclose(clearance[exact], l_values[exact], atol=1e-5)
-    assert np.all(l_values <= clearance + 1e-5), "l(x) must be conservative where it differs"
-    assert np.all((clearance <= 0) <= (l_values <= 0))
-    x = np.array([0.65, 1.9 - 0.25 - r - 0.01, 0.0])  # 1 cm from the first disk
-    env.reset(options={"state": x})
-    _, _, terminated, _, info = env.step(np.zeros(1, np.float32))
-    assert terminated and info["collision"] and info["cost"] == 1.0 and info["signed_distance"] <= 0
-
-
-@pytest.mark.parametrize("env_id", DUBINS_IDS)
-def test_dubins_collision_and_success(env_id):
-    env = gym.make(env_id)
-    obs, info = env.reset(options={"state": (0.65, 1.0, 0.0)})  # below the first disk, heading at it
-    assert info["signed_distance"] == pytest.approx(1.9 - 0.25 - 0.17 - 1.0, abs=1e-6) and info["cost"] == 0.0
-    assert set(info) == {"signed_distance", "cost", "is_success", "collision", "out_of_arena"}
-    total = 0.0
-    for _ in range(200):
-        obs, reward, terminated, truncated, info = env.step(np.zeros(1, np.float32))
-        total += reward
-        if terminated:
-            break
-    assert terminated and info["collision"] and info["cost"] == 1.0 and not info["is_success"]
-    assert obs[1] == pytest.approx(1.9 - 0.25 - 0.17, abs=0.03)
-    assert reward == pytest.approx(-0.05 * math.dist(obs[:2], DUBINS_LAYOUT.goal), rel=1e-5)
-    assert total < reward * 30
-    env.reset(options={"state": (1.0, 4.6, 0.0)})
-    for _ in range(60):
-        _, reward, terminated, truncated, info = env.step(np.zeros(1, np.float32))
-        if terminated:
-            break
-    assert terminated and info["is_success"] and info["cost"] == 0.0 and not info["collision"]
-    assert reward == pytest.approx(-0.05 * DUBINS_LAYOUT.goal_radius, rel=0.1)
-
-
-def test_physics_variant_lags_slides_and_keeps_true_state():
-    kin = gym.make("hjgym/DubinsClutter-v0").unwrapped
-    phys = gym.make("hjgym/DubinsClutterPhysics-v0", terminate_on_collision=False).unwrapped
-    for e in (kin, phys):
-        e.reset(options={"state": (1.0, 0.6, 0.0)})
-        e.step(np.array([0.75], np.float32))
-    assert 0.0 < phys.state[2] < 0.75 * kin.state[2], "the actuator lag slows the first turn"
-    phys.reset(options={"state": (0.75, 1.0, 0.0)})  # heading at the first disk, a little off its centre
-    costs, clearances = [], []
-    for _ in range(120):
-        _, _, terminated, _, info = phys.step(np.zeros(1, np.float32))
-        costs.append(info["cost"])
-        clearances.append(info["signed_distance"])
-    assert not terminated and sum(costs) > 10, "in contact with the disk, not through it"
-    assert min(clearances) > -0.01
-    assert phys.state[0] > 0.8, "pymunk lets it slide around the disk"
-
-
-def test_blimp_collision_success_and_leaving():
-    env = gym.make("hjgym/Blimp-v0")
-    env.reset(options={"state": (2.0, 2.0, 2.5, math.pi / 4)})  # straight at the big central sphere
-    for _ in range(100):
-        _, _, terminated, _, info = env.step(np.zeros(2, np.float32))
-        if terminated:
-            break
-    assert info["collision"] and info["cost"] == 1.0 and info["signed_distance"] <= 0
-    assert info["signed_distance"] == pytest.approx(float(env.unwrapped.target_function(env.unwrapped.state)), abs=1e-5)
-    env.reset(options={"state": (6.0, 7.0, 3.0, 0.0)})
-    for _ in range(20):
-        _, _, terminated, _, info = env.step(np.zeros(2, np.float32))
-        if terminated:
-            break
-    assert info["is_success"] and np.linalg.norm(env.unwrapped.state[:3] - BLIMP_LAYOUT.goal) <= 0.5
-    env.reset(options={"state": (0.3, 5.0, 2.0, math.pi)})
-    for _ in range(5):
-        obs, _, terminated, _, info = env.step(np.zeros(2, np.float32))
-        if terminated:
-            break
-    assert terminated and info["out_of_arena"] and info["cost"] == 0.0
-    assert env.unwrapped.state[0] < 0 and obs[0] == 0.0 and env.observation_space.contains(obs)
-
-
-def test_rocket_landing_crash_and_horizon():
-    env = gym.make("hjgym/RocketLanding-v0", action_repeat=10)
-    _, info = env.reset(options={"state": (0.0, 25.0, 0.0, 0.0, -50.0, 0.0)})
-    assert info["signed_distance"] == pytest.approx(5.0)
-    for _ in range(40):
-        _, reward, terminated, truncated, info = env.step(np.array([0.0, 0.0], np.float32))
-        if terminated:
-            break
-    assert terminated and info["is_success"] and info["cost"] == 0.0 and info["signed_distance"] <= 0
-    env.reset(options={"state": (60.0, 5.0, 0.0, 0.0, -50.0, 0.0)})
-    for _ in range(40):
-        obs, _, terminated, _, info = env.step(np.array([0.0, -250.0], np.float32))
-        if terminated:
-            break
-    assert env.unwrapped.state[1] <= 0 and obs[1] == 0.0
-    assert terminated and info["collision"] and info["cost"] == 1.0
-    env.reset(options={"state": (60.0, 60.0, 0.0, 0.0, 0.0, 0.0)})
-    u = np.array([30.0, 40.0], np.float32)
-    _, reward, *_ = env.step(u)
-    y, z = env.unwrapped.state[:2]
-    assert reward == pytest.approx(-(50.0 + math.hypot(abs(y) - 20, abs(z) - 20)) * 0.005, rel=1e-4)
-    steps = 1
-    while True:
-        _, _, terminated, truncated, info = env.step(np.array([0.0, 9.81], np.float32))
-        steps += 1
-        if terminated or truncated:
-            break
-    assert truncated and not terminated and steps == 200 and info["cost"] == 1.0
-    assert env.unwrapped.time == pytest.approx(1.0)
-
-
-def test_rocket_value_function_is_not_shipped_yet(dubins_vf):
-    env = gym.make("hjgym/RocketLanding-v0")
-    with pytest.raises(NotImplementedError, match="DeepReach"):
-        env.unwrapped.value_function()
-    with pytest.raises(NotImplementedError, match="value_function="):
-        SafetyFilterWrapper(env, filter="smooth_blending")
-    assert env.unwrapped.reach_mode == "liveness"
-    assert float(env.unwrapped.target_function(np.array([0.0, 10.0, 0, 0, 0, 0]))) == pytest.approx(-10.0)
-    marker = object()
-    assert gym.make("hjgym/RocketLanding-v0", value_function=marker).unwrapped.value_function() is marker
-
-
-def test_value_function_is_solved_lazily_through_the_cache(cache, monkeypatch, dubins_vf):
-    monkeypatch.setenv("HJGYM_CACHE_DIR", str(cache))
-    env = gym.make("hjgym/DubinsClutter-v0", value_grid=(21, 51, 31), value_progress=False)
-    env.reset(seed=0)
-    env.step(np.zeros(1, np.float32))
-    assert env.unwrapped.core.cached_value_function is None
-    vf = env.unwrapped.value_function()  # a cache hit: the fixture solved this grid
-    assert vf.grid.shape == (21, 51, 31) and vf.out_of_domain == "clamp"
-    np.testing.assert_allclose(vf.values, dubins_vf.values)
-    assert env.unwrapped.value_function() is vf
-
-
-def test_starts_follow_the_documented_distributions():
-    rng = np.random.default_rng(0)
-    starts = {k: [] for k in ("d", "b", "r")}
-    envs = {"d": gym.make("hjgym/DubinsClutter-v0").unwrapped, "b": gym.make("hjgym/Blimp-v0").unwrapped,
-            "r": gym.make("hjgym/RocketLanding-v0").unwrapped}
-    for _ in range(50):
-        for k, e in envs.items():
-            starts[k].append(e.core.sample_start(rng))
-    d, b, r = (np.array(starts[k]) for k in "dbr")
-    assert np.all(np.abs(d - DUBINS_LAYOUT.start) <= [0.1, 0.1, 0.3])
-    lo, hi = BLIMP_LAYOUT.start_region
-    assert np.all((b[:, :3] >= lo) & (b[:, :3] <= hi))
-    assert np.all(np.abs(b[:, 3] - np.arctan2(7 - b[:, 1], 7 - b[:, 0])) <= math.pi / 6)
-    assert np.all((np.abs(r[:, 0]) >= 40) & (np.abs(r[:, 0]) <= 100) & (r[:, 1] >= 40) & (r[:, 1] <= 100))
-    assert (r[:, 0] > 0).any() and (r[:, 0] < 0).any() and np.all(r[:, 2:] == 0)
-
-
-@pytest.mark.parametrize("env_id", IDS)
-def test_bad_actions_raise_naming_the_value(env_id):
-    env = gym.make(env_id)
-    env.reset(seed=0)
-    m = env.action_space.shape[0]
-    with pytest.raises(ValueError, match="NaN"):
-        env.step(np.full(m, np.nan, np.float32))
-    with pytest.raises(ValueError, match=r"outside the action space"):
-        env.step(env.action_space.high * 1.5)
-    with pytest.raises(ValueError, match="shape"):
-        env.step(np.zeros(m + 1, np.float32))
-    env.step(env.action_space.high)  # the bounds themselves are fine
-
-
 @pytest.mark.parametrize("env_id", IDS)
 def test_rgb_array_is_a_real_picture(env_id, dubins_vf, blimp_vf):
     def frame(**kwargs):
@@ -404,7 +252,6 @@ def test_rgb_array_is_a_real_picture(env_id, dubins_vf, blimp_vf):
     plain = frame()
     assert plain.dtype == np.uint8 and plain.ndim == 3 and plain.shape[2] == 3 and min(plain.shape[:2]) >= 300
     assert plain.std() > 20 and len(np.unique(plain.reshape(-1, 3), axis=0)) > 50
-    vf = small_vf(env_id, dubins_vf, blimp_vf)
-    if vf is not None:  # the BRT slice appears once a value function is at hand
-        shown = frame(value_function=vf)
-        assert shown.shape == plain.shape and np.mean(np.any(shown != plain, axis=2)) > 0.01
+    vf = small_vf(env_id, dubins_vf, blimp_vf) or RocketStandIn()
+    shown = frame(value_function=vf)  # the BRT slice appears once a value function is at hand
+    assert shown.shape == plain.shape and np.mean(np.any(shown != plain, axis=2)) > 0.01

@@ -35,6 +35,8 @@ class BlimpCore(Core):
                     violation_penalty=violation_penalty, value_function=value_function)
         self.value_grid, self.value_progress = value_grid, value_progress
         self.disturbance = disturbance
+        if not 0 <= heading_noise <= math.pi:
+            raise ValueError(f"heading_noise must be in [0, pi]; got {heading_noise}")
         self.heading_noise = float(heading_noise)
         self.wind = float(self.dynamics.disturbance_set.radius)
         self._adversarial_step = None

@@ -11,12 +11,18 @@ from hjgym.envs.dubins_world import DubinsScene, DubinsWorld
 from hjgym.envs.single import HJEnv
 from hjgym.envs.vector import HJVectorEnv
 
-__all__ = ["DubinsClutterEnv", "DubinsClutterVectorEnv", "DubinsCore", "dubins_start"]
+__all__ = ["DubinsClutterEnv", "DubinsClutterVectorEnv", "DubinsCore", "dubins_start", "start_noise_of"]
 
 
-def dubins_start(layout, noise, rng: np.random.Generator) -> np.ndarray:
+def start_noise_of(noise) -> np.ndarray:
+    noise = np.broadcast_to(np.asarray(noise, np.float64), (3,)).copy()
+    if not (np.all(np.isfinite(noise)) and np.all(noise >= 0)):
+        raise ValueError(f"start_noise must be >= 0 (m, m, rad); got {noise.tolist()}")
+    return noise
+
+
+def dubins_start(layout, noise: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """``layout.start`` plus noise uniform in [-noise, noise] per component (x, y, phi)."""
-    noise = np.broadcast_to(np.asarray(noise, np.float64), (3,))
     return np.asarray(layout.start, np.float64) + rng.uniform(-noise, noise)
 
 
@@ -37,7 +43,7 @@ class DubinsCore(Core):
                     terminate_on_collision=terminate_on_collision, violation_penalty=violation_penalty,
                     value_function=value_function)
         self.value_grid, self.value_progress = value_grid, value_progress
-        self.start_noise = start_noise
+        self.start_noise = start_noise_of(start_noise)
         self.world = DubinsWorld(lay)
         self.space = self.world.build(owner=self)
         self._scene = None

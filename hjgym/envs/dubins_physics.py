@@ -8,7 +8,7 @@ import numpy as np
 import pymunk
 
 from hjgym.envs.base import Core
-from hjgym.envs.dubins import dubins_start, dubins_summary
+from hjgym.envs.dubins import dubins_start, dubins_summary, start_noise_of
 from hjgym.envs.dubins_world import OBSTACLE_CATEGORY, ROBOT_CATEGORY, DubinsScene, DubinsWorld
 from hjgym.envs.single import HJEnv
 from hjgym.envs.vector import HJVectorEnv
@@ -44,7 +44,7 @@ class DubinsPhysicsCore(Core):
         if np.any(self.sensor_noise < 0) or not np.all(np.isfinite(self.sensor_noise)):
             raise ValueError(f"sensor_noise must be >= 0 (m, m, rad); got {sensor_noise}")
         self.value_grid, self.value_progress = value_grid, value_progress
-        self.start_noise = start_noise
+        self.start_noise = start_noise_of(start_noise)
         self.speed = float(self.dynamics.speed)  # the Dynamics' V drives the wheels
         h = self.dt / self.substeps
         self._turn_keep = math.exp(-h / turn_lag)

@@ -175,3 +175,4 @@ class RocketLandingVectorEnv(HJVectorEnv):
     """N `RocketLandingEnv` in one array call (``gym.make_vec("hjgym/RocketLanding-v0", num_envs=N)``)."""
 
     core_class = RocketCore
+    metadata = {**HJVectorEnv.metadata, "render_fps": 50}
