@@ -20,7 +20,7 @@ from hjgym.dynamics import Blimp4D, ControlAffineDynamics, Dubins3D
 from hjgym.reach import io
 from hjgym.reach.grid.grid import Grid
 from hjgym.reach.grid.solver import Convergence, SolverSettings, evaluate_target, solve
-from hjgym.sets import Complement, Rectangle, Sphere, TargetFunction, Union
+from hjgym.sets import Complement, Offset, Rectangle, Sphere, TargetFunction, Union
 
 __all__ = ["BLIMP_LAYOUT", "brt_slice", "DUBINS_LAYOUT", "PROBLEMS", "BlimpLayout", "DubinsLayout", "ReachProblem",
            "cache_dir", "get_problem", "value_function"]
@@ -50,8 +50,8 @@ class DubinsLayout:
     def obstacle_function(self) -> TargetFunction:
         r = self.robot_radius
         parts = [Sphere((cx, cy), cr + r, dims=(0, 1)) for cx, cy, cr in self.circles]
-        for x0, y0, x1, y1 in self.boxes:
-            parts.append(Rectangle((x0 - r, y0 - r), (x1 + r, y1 + r), dims=(0, 1)))
+        for x0, y0, x1, y1 in self.boxes:  # the box's Euclidean distance minus r: rounded corners
+            parts.append(Offset(Rectangle((x0, y0), (x1, y1), dims=(0, 1)), r))
         inner = Rectangle((r, r), (self.width - r, self.length - r), dims=(0, 1))
         parts.append(Complement(inner))  # the walls: negative once the robot touches one
         return Union(*parts)

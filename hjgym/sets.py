@@ -23,6 +23,7 @@ __all__ = [
     "Complement",
     "InputSet",
     "Intersection",
+    "Offset",
     "Rectangle",
     "Sphere",
     "TargetFunction",
@@ -217,6 +218,17 @@ class Rectangle(TargetFunction):
             return inside
         outside = jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1)
         return jnp.where(inside > 0, outside, inside)
+
+
+class Offset(TargetFunction):
+    """``l = l_part - margin``: the part inflated by ``margin`` (exactly, for a signed distance:
+    a box inflated by a disk's radius gets rounded corners)."""
+
+    part: TargetFunction
+    margin: jnp.ndarray = eqx.field(converter=_scalar)
+
+    def __call__(self, x):
+        return self.part(x) - self.margin
 
 
 class Union(TargetFunction):

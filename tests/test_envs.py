@@ -59,16 +59,6 @@ class RocketStandIn(ValueFunction):
         return 6
 
 
-class _WithoutTiming(gym.Wrapper):
-    """Drops the wall-clock ``solve_time_s`` from the filter's report: Gymnasium's checker
-    compares the infos of two identical steps exactly, and a timing never repeats."""
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        info["safety_filter"] = {k: v for k, v in info["safety_filter"].items() if k != "solve_time_s"}
-        return obs, reward, terminated, truncated, info
-
-
 def checked(fn, *args, **kwargs):
     """Run a checker; fail on any warning except the advice to normalise Box actions to [-1, 1]
     (the actions are physical units, as the paper states them) and to check unwrapped envs."""
@@ -107,10 +97,8 @@ def test_checkers_under_the_filter_wrapper(env_id, dubins_vf, blimp_vf):
     # the rocket has no value function yet: "none" needs none ("cbf" is safety-only)
     flt = dict(filter="none") if vf is None else dict(filter="smooth_blending", gamma=2.0)
     kwargs = {} if vf is None else {"value_function": vf}
-    # render and close checks re-make the env from env.spec, which SafetyFilterWrapper (not a
-    # RecordConstructorArgs) does not support; the bare checks above cover both
-    checked(check_env, _WithoutTiming(SafetyFilterWrapper(gym.make(env_id, **kwargs), **flt)), skip_render_check=True,
-            skip_close_check=True)
+    # report_time=False: the checker compares the infos of two identical steps exactly
+    checked(check_env, SafetyFilterWrapper(gym.make(env_id, **kwargs), report_time=False, **flt))
     checked(sb3_check_env, SafetyFilterWrapper(gym.make(env_id, **kwargs), **flt))
 
 

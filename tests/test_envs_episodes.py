@@ -41,24 +41,14 @@ def test_pymunk_clearance_matches_l_of_the_solver():
     l_values = np.asarray(target(jnp.asarray(pts, jnp.float32)), np.float64)
     r = lay.robot_radius
 
-    def beside_a_box_corner(p):
-        """Where the solver's square inflation of a box is the nearest obstacle and differs from
-        pymunk's (a disk touching a box's corner: a rounded inflation)."""
-        out = np.zeros(len(p), bool)
-        for k, (x0, y0, x1, y1) in enumerate(lay.boxes):
-            dx, dy = np.maximum(x0 - p[:, 0], p[:, 0] - x1), np.maximum(y0 - p[:, 1], p[:, 1] - y1)
-            part = target.parts[len(lay.circles) + k]
-            nearest = np.asarray(part(jnp.asarray(p, jnp.float32))) <= l_values + 1e-6
-            out |= (dx > 0) & (dy > 0) & nearest
-        wall = np.minimum(p[:, 0], lay.width - p[:, 0]) < r
-        wall &= np.minimum(p[:, 1], lay.length - p[:, 1]) < r
-        return out | wall  # in an arena corner both are negative, with different magnitudes
-
-    exact = ~beside_a_box_corner(pts)
-    assert exact.mean() > 0.75
-    np.testing.assert_allclose(clearance[exact], l_values[exact], atol=1e-5)
-    assert np.all(l_values <= clearance + 1e-5), "l(x) must be conservative where it differs"
-    assert np.all((clearance <= 0) <= (l_values <= 0))
+    # l(x) inflates every obstacle by the robot's radius exactly (a box gets rounded corners), so it
+    # equals pymunk's clearance everywhere but in the arena's corners, where both are negative
+    # (inside a wall) with different magnitudes.
+    corner = np.minimum(pts[:, 0], lay.width - pts[:, 0]) < r
+    corner &= np.minimum(pts[:, 1], lay.length - pts[:, 1]) < r
+    assert corner.mean() < 0.05
+    np.testing.assert_allclose(clearance[~corner], l_values[~corner], atol=1e-5)
+    assert np.all((clearance <= 0) == (l_values <= 0))
     x = np.array([0.65, 1.9 - 0.25 - r - 0.01, 0.0])  # 1 cm from the first disk
     env.reset(options={"state": x})
     _, _, terminated, _, info = env.step(np.zeros(1, np.float32))

@@ -29,7 +29,7 @@ still calls about 1-2 % of feasible problems infeasible. The duality gap is quad
 error where a bound is weakly active (u0 on a bound, zero multiplier), so a gap of 1e-10 still
 leaves errors of ~1e-5 in u: `PROXQP_SETTINGS` (the default for ``solver="proxqp"``) checks the
 gap at 1e-14 absolute, starts from no initial guess and solves the closest feasible problem
-instead of stopping at a (possibly spurious) infeasibility verdict (capped at 1000 iterations,
+instead of stopping at a (possibly spurious) infeasibility verdict (capped at 200 iterations,
 which is where a truly infeasible problem ends); the KKT check then decides feasibility. On
 well-posed problems it then agrees with an exact solver to ~2e-8; on degenerate ones (a feasible
 set without interior, zero-width box sides) it can still run to its iteration limit and fail the
@@ -67,9 +67,10 @@ PROXQP_SETTINGS = {
     "eps_duality_gap_abs": 1e-14,
     "eps_duality_gap_rel": 0.0,
     "primal_infeasibility_solving": True,
-    # solving "the closest feasible problem" of a truly infeasible one runs to the iteration limit:
-    # 10000 outer iterations (~1.5 s) by default, ~3 ms at 1000; feasible ones take ~10-20
-    "max_iter": 1000,
+    # solving "the closest feasible problem" of a truly infeasible one runs to the iteration limit
+    # (10000 outer iterations by default: 1-2 s, with the tolerances above); feasible ones take
+    # ~10-20, and 200 loses none of them (100 starts to: errors of 3e-6)
+    "max_iter": 200,
 }
 
 #: DAQP (an exact active-set method) with its feasibility and optimality tolerances tightened from 1e-6

@@ -68,7 +68,7 @@ def _host_info(info) -> dict[str, Any]:
         constraint=info.constraint))
 
 
-class SafetyFilterWrapper(gym.Wrapper):
+class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Filter every action of a policy through a safety or liveness filter.
 
     Args:
@@ -81,6 +81,9 @@ class SafetyFilterWrapper(gym.Wrapper):
             provides (see `hjgym.wrappers.protocol`).
         clip_actions: clip out-of-bounds nominal actions (reported as ``nominal_clipped``) instead
             of raising.
+        report_time: write the filter's wall-clock time into ``info`` (``solve_time_s``); with
+            False it is None, so that two identical steps give identical infos (Gymnasium's
+            ``check_env`` compares them).
 
     Each step writes ``info["safety_filter"]``: ``nominal_action``, ``action`` (applied), ``value``,
     ``intervened``, ``branch``, ``fallback``, ``nominal_clipped``, ``solve_time_s``.
@@ -88,8 +91,14 @@ class SafetyFilterWrapper(gym.Wrapper):
 
     def __init__(self, env: gym.Env, filter: str | Filter = "smooth_blending", *, gamma=None, epsilon=None,
                  gain=None, order=None, equality=None, value_function=None, dynamics=None, mode=None, target=None,
-                 state_fn=None, time_fn=None, clip_actions: bool = False, action_tolerance: float = 1e-6):
-        super().__init__(env)
+                 state_fn=None, time_fn=None, clip_actions: bool = False, action_tolerance: float = 1e-6,
+                 report_time: bool = True):
+        gym.utils.RecordConstructorArgs.__init__(
+            self, filter=filter, gamma=gamma, epsilon=epsilon, gain=gain, order=order, equality=equality,
+            value_function=value_function, dynamics=dynamics, mode=mode, target=target, state_fn=state_fn,
+            time_fn=time_fn, clip_actions=clip_actions, action_tolerance=action_tolerance, report_time=report_time)
+        gym.Wrapper.__init__(self, env)
+        self.report_time = report_time
         if not isinstance(env.action_space, gym.spaces.Box):
             raise ValueError(f"SafetyFilterWrapper needs a Box action space; got {env.action_space}")
         needs_vf = not (isinstance(filter, Filter) or filter in ("cbf", "none"))
@@ -125,12 +134,12 @@ class SafetyFilterWrapper(gym.Wrapper):
             "branch": BRANCHES[int(host["branch"])],
             "fallback": bool(host["fallback"]),
             "nominal_clipped": clipped,
-            "solve_time_s": elapsed,
+            "solve_time_s": elapsed if self.report_time else None,
         }
         return obs, reward, terminated, truncated, env_info
 
 
-class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
+class VectorSafetyFilterWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstructorArgs):
     """The filter for all sub-environments of a vector environment, in one batched call.
 
     States come from ``states_fn(vector_env) -> (num_envs, n)`` if given, else from the vector
@@ -142,8 +151,13 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
     def __init__(self, env: gym.vector.VectorEnv, filter: str | Filter = "smooth_blending", *, gamma=None,
                  epsilon=None, gain=None, order=None, equality=None, value_function=None, dynamics=None, mode=None,
                  target=None, states_fn=None, times_fn=None, clip_actions: bool = False,
-                 action_tolerance: float = 1e-6):
-        super().__init__(env)
+                 action_tolerance: float = 1e-6, report_time: bool = True):
+        gym.utils.RecordConstructorArgs.__init__(
+            self, filter=filter, gamma=gamma, epsilon=epsilon, gain=gain, order=order, equality=equality,
+            value_function=value_function, dynamics=dynamics, mode=mode, target=target, states_fn=states_fn,
+            times_fn=times_fn, clip_actions=clip_actions, action_tolerance=action_tolerance, report_time=report_time)
+        gym.vector.VectorWrapper.__init__(self, env)
+        self.report_time = report_time
         space = env.single_action_space
         if not isinstance(space, gym.spaces.Box):
             raise ValueError(f"VectorSafetyFilterWrapper needs a Box action space; got {space}")
@@ -183,7 +197,7 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
             "branch": np.array([BRANCHES[int(b)] for b in host["branch"]]),
             "fallback": host["fallback"],
             "nominal_clipped": row_clipped,
-            "solve_time_s": elapsed,
+            "solve_time_s": elapsed if self.report_time else None,
         }
         return obs, rewards, terminations, truncations, infos
 
