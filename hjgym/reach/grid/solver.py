@@ -301,8 +301,8 @@ def solve(
                 abs(b / convergence.window - round(b / convergence.window)) < 1e-6 or b == horizon)
             if is_check:
                 # compare the grid part only: the lanes past the last axis' end are scratch
-                last_change = float(max_abs_difference(
-                    w[..., :n_last], reference[..., :n_last], jnp.float32(np.inf if convergence.band is None else convergence.band)))
+                band = jnp.float32(np.inf if convergence.band is None else convergence.band)
+                last_change = float(max_abs_difference(w[..., :n_last], reference[..., :n_last], band))
                 reference = w
             if bar is not None:
                 bar.update(tau - bar.n)
