@@ -2,20 +2,25 @@
 
 References, all in float64 on the same float32-rounded inputs:
 
-* box: DAQP through qpsolvers (when installed; tolerances 1e-12, `hjgym.filters.qp.DAQP_SETTINGS`),
-  ProxQP through qpsolvers with the settings of `hjgym.filters.qp.PROXQP_SETTINGS`, and an
-  independent bisection on the 1-D dual
-  g(lambda) = a . P_U(u0 - lambda a) - c (nonincreasing), 200 halvings;
-* ball: the same bisection (the closed form of `project_ball` is not used as its own reference).
+* box: an independent bisection on the 1-D dual g(lambda) = a . clip(u0 - lambda a) - c
+  (nonincreasing; 200 halvings), DAQP through qpsolvers (when installed; tolerances 1e-10,
+  `hjgym.filters.qp.DAQP_SETTINGS`; checked against the bisection to 1e-8) and ProxQP through
+  qpsolvers with `hjgym.filters.qp.default_solver_options("proxqp")` (on problems with a Slater
+  point and no zero-width box side: on degenerate sets it can hit its iteration limit);
+* ball: the same bisection with the ball's projection (the closed form of `project_ball` is not
+  used as its own reference).
 
-Tolerance. The exact solver computes in float32, so its error is about eps32 times the size of
-the quantities it combines, which is |u0|, the bounds and |lambda| |a| (u = clip(u0 - lambda a)):
-we compare ``|u - u_ref| <= 1e-6 * (1 + max|u0| + max|bound| + |lambda_ref| max|a|)``. For the
-magnitudes drawn here (values up to 3) that is about 1e-5 on well-conditioned problems; a large
-|lambda| (a tiny component of a carrying the constraint) loosens it in proportion, as float32
-rounding does. Constraint checks use 1e-5 times the same scale. Problems within 1e-4 (relative)
-of the feasibility boundary are skipped for the feasibility verdict (the two sides may round
-differently), except the exactly tight ones that are built on purpose.
+Tolerances. The exact solver computes in float32. Its u = clip(u0 - lambda a) is compared to the
+references within ``1e-6 * (1 + max|u0| + max|bound| + |lambda| max|a|)``: about 1e-6 times the
+magnitudes it combines, 1e-6 being ~10 float32 ulps. That is 5e-6 for the magnitudes drawn here
+(values up to 3; agreement is usually ~1e-7). A band then allows for the float32 rounding of
+the constraint itself (a shift of c by 4 ulps of its terms). The box projection is monotone in
+c, so the exact answer must lie between the references for c -/+ that shift. Ill-conditioned
+problems, where a component of a of ~1e-3 carries the constraint, get the forward error that
+this rounding really causes and no more. Constraint checks use 1e-5 times the same scale. The
+feasibility verdict is skipped within 1e-7..1e-4 (relative) of the boundary, where the two
+sides may round differently. Exactly tight problems (c at an end of the range of a . u) are
+built on purpose and checked. Subnormal floats are not drawn: XLA on CPU flushes them to zero.
 """
 
 from __future__ import annotations
