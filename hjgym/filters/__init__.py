@@ -14,6 +14,7 @@ from hjgym.filters.filters import (
     SmoothLeastRestrictive,
 )
 from hjgym.filters.projection import ProjectionResult, project_ball, project_box, solve_projection
+from hjgym.filters.qp import QPProjectionResult, qp_project
 
 __all__ = [
     "BRANCHES",
@@ -24,12 +25,14 @@ __all__ = [
     "LeastRestrictive",
     "NoFilter",
     "ProjectionResult",
+    "QPProjectionResult",
     "ReachabilityController",
     "SmoothBlending",
     "SmoothLeastRestrictive",
     "make_filter",
     "project_ball",
     "project_box",
+    "qp_project",
     "solve_projection",
 ]
 

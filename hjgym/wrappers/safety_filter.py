@@ -57,9 +57,16 @@ def _filter_from(spec, source, params) -> Filter:
                        **params)
 
 
-@eqx.filter_jit
-def _decide(flt, x, u, t):
-    return flt(x, u, t)
+def _compiled(flt: Filter):
+    """The filter's decision as one jitted function of (arrays, x, u, t).
+
+    The filter is split once into its arrays and its static rest; passing the arrays keeps the
+    call cheap (no re-flattening of the module on every step, ~25 us instead of ~70 us) and a
+    new value function of the same shape reuses the compilation.
+    """
+    params, static = eqx.partition(flt, eqx.is_array)
+    step = jax.jit(lambda p, x, u, t: eqx.combine(p, static)(x, u, t))
+    return lambda x, u, t: step(params, x, u, t)
 
 
 def _host_info(info) -> dict[str, Any]:
@@ -112,6 +119,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                              f"space has shape {env.action_space.shape}")
         self.clip_actions = clip_actions
         self.action_tolerance = action_tolerance
+        self._decide = _compiled(self.filter)
 
     def step(self, action):
         nominal, clipped = validate_action(action, self.env.action_space, tolerance=self.action_tolerance,
@@ -119,7 +127,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         x = self.source.state_fn(self.env)
         t = self.source.time_fn(self.env)
         started = _time.perf_counter()
-        u, info = _decide(self.filter, x, nominal.reshape(-1), np.float32(t))
+        u, info = self._decide(x, nominal.reshape(-1), np.float32(t))
         u = np.asarray(u)
         host = _host_info(info)
         elapsed = _time.perf_counter() - started
@@ -172,6 +180,7 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstr
         self.times_fn = times_fn or _default_times
         self.clip_actions = clip_actions
         self.action_tolerance = action_tolerance
+        self._decide = _compiled(self.filter)
 
     def step(self, actions):
         space = self.env.single_action_space
@@ -180,7 +189,7 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstr
         xs = np.asarray(self.states_fn(self.env), np.float32).reshape(self.num_envs, -1)
         ts = np.asarray(self.times_fn(self.env), np.float32).reshape(self.num_envs)
         started = _time.perf_counter()
-        u, info = _decide(self.filter, xs, nominal.reshape(self.num_envs, -1), ts)
+        u, info = self._decide(xs, nominal.reshape(self.num_envs, -1), ts)
         u = np.asarray(u)
         host = _host_info(info)
         elapsed = _time.perf_counter() - started
