@@ -1,0 +1,67 @@
+"""Nominal controllers behind one protocol: sampling MPC (MPPI) and shooting MPC in JAX, and
+stable-baselines3 agents, trained under a safety filter with ``hjgym train``.
+
+Anything with ``__call__(obs) -> action`` (and optionally ``reset(seed)``) is a `Controller`;
+`SB3Controller` adapts any model with ``predict``. ``make_controller(name, env)`` builds one by
+name and ``default_nominal(env)`` gives each environment's paper nominal. The submodules load on
+first use: ``import hjgym.baselines`` imports neither JAX, torch nor stable-baselines3.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+__all__ = [
+    "AGENTS_DIR",
+    "COSTS",
+    "CONTROLLERS",
+    "MPPI",
+    "NOMINALS",
+    "Controller",
+    "Cost",
+    "FunctionController",
+    "GoalDistance",
+    "MPPIConfig",
+    "RandomController",
+    "RocketLandingCost",
+    "SB3Controller",
+    "SafetyRecorder",
+    "ShootingConfig",
+    "ShootingMPC",
+    "TrainConfig",
+    "ZeroController",
+    "as_controller",
+    "default_nominal",
+    "evaluate_policy",
+    "load_agent",
+    "make_controller",
+    "make_cost",
+    "make_training_env",
+    "mppi_update",
+    "reset_controller",
+    "shipped_agents",
+    "shooting_update",
+    "train",
+]
+
+_MODULES = {
+    "protocol": ("Controller", "FunctionController", "RandomController", "SB3Controller", "ZeroController",
+                 "as_controller", "reset_controller"),
+    "costs": ("COSTS", "Cost", "GoalDistance", "RocketLandingCost", "make_cost"),
+    "mppi": ("MPPI", "MPPIConfig", "mppi_update"),
+    "shooting": ("ShootingConfig", "ShootingMPC", "shooting_update"),
+    "factory": ("CONTROLLERS", "NOMINALS", "default_nominal", "make_controller"),
+    "sb3": ("AGENTS_DIR", "load_agent", "shipped_agents"),
+    "training": ("SafetyRecorder", "TrainConfig", "evaluate_policy", "make_training_env", "train"),
+}
+_WHERE = {name: module for module, names in _MODULES.items() for name in names}
+
+
+def __getattr__(name: str):
+    if name in _WHERE:
+        return getattr(importlib.import_module(f"hjgym.baselines.{_WHERE[name]}"), name)
+    raise AttributeError(f"module 'hjgym.baselines' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(__all__)

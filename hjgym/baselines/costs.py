@@ -1,0 +1,109 @@
+"""MPC costs: small pure functions of (x, u), as equinox modules, with named presets.
+
+A cost has ``stage(x, u)`` -- charged at every planning step, at the state x reached by applying
+u (the convention of the environments' rewards) -- and ``terminal(x)`` at the end of the horizon.
+The presets are the paper's nominal objectives. None of them knows about obstacles or the
+liveness deadline, on purpose: the nominal controller ignores them, so the filter has work to do.
+
+* ``rocket_landing`` -- the paper's MPC cost for the rocket (eq. ``mpc_cost_liveness``):
+  ||(u_y, u_z)|| + sqrt((|y| - 20)^2 + (|z| - 20)^2) per step.
+* ``blimp_goal`` -- the distance from (x, y, z) to the blimp's goal (7, 7, 3) (section V).
+* ``dubins_goal`` -- the distance from (x, y) to the Turtlebot's goal (1, 5) (section VI), with a
+  terminal weight and a small turn-rate penalty for a smooth plan.
+* ``goal_distance`` -- the same for any goal and state components (``goal=``, ``dims=``).
+
+``make_cost(name, **params)`` builds one and rejects unknown names and parameters.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+
+__all__ = ["COSTS", "Cost", "GoalDistance", "RocketLandingCost", "make_cost"]
+
+
+def _f32(v):
+    return jnp.asarray(v, jnp.float32)
+
+
+class Cost(eqx.Module):
+    """Abstract MPC cost: ``stage(x, u)`` per step and ``terminal(x)`` at the horizon (scalars)."""
+
+    def stage(self, x, u) -> jnp.ndarray:
+        raise NotImplementedError
+
+    def terminal(self, x) -> jnp.ndarray:
+        return jnp.zeros((), jnp.float32)
+
+
+class RocketLandingCost(Cost):
+    """The paper's rocket MPC cost (eq. ``mpc_cost_liveness``), per step:
+    ``control_weight * ||u|| + distance_weight * sqrt((|y| - pad_y)^2 + (|z| - pad_z)^2)``."""
+
+    pad: jnp.ndarray = eqx.field(default=(20.0, 20.0), converter=_f32)
+    control_weight: jnp.ndarray = eqx.field(default=1.0, converter=_f32)
+    distance_weight: jnp.ndarray = eqx.field(default=1.0, converter=_f32)
+
+    def distance(self, x):
+        return jnp.sqrt((jnp.abs(x[0]) - self.pad[0]) ** 2 + (jnp.abs(x[1]) - self.pad[1]) ** 2)
+
+    def stage(self, x, u):
+        return self.control_weight * jnp.sqrt(jnp.sum(u * u) + 1e-12) + self.distance_weight * self.distance(x)
+
+
+class GoalDistance(Cost):
+    """``weight * ||x[dims] - goal|| + control_weight * ||u||^2`` per step and
+    ``terminal_weight * ||x[dims] - goal||`` at the horizon."""
+
+    goal: jnp.ndarray = eqx.field(converter=_f32)
+    dims: tuple[int, ...] = eqx.field(static=True)
+    weight: jnp.ndarray = eqx.field(default=1.0, converter=_f32)
+    terminal_weight: jnp.ndarray = eqx.field(default=0.0, converter=_f32)
+    control_weight: jnp.ndarray = eqx.field(default=0.0, converter=_f32)
+
+    def __check_init__(self):
+        if self.goal.shape != (len(self.dims),):
+            raise ValueError(f"goal {self.goal.tolist()} must have one entry per dim in {self.dims}")
+
+    def distance(self, x):
+        d = x[jnp.array(self.dims)] - self.goal
+        return jnp.sqrt(jnp.sum(d * d) + 1e-12)
+
+    def stage(self, x, u):
+        return self.weight * self.distance(x) + self.control_weight * jnp.sum(u * u)
+
+    def terminal(self, x):
+        return self.terminal_weight * self.distance(x)
+
+
+def _blimp_goal(**params) -> GoalDistance:
+    from hjgym.problems import BLIMP_LAYOUT
+
+    return GoalDistance(**{"goal": BLIMP_LAYOUT.goal, "dims": (0, 1, 2), **params})
+
+
+def _dubins_goal(**params) -> GoalDistance:
+    from hjgym.problems import DUBINS_LAYOUT
+
+    defaults = {"goal": DUBINS_LAYOUT.goal, "dims": (0, 1), "terminal_weight": 5.0, "control_weight": 0.01}
+    return GoalDistance(**{**defaults, **params})
+
+
+#: preset name -> builder(**params)
+COSTS = {
+    "rocket_landing": RocketLandingCost,
+    "blimp_goal": _blimp_goal,
+    "dubins_goal": _dubins_goal,
+    "goal_distance": GoalDistance,
+}
+
+
+def make_cost(name: str, **params) -> Cost:
+    """The cost preset ``name`` (see the module docstring) with ``params`` overriding its defaults."""
+    if name not in COSTS:
+        raise ValueError(f"unknown cost {name!r}; expected one of {sorted(COSTS)}")
+    try:
+        return COSTS[name](**params)
+    except TypeError as exc:
+        raise ValueError(f"cost {name!r}: {exc}") from None

@@ -1,0 +1,88 @@
+"""What every MPC here shares: integrators of a Dynamics object, rollout costs, plan shifting.
+
+Planning uses the controller's nominal model -- the environment's own Dynamics object with the
+disturbance at zero -- integrated with a named scheme (``euler``, the paper's rocket MPC, or
+``rk4``, the environments' integrator) over ``substeps`` sub-steps per planning step, holding the
+control (zero-order hold, as the environments do).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jax import lax
+
+__all__ = ["INTEGRATORS", "control_centre", "control_half_range", "make_integrator", "rollout_cost", "rollout_states",
+           "shift_plan"]
+
+
+def euler(dynamics, x, u, h):
+    """One explicit Euler step of ``h`` seconds."""
+    return x + h * dynamics(x, u)
+
+
+def rk4(dynamics, x, u, h):
+    """One classical Runge-Kutta step of ``h`` seconds (u held)."""
+    k1 = dynamics(x, u)
+    k2 = dynamics(x + (0.5 * h) * k1, u)
+    k3 = dynamics(x + (0.5 * h) * k2, u)
+    k4 = dynamics(x + h * k3, u)
+    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+INTEGRATORS = {"euler": euler, "rk4": rk4}
+
+
+def make_integrator(name: str, dt: float, substeps: int = 1):
+    """``step(dynamics, x, u) -> x'`` over ``dt`` seconds in ``substeps`` steps of scheme ``name``."""
+    if name not in INTEGRATORS:
+        raise ValueError(f"unknown integrator {name!r}; expected one of {sorted(INTEGRATORS)}")
+    if int(substeps) != substeps or substeps < 1:
+        raise ValueError(f"substeps must be a positive integer; got {substeps}")
+    scheme, h, n = INTEGRATORS[name], float(dt) / int(substeps), int(substeps)
+
+    def step(dynamics, x, u):
+        if n == 1:
+            return scheme(dynamics, x, u, h)
+        return lax.fori_loop(0, n, lambda _, y: scheme(dynamics, y, u, h), x)
+
+    return step
+
+
+def rollout_states(dynamics, step, x0, plan):
+    """The states (H, n) after each of the H controls of ``plan`` (H, m), from ``x0``."""
+
+    def body(x, u):
+        x1 = step(dynamics, x, u)
+        return x1, x1
+
+    return lax.scan(body, x0, plan)[1]
+
+
+def rollout_cost(dynamics, cost, step, x0, plan):
+    """Sum over the plan of ``cost.stage(x_{i+1}, u_i)`` plus ``cost.terminal(x_H)``."""
+
+    def body(x, u):
+        x1 = step(dynamics, x, u)
+        return x1, cost.stage(x1, u)
+
+    x_end, stages = lax.scan(body, x0, plan)
+    return jnp.sum(stages) + cost.terminal(x_end)
+
+
+def shift_plan(plan):
+    """The receding-horizon warm start: drop the executed first control, repeat the last one."""
+    return jnp.concatenate([plan[1:], plan[-1:]], axis=0)
+
+
+def control_centre(control_set) -> jnp.ndarray:
+    """The centre of the control set (its support's maximiser for a zero direction)."""
+    return jnp.asarray(control_set.argmax(jnp.zeros(control_set.dim, jnp.float32)), jnp.float32)
+
+
+def control_half_range(control_set) -> jnp.ndarray:
+    """Per component, half the width of the control set (the unit of sampling noise and steps)."""
+    if hasattr(control_set, "lo") and hasattr(control_set, "hi"):
+        return (jnp.asarray(control_set.hi) - jnp.asarray(control_set.lo)) / 2
+    if hasattr(control_set, "radius"):
+        return jnp.full((control_set.dim,), control_set.radius, jnp.float32)
+    return jnp.asarray(control_set.max_magnitudes(), jnp.float32)
