@@ -94,6 +94,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache-dir", default=None, help="cache folder (default: $HJGYM_CACHE_DIR or the user cache)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_solve)
+
+    from hjgym.baselines.cli_train import add_train_parser  # argparse only: torch and SB3 load on use
+
+    add_train_parser(sub)
     return parser
 
 

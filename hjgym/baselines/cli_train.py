@@ -1,0 +1,107 @@
+"""``hjgym train``: a stable-baselines3 agent trained under a safety filter (see `hjgym.baselines.training`).
+
+Kept apart from ``hjgym/cli.py`` so that parsing the command line loads neither torch nor
+stable-baselines3; they load when the command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+
+__all__ = ["add_train_parser"]
+
+
+def _json_dict(text: str) -> dict:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"expected a JSON object like '{{\"seed\": 1}}'; {exc}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object; got {text!r}")
+    return value
+
+
+def _grid(text: str) -> tuple[int, ...]:
+    try:
+        shape = tuple(int(s) for s in text.lower().replace("x", ",").split(",") if s.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"grid must be integers like 41,101,61; got {text!r}") from None
+    if not shape or any(s < 3 for s in shape):
+        raise argparse.ArgumentTypeError(f"grid needs >= 3 nodes per dimension; got {text!r}")
+    return shape
+
+
+def _canonical_command(args, out: str) -> str:
+    """The command line that reproduces this run (every option that differs from its default)."""
+    parts = ["hjgym", "train", args.env]
+    for flag, value, default in (("--algo", args.algo, "ppo"), ("--filter", args.filter, "none"),
+                                 ("--gamma", args.gamma, None), ("--epsilon", args.epsilon, None),
+                                 ("--steps", args.steps, None), ("--seed", args.seed, None),
+                                 ("--n-envs", args.n_envs, 4), ("--eval-episodes", args.eval_episodes, 10),
+                                 ("--threads", args.threads, 1), ("--out", out, None)):
+        if value != default or flag in ("--steps", "--seed"):
+            parts += [flag, str(value)]
+    if args.value_grid is not None:
+        parts += ["--value-grid", ",".join(map(str, args.value_grid))]
+    for flag, value in (("--env-kwargs", args.env_kwargs), ("--algo-kwargs", args.algo_kwargs)):
+        if value:
+            parts += [flag, json.dumps(value, separators=(",", ":"))]
+    return " ".join(shlex.quote(p) for p in parts)
+
+
+def _cmd_train(args) -> int:
+    from hjgym.baselines.training import TrainConfig, resolve_env_id, train
+
+    try:
+        config = TrainConfig(env_id=args.env, algo=args.algo, filter=args.filter, gamma=args.gamma,
+                             epsilon=args.epsilon, steps=args.steps, seed=args.seed, n_envs=args.n_envs,
+                             env_kwargs=args.env_kwargs, value_grid=args.value_grid, algo_kwargs=args.algo_kwargs,
+                             eval_episodes=args.eval_episodes, threads=args.threads)
+    except ValueError as exc:
+        print(f"hjgym train: {exc}", file=sys.stderr)
+        return 2
+    short = resolve_env_id(args.env).split("/")[-1].split("-")[0].lower()
+    out = args.out or f"runs/{short}-{config.algo}-{config.filter}-s{config.seed}"
+    command = _canonical_command(args, out)
+    print(f"training {config.algo} on {config.env_id} under filter {config.filter!r} for {config.steps:,} steps "
+          f"(seed {config.seed}, {config.n_envs} envs) -> {out}")
+    result = train(config, out, progress=not args.quiet, command=command)
+    s = result.summary
+    t = s["training"]
+    print(f"done in {s['wall_time_s']:.1f} s: {t['episodes']} episodes, {t['violations']:g} violations, "
+          f"{t['interventions']} interventions during training")
+    for name, ev in s["evaluation"].items():
+        print(f"final policy, {name} ({ev['episodes']} episodes): return {ev['mean_return']:.2f} "
+              f"+- {ev['std_return']:.2f}, violation rate {ev['violation_rate']:.2f}, "
+              f"success rate {ev['success_rate']:.2f}")
+    print(f"saved {out}/model.zip, config.json, episodes.csv")
+    return 0
+
+
+def add_train_parser(sub) -> None:
+    """Add the ``train`` subcommand to ``hjgym``'s subparsers."""
+    p = sub.add_parser("train", help="train a stable-baselines3 agent (PPO or SAC), optionally under a safety filter",
+                       description="Train a stable-baselines3 agent inside SafetyFilterWrapper. The agent learns "
+                                   "from the action it proposed; the filter is part of its environment. Violations "
+                                   "(info['cost']) and interventions are recorded per episode.")
+    p.add_argument("env", help="an hjgym id (hjgym/DubinsClutter-v0) or dubins, dubins_physics, blimp, rocket")
+    p.add_argument("--algo", choices=["ppo", "sac"], default="ppo")
+    p.add_argument("--filter", default="none",
+                   help="none, least_restrictive (lr), smooth_least_restrictive (slr), smooth_blending (sb), "
+                        "cbf or reach")
+    p.add_argument("--gamma", type=float, default=None, help="smooth blending's gamma")
+    p.add_argument("--epsilon", type=float, default=None, help="the filter's switching margin epsilon")
+    p.add_argument("--steps", type=int, default=50_000, help="environment steps (all envs together)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--n-envs", type=int, default=4, help="environments in SB3's DummyVecEnv")
+    p.add_argument("--value-grid", type=_grid, default=None, help="grid of the filter's value function, e.g. 41,101,61")
+    p.add_argument("--env-kwargs", type=_json_dict, default={}, help="JSON keyword arguments for gym.make")
+    p.add_argument("--algo-kwargs", type=_json_dict, default={}, help="JSON hyperparameters for the SB3 algorithm")
+    p.add_argument("--eval-episodes", type=int, default=10, help="episodes to evaluate the final policy on")
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--out", default=None, help="output folder (default runs/<env>-<algo>-<filter>-s<seed>)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_train)
