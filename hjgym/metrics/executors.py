@@ -72,6 +72,13 @@ class RayExecutor(Executor):
 
         if ray.is_initialized():
             return
+        import warnings
+
+        with warnings.catch_warnings():  # Ray starts its processes by fork + exec, which JAX warns about
+            warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+            self._start(ray)
+
+    def _start(self, ray):
         env_vars = {}
         if os.environ.get("HJGYM_CACHE_DIR"):
             env_vars["HJGYM_CACHE_DIR"] = os.environ["HJGYM_CACHE_DIR"]
