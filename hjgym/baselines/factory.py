@@ -3,8 +3,9 @@
 ``make_controller(name, env, **kw)`` builds a controller for a (single) environment; the MPCs
 plan with the environment's own Dynamics object (``env.unwrapped.dynamics``) at its step
 ``env.unwrapped.dt`` and take the action bounds from its control set. The per-environment
-presets (`NOMINALS`) are data: the paper's nominal controller of each system, ignoring the
-obstacles (or the landing deadline) on purpose.
+presets (`NOMINALS`, `MPPI_PRESETS`, `SHOOTING_PRESETS`; keyword arguments override them) are
+data: the paper's nominal controller of each system, ignoring the obstacles (or the landing
+deadline) on purpose.
 
 =================================  ================================================================
 ``"mpc"``                          the environment's default nominal controller (`NOMINALS`)
@@ -22,23 +23,37 @@ from hjgym.baselines.mppi import MPPI, MPPIConfig
 from hjgym.baselines.protocol import RandomController, ZeroController
 from hjgym.baselines.shooting import ShootingConfig, ShootingMPC
 
-__all__ = ["CONTROLLERS", "NOMINALS", "default_nominal", "env_id_of", "make_controller"]
+__all__ = ["CONTROLLERS", "MPPI_PRESETS", "NOMINALS", "SHOOTING_PRESETS", "default_nominal", "env_id_of",
+           "make_controller"]
 
-#: env id -> (controller name, keyword arguments): the paper's nominal controllers
-NOMINALS: dict[str, tuple[str, dict]] = {
-    "hjgym/DubinsClutter-v0": ("shooting", {"cost": "dubins_goal", "horizon": 30, "dt": 0.1, "iterations": 10}),
-    "hjgym/DubinsClutterPhysics-v0": ("shooting", {"cost": "dubins_goal", "horizon": 30, "dt": 0.1,
-                                                   "iterations": 10}),
-    "hjgym/Blimp-v0": ("mppi", {"cost": "blimp_goal", "samples": 256, "horizon": 20, "noise": 0.3,
-                                "temperature": 0.5}),
+#: env id -> the sampling MPC's settings there (``make_controller("mppi", env)``)
+MPPI_PRESETS: dict[str, dict] = {
+    "hjgym/DubinsClutter-v0": {"cost": "dubins_goal", "samples": 256, "horizon": 30, "dt": 0.1, "noise": 0.5,
+                               "temperature": 0.5},
+    "hjgym/Blimp-v0": {"cost": "blimp_goal", "samples": 256, "horizon": 20, "noise": 0.3, "temperature": 0.5},
     # the paper's rocket MPC: Euler, its cost (eq. mpc_cost_liveness), 0.5 s ahead (paper: 1000 steps
     # of 0.0005 s), re-planned every 0.01 s
-    "hjgym/RocketLanding-v0": ("mppi", {"cost": "rocket_landing", "samples": 256, "horizon": 50, "dt": 0.01,
-                                        "integrator": "euler", "noise": 0.3, "temperature": 100.0}),
+    "hjgym/RocketLanding-v0": {"cost": "rocket_landing", "samples": 256, "horizon": 50, "dt": 0.01,
+                               "integrator": "euler", "noise": 0.3, "temperature": 100.0},
+}
+MPPI_PRESETS["hjgym/DubinsClutterPhysics-v0"] = MPPI_PRESETS["hjgym/DubinsClutter-v0"]
+
+#: env id -> the shooting MPC's settings there (``make_controller("shooting", env)``)
+SHOOTING_PRESETS: dict[str, dict] = {
+    "hjgym/DubinsClutter-v0": {"cost": "dubins_goal", "horizon": 30, "dt": 0.1, "iterations": 10},
+    "hjgym/DubinsClutterPhysics-v0": {"cost": "dubins_goal", "horizon": 30, "dt": 0.1, "iterations": 10},
 }
 
-#: env id -> the cost preset its MPCs use by default
-_DEFAULT_COSTS = {env_id: kw["cost"] for env_id, (_, kw) in NOMINALS.items()}
+#: env id -> the paper's nominal controller there (``default_nominal(env)``): the shooting MPC for
+#: the Turtlebot (section VI), the sampling MPC for the blimp (section V) and the rocket (section II)
+NOMINALS: dict[str, str] = {
+    "hjgym/DubinsClutter-v0": "shooting",
+    "hjgym/DubinsClutterPhysics-v0": "shooting",
+    "hjgym/Blimp-v0": "mppi",
+    "hjgym/RocketLanding-v0": "mppi",
+}
+
+_PRESETS = {"mppi": MPPI_PRESETS, "best_sample": MPPI_PRESETS, "shooting": SHOOTING_PRESETS}
 
 
 def env_id_of(env) -> str:
@@ -57,14 +72,18 @@ def env_id_of(env) -> str:
     raise ValueError(f"cannot tell which hjgym environment {name} is; pass the env id")
 
 
+def _id_or_none(env) -> str | None:
+    try:
+        return env_id_of(env)
+    except ValueError:
+        return None
+
+
 def _cost(value, env) -> Cost:
     if isinstance(value, Cost):
         return value
     if value is None:
-        env_id = env_id_of(env)
-        if env_id not in _DEFAULT_COSTS:
-            raise ValueError(f"no default MPC cost for {env_id!r}; pass cost=... (a preset name or a Cost)")
-        value = _DEFAULT_COSTS[env_id]
+        raise ValueError(f"no default MPC cost for {env_id_of(env)!r}; pass cost=... (a preset name or a Cost)")
     if isinstance(value, str):
         return make_cost(value)
     raise ValueError(f"cost must be a preset name or a hjgym.baselines.Cost; got {value!r}")
@@ -104,8 +123,7 @@ def _mpc(env, **kw):
     env_id = env_id_of(env)
     if env_id not in NOMINALS:
         raise ValueError(f"no default nominal controller for {env_id!r}; known: {sorted(NOMINALS)}")
-    name, defaults = NOMINALS[env_id]
-    return make_controller(name, env, **{**defaults, **kw})
+    return make_controller(NOMINALS[env_id], env, **kw)
 
 
 CONTROLLERS = {
@@ -135,6 +153,9 @@ def make_controller(name: str, env, **kwargs):
             return make_controller(name, made, **kwargs)
         finally:
             made.close()
+    presets = _PRESETS.get(name, {})
+    if presets:
+        kwargs = {**presets.get(_id_or_none(env), {}), **kwargs}
     try:
         return CONTROLLERS[name](env, **kwargs)
     except TypeError as exc:

@@ -150,6 +150,7 @@ class MPPI:
         if config.dt is None and control_dt is None:
             raise ValueError("give the planning step: config.dt or control_dt (the environment's dt)")
         self.dynamics, self.cost, self.config = dynamics, cost, config
+        self._static = config.replace(seed=0)  # the seed only seeds the key: it must not recompile
         self.control_dt = float(control_dt if control_dt is not None else config.dt)
         self.dt = float(config.dt if config.dt is not None else self.control_dt)
         ratio = self.dt / self.control_dt
@@ -192,10 +193,10 @@ class MPPI:
             self._key, sub = jax.random.split(self._key)
             if batch:
                 keys = jax.random.split(sub, batch[0])
-                self.plan, self.info = _batched_update(self.dynamics, self.cost, self.config, self.dt, x, self.plan,
+                self.plan, self.info = _batched_update(self.dynamics, self.cost, self._static, self.dt, x, self.plan,
                                                        keys)
             else:
-                self.plan, self.info = mppi_update(self.dynamics, self.cost, self.config, self.dt, x, self.plan, sub)
+                self.plan, self.info = mppi_update(self.dynamics, self.cost, self._static, self.dt, x, self.plan, sub)
         self._calls += 1
         first = self.plan[..., 0, :]
         return np.asarray(self.dynamics.control_set.project(first), np.float32)
