@@ -23,7 +23,7 @@ from hjgym.metrics.executors import Executor, make_executor
 from hjgym.metrics.rows import EvalConfig, ResultStore, Row, software_version
 from hjgym.metrics.specs import FilterSpec, NominalSpec, SpecError
 
-__all__ = ["Blocked", "SweepResult", "evaluate", "prepare", "sweep"]
+__all__ = ["Blocked", "SweepResult", "evaluate", "prepare", "remember_value_function", "sweep"]
 
 
 class Blocked(RuntimeError):
@@ -87,6 +87,12 @@ def _make_env(config: EvalConfig, value_progress: bool | None = None):
         raise SpecError(f"cannot make environment {config.env_id!r}: {exc}") from exc
     except TypeError as exc:
         raise SpecError(f"environment {config.env_id!r} rejects the arguments {sorted(kwargs)}: {exc}") from exc
+
+
+def remember_value_function(config: EvalConfig, vf) -> None:
+    """Give this process's chunks of ``config``'s environment the value function ``vf`` (one the
+    caller already holds), instead of loading it from the cache again."""
+    _VALUE_FUNCTIONS[_env_key(config)] = vf
 
 
 def _needs_value_function(config: EvalConfig) -> bool:

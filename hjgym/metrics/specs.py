@@ -189,9 +189,10 @@ class FilterSpec:
 
 @dataclass(frozen=True)
 class NominalSpec:
-    """A nominal controller: ``"default"`` (the environment's default nominal,
-    ``hjgym.baselines.default_nominal``), ``"zero"`` (the centre of the action space), a name of
-    ``hjgym.baselines.make_controller`` (``"mpc"``, ...), or an import path.
+    """A nominal controller: ``"default"`` or ``"mpc"`` (the environment's paper nominal,
+    `hjgym.baselines.default_nominal`), ``"zero"`` (the centre of the action space), another name
+    of `hjgym.baselines.make_controller` (``"mppi"``, ``"shooting"``, ``"agent"`` with
+    ``path=...``, ...), or an import path.
 
     An import path names a controller object (anything with ``__call__(obs) -> action``, or a
     model with SB3's ``predict``), a class or a factory function: a class or function with a
@@ -247,17 +248,12 @@ class NominalSpec:
         except ImportError as exc:
             raise SpecError(f"nominal {self.name!r} needs hjgym.baselines, which cannot be imported ({exc}); use "
                             f"one of {BUILTIN_NOMINALS} or an import path") from exc
-        if self.name == "default":
-            env_id = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
-            made = baselines.default_nominal(env_id)
-            if isinstance(made, str):
-                return _as_controller(baselines.make_controller(made, env, **kw), made)
-            if isinstance(made, tuple):  # (name, kwargs)
-                return _as_controller(baselines.make_controller(made[0], env, **{**made[1], **kw}), made[0])
-            if callable(made) and _takes_env(made):
-                return _as_controller(made(env=env, **kw), "default")
-            return _as_controller(made, "default")
-        return _as_controller(baselines.make_controller(self.name, env, **kw), self.name)
+        name = "mpc" if self.name == "default" else self.name
+        try:
+            made = baselines.make_controller(name, env, **kw)
+        except ValueError as exc:
+            raise SpecError(f"nominal {self.name!r}: {exc}") from exc
+        return _as_controller(made, self.name)
 
 
 def _takes_env(obj) -> bool:

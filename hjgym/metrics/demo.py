@@ -1,0 +1,107 @@
+"""``hjgym demo``: every filter on the Dubins car in clutter under the shooting-MPC nominal.
+
+The paper's hardware comparison (section VI) in simulation: the value function on the paper's
+101 x 281 x 181 grid (solved once with a progress bar, then loaded from the cache), the MPC that
+ignores the obstacles, and the filters none, LR and SLR (epsilon = 0.05), SB (gamma = 2 and 0.5)
+and pi*. Collisions do not end the episode, so the unfiltered MPC drives through obstacles and
+its minimum signed distance and violating steps show how far. It prints the metric table and
+writes the figures (trajectories, control profiles, metrics) and the rows to a folder.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from hjgym.metrics.harness import remember_value_function, sweep
+from hjgym.metrics.rows import EvalConfig, ResultStore
+from hjgym.metrics.tables import Summary, summarize, text_table
+
+__all__ = ["DEMO_ENV", "DEMO_FILTERS", "QUICK_GRID", "DemoResult", "demo_configs", "run_demo"]
+
+DEMO_ENV = "hjgym/DubinsClutter-v0"
+PAPER_GRID = (101, 281, 181)
+QUICK_GRID = (41, 101, 61)
+#: (label, filter, parameters): the rows of the demo table, in order
+DEMO_FILTERS = (
+    ("none (MPC)", "none", {}),
+    ("LR eps=0.05", "least_restrictive", {"epsilon": 0.05}),
+    ("SLR eps=0.05", "smooth_least_restrictive", {"epsilon": 0.05}),
+    ("SB gamma=2", "smooth_blending", {"gamma": 2.0}),
+    ("SB gamma=0.5", "smooth_blending", {"gamma": 0.5}),
+    ("pi*", "reach", {}),
+)
+
+
+@dataclass
+class DemoResult:
+    summaries: list[Summary]
+    out: Path
+    files: list[Path] = field(default_factory=list)
+    value_function_s: float = 0.0
+    episodes_s: float = 0.0
+    total_s: float = 0.0
+
+
+def demo_configs(grid=PAPER_GRID, episodes: int = 5, seed: int = 0, nominal: str = "mpc") -> list[EvalConfig]:
+    env_kwargs = {"value_grid": [int(g) for g in grid], "terminate_on_collision": False}
+    return [EvalConfig.make(DEMO_ENV, nominal, name, filter_params=params, episodes=episodes, seed=seed,
+                            env_kwargs=env_kwargs, label=label) for label, name, params in DEMO_FILTERS]
+
+
+def run_demo(out="hjgym-demo", *, quick: bool = False, grid=None, episodes: int | None = None, seed: int = 0,
+             workers: int = 1, resume: bool = False, figures: bool = True, progress: bool = True,
+             echo=print) -> DemoResult:
+    """Run the demo (see the module docstring); ``quick`` uses a 41 x 101 x 61 grid and 2 episodes."""
+    import hjgym
+
+    started = time.perf_counter()
+    grid = tuple(grid) if grid is not None else (QUICK_GRID if quick else PAPER_GRID)
+    episodes = episodes if episodes is not None else (2 if quick else 5)
+    out = Path(out)
+    configs = demo_configs(grid, episodes, seed)
+    echo(f"hjgym demo: {DEMO_ENV} (the paper's Turtlebot arena), nominal: shooting MPC ignoring the obstacles")
+    echo(f"  {len(configs)} filters x {episodes} episodes (seeds {seed}..{seed + episodes - 1}); value function "
+         f"on a {'x'.join(map(str, grid))} grid{' (--quick)' if quick else ''}")
+
+    from hjgym.problems import cache_dir
+
+    before = set(cache_dir().glob("dubins-*.npz")) if cache_dir().is_dir() else set()
+    t0 = time.perf_counter()
+    vf = hjgym.value_function("dubins", grid_shape=grid, progress=progress, out_of_domain="clamp")
+    value_s = time.perf_counter() - t0
+    solved = bool(set(cache_dir().glob("dubins-*.npz")) - before)
+    echo(f"  value function {'solved and cached' if solved else 'loaded from the cache'} in {value_s:.1f} s "
+         f"({cache_dir()})")
+    for config in configs:
+        remember_value_function(config, vf)
+
+    store_path = out / "results.jsonl"
+    if not resume and store_path.exists():
+        store_path.unlink()
+    t0 = time.perf_counter()
+    result = sweep(configs, store=ResultStore(store_path), workers=workers, record_traces=1, progress=progress,
+                   chunk_size=episodes)
+    episodes_s = time.perf_counter() - t0
+    summaries = [summarize(c.label, result.rows_of(c)) for c in configs]
+    echo("")
+    echo(text_table(summaries))
+    echo("")
+    echo("  min l: signed distance of the robot to the obstacles [m] (negative: inside one), per episode the "
+         "minimum over its steps; violations: steps in collision (collisions do not end an episode here)")
+    files = [store_path]
+    if figures:
+        from hjgym.metrics import figures as fig
+
+        traces = {c.label: result.traces[c.key(0)] for c in configs if c.key(0) in result.traces}
+        files.append(fig.plot_trajectories(traces, DEMO_ENV, out / "trajectories.png",
+                                           title="Dubins car in clutter, first episode (blue: MPC applied, "
+                                                 "red: filter intervened)"))
+        files.append(fig.plot_controls(traces, out / "controls.png", control_names=["u [rad/s]"],
+                                       title="turn-rate profiles, first episode"))
+        files.append(fig.plot_metrics(summaries, out / "metrics.png", title=f"means over {episodes} episodes"))
+    total = time.perf_counter() - started
+    echo(f"  episodes in {episodes_s:.1f} s; total {total:.1f} s")
+    echo(f"  wrote {', '.join(str(f) for f in files)}")
+    return DemoResult(summaries, out, files, value_s, episodes_s, total)
