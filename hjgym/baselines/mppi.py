@@ -27,7 +27,7 @@ import numpy as np
 
 from hjgym.baselines.rollout import control_centre, control_half_range, make_integrator, rollout_cost, shift_plan
 
-__all__ = ["MPPI", "MPPI_MODES", "MPPIConfig", "mppi_update"]
+__all__ = ["MPPI", "MPPI_MODES", "MPPIConfig", "MPPIInfo", "mppi_step", "mppi_update", "sample_noise"]
 
 MPPI_MODES = ("mppi", "best")
 
@@ -88,12 +88,14 @@ class MPPIInfo(eqx.Module):
     plan_cost: jnp.ndarray
 
 
-def _one_update(dynamics, cost, config: MPPIConfig, dt: float, x0, plan, key):
+def mppi_step(dynamics, cost, config: MPPIConfig, dt: float, x0, plan, eps):
+    """One update of ``plan`` (H, m) from ``x0`` with the given perturbations ``eps`` (K, H, m).
+
+    Sample k is ``project(plan + eps[k])``; returns the softmin average (``"mppi"``) or the best
+    sample (``"best"``), and an `MPPIInfo`. `mppi_update` draws ``eps`` and calls this.
+    """
     step = make_integrator(config.integrator, dt, config.substeps)
     cset = dynamics.control_set
-    sigma = jnp.asarray(config.noise, jnp.float32) * control_half_range(cset)
-    eps = sigma * jax.random.normal(key, (config.samples, *plan.shape), jnp.float32)
-    eps = eps.at[0].set(0.0)
     controls = cset.project(plan[None] + eps)
     costs = jax.vmap(lambda u: rollout_cost(dynamics, cost, step, x0, u))(controls)
     costs = jnp.where(jnp.isfinite(costs), costs, jnp.inf)
@@ -107,6 +109,13 @@ def _one_update(dynamics, cost, config: MPPIConfig, dt: float, x0, plan, key):
     return new, info
 
 
+def sample_noise(control_set, config: MPPIConfig, shape, key):
+    """The perturbations (K, H, m): N(0, (noise * half range)^2), with sample 0 zero (the warm start)."""
+    sigma = jnp.asarray(config.noise, jnp.float32) * control_half_range(control_set)
+    eps = sigma * jax.random.normal(key, (config.samples, *shape), jnp.float32)
+    return eps.at[0].set(0.0)
+
+
 @eqx.filter_jit
 def mppi_update(dynamics, cost, config: MPPIConfig, dt: float, x0, plan, key):
     """``config.iterations`` MPPI (or best-sample) updates of ``plan`` (H, m) from the state ``x0``.
@@ -117,8 +126,7 @@ def mppi_update(dynamics, cost, config: MPPIConfig, dt: float, x0, plan, key):
     keys = jax.random.split(key, config.iterations)
 
     def body(p, k):
-        new, info = _one_update(dynamics, cost, config, dt, x0, p, k)
-        return new, info
+        return mppi_step(dynamics, cost, config, dt, x0, p, sample_noise(dynamics.control_set, config, p.shape, k))
 
     plan, infos = jax.lax.scan(body, plan, keys)
     return plan, jax.tree_util.tree_map(lambda a: a[-1], infos)

@@ -1,0 +1,115 @@
+"""Training stable-baselines3 agents under a filter: ``hjgym train``, the recorder, loading agents."""
+
+from __future__ import annotations
+
+import csv
+import json
+import types
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+import hjgym  # noqa: E402
+from hjgym.baselines import SB3Controller, load_agent, make_controller  # noqa: E402
+from hjgym.baselines.training import SafetyRecorder, TrainConfig, make_training_env, train  # noqa: E402
+from hjgym.cli import main  # noqa: E402
+
+SMALL_PPO = {"n_steps": 128, "batch_size": 64, "n_epochs": 2}
+
+
+@pytest.fixture(scope="module")
+def dubins_vf():
+    return hjgym.value_function("dubins", grid_shape=(41, 101, 61), progress=False, out_of_domain="clamp")
+
+
+def test_config_validates():
+    with pytest.raises(ValueError, match="DubinsClutter"):
+        TrainConfig("cartpole")
+    with pytest.raises(ValueError, match="ppo"):
+        TrainConfig("dubins", algo="dqn")
+    with pytest.raises(ValueError, match="smooth_blending"):
+        TrainConfig("dubins", filter="magic")
+    assert TrainConfig("blimp", filter="sb").filter == "smooth_blending"
+
+
+def test_training_env_scales_observations_and_reports_the_filter(dubins_vf):
+    config = TrainConfig("dubins", filter="least_restrictive", epsilon=0.05)
+    env = make_training_env(config, dubins_vf)
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.contains(obs) and np.all(np.abs(obs) <= 1.0)
+    _, _, _, _, info = env.step(env.action_space.sample())
+    assert {"cost", "safety_filter"} <= set(info) and "intervened" in info["safety_filter"]
+    unfiltered = make_training_env(config, dubins_vf, filter="none")  # evaluation: the filter's params dropped
+    assert unfiltered.env.filter.__class__.__name__ == "NoFilter"
+    with pytest.raises(ValueError, match="takes parameters"):
+        make_training_env(TrainConfig("dubins", filter="least_restrictive", gamma=2.0), dubins_vf)
+
+
+def test_recorder_counts_violations_and_interventions():
+    rec = SafetyRecorder(total_steps=4, progress=False)
+    rec.model = types.SimpleNamespace(get_env=lambda: types.SimpleNamespace(num_envs=2))
+    rec._on_training_start()
+    steps = [
+        ([{"cost": 0.0, "safety_filter": {"intervened": True}}, {"cost": 1.0}], [-1.0, -2.0], [False, True]),
+        ([{"cost": 0.0, "safety_filter": {"intervened": False}, "is_success": True}, {"cost": 0.0}], [-1.0, -0.5],
+         [True, False]),
+    ]
+    for k, (infos, rewards, dones) in enumerate(steps):
+        rec.locals = {"infos": infos, "rewards": np.array(rewards), "dones": np.array(dones)}
+        rec.num_timesteps = 2 * (k + 1)
+        rec._on_step()
+    assert rec.violations == 1.0 and rec.interventions == 1
+    first, second = rec.rows
+    assert (first["env"], first["violations"], first["return"], first["length"]) == (1, 1.0, -2.0, 1)
+    assert (second["env"], second["interventions"], second["success"], second["return"]) == (0, 1, True, -2.0)
+    assert second["cum_violations"] == 1.0 and second["timesteps"] == 4
+
+
+def test_short_ppo_run_under_smooth_blending_has_no_violations(tmp_path, dubins_vf):
+    config = TrainConfig("dubins", algo="ppo", filter="smooth_blending", gamma=2.0, epsilon=0.05, steps=1024,
+                         n_envs=2, algo_kwargs=SMALL_PPO, eval_episodes=1, value_grid=(41, 101, 61))
+    result = train(config, tmp_path / "agent", progress=False, value_function=dubins_vf)
+    s = result.summary
+    assert s["training"]["timesteps"] >= 1024
+    assert s["training"]["violations"] == 0.0
+    assert s["training"]["interventions"] > 0  # the untrained policy wanders: the filter had work to do
+    assert s["evaluation"]["filtered"]["violation_rate"] == 0.0
+    assert s["learn_from"] == "proposed"
+    for name in ("model.zip", "config.json", "episodes.csv"):
+        assert (tmp_path / "agent" / name).is_file()
+    rows = list(csv.DictReader(open(tmp_path / "agent" / "episodes.csv")))
+    assert all(float(r["violations"]) == 0.0 for r in rows)
+
+    agent = load_agent(tmp_path / "agent")
+    assert isinstance(agent, SB3Controller)
+    env = make_training_env(config, dubins_vf).env
+    obs, _ = env.reset(seed=0)
+    action = agent(obs)  # raw observations in: the controller scales them as in training
+    assert env.action_space.contains(action)
+    same = make_controller("agent", env, path=tmp_path / "agent" / "model.zip")
+    assert np.array_equal(same(obs), action)
+
+
+def test_cli_train(tmp_path, capsys):
+    out = tmp_path / "blimp-ppo"
+    rc = main(["train", "blimp", "--algo", "ppo", "--steps", "256", "--seed", "3", "--n-envs", "2", "--quiet",
+               "--eval-episodes", "1", "--algo-kwargs", json.dumps(SMALL_PPO), "--out", str(out)])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "violations" in text and "saved" in text
+    config = json.loads((out / "config.json").read_text())
+    assert config["train"]["env_id"] == "hjgym/Blimp-v0" and config["train"]["seed"] == 3
+    assert config["command"].startswith("hjgym train blimp") and "--seed 3" in config["command"]
+    assert config["machine"]["cores"] >= 1 and "stable-baselines3" in config["versions"]
+    assert main(["train", "rocket", "--filter", "bogus", "--quiet"]) == 2
+
+
+def test_sac_trains_and_the_rocket_has_no_grid_value_function(tmp_path):
+    config = TrainConfig("rocket", algo="sac", steps=200, n_envs=1, eval_episodes=0, env_kwargs={"action_repeat": 20},
+                         algo_kwargs={"learning_starts": 100, "batch_size": 32})
+    result = train(config, tmp_path / "sac", progress=False)
+    assert result.summary["training"]["timesteps"] >= 200
+    with pytest.raises(ValueError, match="no grid value function"):
+        train(TrainConfig("rocket", filter="least_restrictive"), tmp_path / "lr", progress=False)
