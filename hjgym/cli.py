@@ -98,6 +98,10 @@ def build_parser() -> argparse.ArgumentParser:
     from hjgym.baselines.cli_train import add_train_parser  # argparse only: torch and SB3 load on use
 
     add_train_parser(sub)
+
+    from hjgym.metrics.cli import add_metrics_parsers  # evaluate, leaderboard, demo (argparse only)
+
+    add_metrics_parsers(sub)
     return parser
 
 

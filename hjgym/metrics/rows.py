@@ -209,6 +209,18 @@ class ResultStore:
         self._write(current.values())
         self._rows = current
 
+    def prune(self, keep) -> None:
+        """Keep only the rows (and traces) whose key is in ``keep``; rewrite the file."""
+        keep = set(keep)
+        current = {k: r for k, r in self.load().items() if k in keep}
+        self._write(current.values())
+        self._rows = current
+        if self.trace_dir.is_dir():
+            wanted = {self.trace_path(k).name for k in keep}
+            for f in self.trace_dir.glob("*.npz"):
+                if f.name not in wanted:
+                    f.unlink()
+
     def _write(self, rows) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")

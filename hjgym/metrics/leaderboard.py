@@ -1,0 +1,379 @@
+"""Leaderboards: a JSON manifest per environment -> harness rows -> Markdown tables and figures.
+
+A manifest (``leaderboards/<board>/manifest.json``) holds::
+
+    {"board": "dubins", "title": "...", "description": "...",
+     "defaults": {"env_id": "hjgym/DubinsClutter-v0", "nominal": "mpc", "episodes": 10, "seed": 0,
+                  "env_kwargs": {...}},
+     "quick": {"episodes": 2, "env_kwargs": {"value_grid": [41, 101, 61]}},
+     "groups": [{"name": "kinematic", "title": "...", "env_id": "...", "env_kwargs": {...},
+                 "figures": ["trajectories", "controls", "metrics"],
+                 "entries": [{"label": "SB gamma=2", "filter": "smooth_blending", "params": {"gamma": 2},
+                              "nominal": "mpc", "nominal_kwargs": {}, "env_kwargs": {}, "episodes": 10,
+                              "blocked": "reason (optional: the entry is listed, not run)"}, ...]}]}
+
+Settings merge from ``defaults`` to the group to the entry; ``quick`` (``hjgym leaderboard --quick``)
+overrides the episode count and environment arguments last, for a reduced run. Figures per group:
+``trajectories``, ``controls``, ``metrics``, ``gamma_sweep`` (``"baseline": "pi*"`` normalises the
+total cost) and ``timestep``. `run_board` writes ``results.jsonl`` (exactly the rows of the board,
+resumable), ``README.md``, ``figures/`` and ``summary.json`` next to the manifest, then the index
+``leaderboards/README.md``. An entry whose value function does not exist yet (the rocket's) or
+whose agent is not shipped is reported as blocked with the reason, never faked.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import platform
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from hjgym.metrics.harness import sweep
+from hjgym.metrics.rows import EvalConfig, ResultStore, software_version
+from hjgym.metrics.specs import SpecError
+from hjgym.metrics.tables import markdown_table, summarize
+
+__all__ = ["ENV_ALIASES", "FIGURES", "Board", "Entry", "Group", "load_manifest", "run_board", "write_index"]
+
+ENV_ALIASES = {"dubins": "hjgym/DubinsClutter-v0", "dubins_physics": "hjgym/DubinsClutterPhysics-v0",
+               "blimp": "hjgym/Blimp-v0", "rocket": "hjgym/RocketLanding-v0"}
+FIGURES = ("trajectories", "controls", "metrics", "gamma_sweep", "timestep")
+_ENTRY_KEYS = {"label", "filter", "params", "nominal", "nominal_kwargs", "env_kwargs", "episodes", "seed", "blocked",
+               "max_steps", "note"}
+_GROUP_KEYS = {"name", "title", "description", "env_id", "env_kwargs", "nominal", "nominal_kwargs", "episodes",
+               "seed", "figures", "entries", "baseline", "control_names"}
+
+
+def resolve_env_id(name: str) -> str:
+    return ENV_ALIASES.get(name, name)
+
+
+@dataclass(frozen=True)
+class Entry:
+    label: str
+    config: EvalConfig
+    blocked: str = ""
+    note: str = ""
+
+
+@dataclass(frozen=True)
+class Group:
+    name: str
+    title: str
+    description: str
+    env_id: str
+    entries: tuple[Entry, ...]
+    figures: tuple[str, ...]
+    baseline: str = "pi*"
+    control_names: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Board:
+    name: str
+    title: str
+    description: str
+    folder: Path
+    groups: tuple[Group, ...]
+    quick: bool
+    settings: dict = field(default_factory=dict)
+
+    def configs(self) -> list[EvalConfig]:
+        return [e.config for g in self.groups for e in g.entries if not e.blocked]
+
+
+def _check_keys(data: dict, allowed: set, where: str) -> None:
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        raise SpecError(f"{where}: unknown keys {unknown}; allowed {sorted(allowed)}")
+
+
+def manifest_path(board: str, root: str | os.PathLike = "leaderboards") -> Path:
+    """``board`` as a manifest path: a JSON file, a folder holding manifest.json, or a board name
+    under ``root``."""
+    p = Path(board)
+    if p.suffix == ".json" and p.is_file():
+        return p
+    if p.is_dir() and (p / "manifest.json").is_file():
+        return p / "manifest.json"
+    q = Path(root) / board / "manifest.json"
+    if q.is_file():
+        return q
+    here = Path(root)
+    boards = sorted(d.name for d in here.iterdir() if (d / "manifest.json").is_file()) if here.is_dir() else []
+    raise SpecError(f"no leaderboard manifest {board!r} (looked for {q}); boards under {root}: {boards} "
+                    "(run from the repository root or pass --root)")
+
+
+def load_manifest(path: str | os.PathLike, *, quick: bool = False) -> Board:
+    """Parse and validate a manifest into a `Board` (every entry's specs are checked here)."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise SpecError(f"{path}: not valid JSON: {exc}") from exc
+    _check_keys(data, {"board", "title", "description", "defaults", "quick", "groups", "notes"}, str(path))
+    defaults = dict(data.get("defaults") or {})
+    quick_over = dict(data.get("quick") or {}) if quick else {}
+    groups = []
+    for gi, g in enumerate(data.get("groups") or []):
+        where = f"{path}: group {g.get('name', gi)!r}"
+        _check_keys(g, _GROUP_KEYS, where)
+        figures = tuple(g.get("figures", ("trajectories", "controls", "metrics")))
+        bad = sorted(set(figures) - set(FIGURES))
+        if bad:
+            raise SpecError(f"{where}: unknown figures {bad}; expected some of {list(FIGURES)}")
+        entries = []
+        for ei, e in enumerate(g.get("entries") or []):
+            ewhere = f"{where}, entry {e.get('label', ei)!r}"
+            _check_keys(e, _ENTRY_KEYS, ewhere)
+
+            def pick(key, default=None, e=e, g=g):
+                for source in (e, g, defaults):
+                    if key in source:
+                        return source[key]
+                return default
+
+            env_kwargs = {**defaults.get("env_kwargs", {}), **g.get("env_kwargs", {}), **e.get("env_kwargs", {}),
+                          **quick_over.get("env_kwargs", {})}
+            episodes = quick_over.get("episodes", pick("episodes", 10))
+            try:
+                config = EvalConfig.make(resolve_env_id(pick("env_id")), pick("nominal", "mpc"),
+                                         e.get("filter", "none"), filter_params=e.get("params") or {},
+                                         nominal_kwargs=pick("nominal_kwargs") or {}, episodes=episodes,
+                                         seed=pick("seed", 0), env_kwargs=env_kwargs, max_steps=e.get("max_steps"),
+                                         label=e.get("label", ""))
+            except SpecError as exc:
+                raise SpecError(f"{ewhere}: {exc}") from exc
+            entries.append(Entry(config.display_label, config, str(e.get("blocked", "")), str(e.get("note", ""))))
+        env_id = resolve_env_id(g.get("env_id", defaults.get("env_id", "")))
+        groups.append(Group(g.get("name", f"group{gi}"), g.get("title", g.get("name", "")), g.get("description", ""),
+                            env_id, tuple(entries), figures, g.get("baseline", "pi*"),
+                            tuple(g.get("control_names", ()))))
+    settings = {"defaults": defaults, "quick": quick_over, "notes": data.get("notes", "")}
+    return Board(data.get("board", path.parent.name), data.get("title", path.parent.name),
+                 data.get("description", ""), path.parent, tuple(groups), quick, settings)
+
+
+def _agent_missing(config: EvalConfig) -> str:
+    """Why an ``agent`` nominal cannot load (its folder is missing), else ''."""
+    if config.nominal.name != "agent":
+        return ""
+    path = dict(config.nominal.kwargs).get("path")
+    try:
+        from hjgym.baselines.sb3 import AGENTS_DIR
+    except ImportError as exc:  # pragma: no cover - baselines always ships with hjgym
+        return f"hjgym.baselines cannot be imported ({exc})"
+    for folder in (Path(str(path)), AGENTS_DIR / str(path)):
+        if (folder / "model.zip").is_file() and (folder / "config.json").is_file():
+            return ""
+    return (f"no trained agent {path!r} (looked in {AGENTS_DIR}); train one with `hjgym train` and ship it "
+            "there to put this entry on the board")
+
+
+def _git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5,
+                             cwd=Path(__file__).resolve().parent)
+        return out.stdout.strip() if out.returncode == 0 else ""
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+def run_board(board: Board | str | os.PathLike, *, quick: bool = False, root: str | os.PathLike = "leaderboards",
+              workers: int = 1, backend: str = "local", address: str | None = None, figures: bool = True,
+              progress: bool = True, echo=print) -> dict:
+    """Run a board through the harness (resuming from its results.jsonl) and write its README,
+    figures and summary.json, then the index. Returns the summary."""
+    if not isinstance(board, Board):
+        board = load_manifest(manifest_path(str(board), root), quick=quick)
+    started = time.perf_counter()
+    folder = board.folder
+    store = ResultStore(folder / "results.jsonl")
+    entries = [e for g in board.groups for e in g.entries]
+    blocked: dict[int, str] = {}
+    for i, e in enumerate(entries):
+        reason = e.blocked or _agent_missing(e.config)
+        if reason:
+            blocked[i] = reason
+    runnable = [i for i in range(len(entries)) if i not in blocked]
+    configs = [entries[i].config for i in runnable]
+    echo(f"leaderboard {board.name}: {len(configs)} entries to run, {len(blocked)} blocked"
+         f"{' (quick settings)' if board.quick else ''}")
+    result = sweep(configs, store=store, workers=workers, backend=backend, address=address, record_traces=1,
+                   progress=progress, on_blocked="skip", chunk_size=5)
+    for j, reason in result.blocked.items():
+        blocked[runnable[j]] = reason
+    # the store keeps exactly this board's rows (and traces)
+    keep = {r.key for r in result.rows}
+    store.prune(keep)
+    elapsed = time.perf_counter() - started
+
+    rows_by_entry = {}
+    for i in runnable:
+        if i not in blocked:
+            rows_by_entry[i] = result.rows_of(entries[i].config)
+    summary = {
+        "board": board.name, "title": board.title, "generated": _dt.datetime.now(_dt.timezone.utc).strftime(
+            "%Y-%m-%d %H:%M UTC"), "hjgym": software_version(), "commit": _git_commit(),
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.system()}", "quick": board.quick,
+        "elapsed_s": round(elapsed, 1), "computed": result.computed, "reused": result.reused,
+        "entries": len(entries), "blocked": {entries[i].label + f" [{_group_of(board, i)}]": r
+                                              for i, r in blocked.items()},
+        "settings": board.settings,
+    }
+    readme = _board_readme(board, entries, rows_by_entry, blocked, result, summary, figures, echo)
+    (folder / "README.md").write_text(readme)
+    (folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_index(folder.parent)
+    echo(f"wrote {folder / 'README.md'}, {folder / 'results.jsonl'} ({len(keep)} rows; {result.computed} computed, "
+         f"{result.reused} reused) in {elapsed:.1f} s")
+    return summary
+
+
+def _group_of(board: Board, index: int) -> str:
+    n = 0
+    for g in board.groups:
+        if index < n + len(g.entries):
+            return g.name
+        n += len(g.entries)
+    return ""
+
+
+def _settings_text(config: EvalConfig) -> str:
+    kw = ", ".join(f"{k}={json.dumps(v)}" for k, v in sorted(config.env_kwargs.items()))
+    return f"`{config.env_id}`" + (f" ({kw})" if kw else "")
+
+
+def _board_readme(board, entries, rows_by_entry, blocked, result, summary, figures, echo) -> str:
+    from hjgym.metrics.figures import (
+        plot_controls,
+        plot_gamma_sweep,
+        plot_metrics,
+        plot_timestep,
+        plot_trajectories,
+    )
+
+    fig_dir = board.folder / "figures"
+    lines = [f"# {board.title}", "", "<!-- generated by `hjgym leaderboard`: edit manifest.json, not this file -->", ""]
+    if board.description:
+        lines += [board.description, ""]
+    cmd = f"hjgym leaderboard {board.name}" + (" --quick" if board.quick else "")
+    lines += [f"Generated by `{cmd}` on {summary['generated']} with hjgym {summary['hjgym']}"
+              + (f" (commit {summary['commit']})" if summary["commit"] else "")
+              + f" on {summary['machine']}; {summary['computed']} episodes computed, {summary['reused']} reused "
+              f"from `results.jsonl`, {summary['elapsed_s']} s.", ""]
+    if board.quick:
+        lines += ["**Reduced settings (`--quick`)**: " + json.dumps(board.settings["quick"])
+                  + " -- not the paper's; run `hjgym leaderboard " + board.name + "` for the full board.", ""]
+    if board.settings.get("notes"):
+        lines += [board.settings["notes"], ""]
+    index = 0
+    for g in board.groups:
+        lines += [f"## {g.title}", ""]
+        if g.description:
+            lines += [g.description, ""]
+        group_entries = list(range(index, index + len(g.entries)))
+        index += len(g.entries)
+        done = [i for i in group_entries if i in rows_by_entry]
+        if done:
+            first = entries[done[0]].config
+            lines += [f"Environment {_settings_text(first)}; nominal `{first.nominal.name}`; {first.episodes} "
+                      f"episodes per entry, reset seeds {first.seed}..{first.seed + first.episodes - 1}.", ""]
+        summaries = [summarize(entries[i].label, rows_by_entry[i]) for i in done]
+        lines += [markdown_table(summaries, blocked=[(entries[i].label, blocked[i]) for i in group_entries
+                                                     if i in blocked]), ""]
+        notes = [f"- {entries[i].label}: {entries[i].note}" for i in group_entries if entries[i].note]
+        if notes:
+            lines += notes + [""]
+        if not figures or not done:
+            continue
+        traces = {}
+        for i in done:
+            key = entries[i].config.key(0)
+            if key in result.traces:
+                traces[entries[i].label] = result.traces[key]
+        made = []
+        stem = f"{board.name}-{g.name}"
+        try:
+            if "trajectories" in g.figures and traces:
+                made.append(plot_trajectories(traces, g.env_id, fig_dir / f"{stem}-trajectories.png",
+                                              title=f"{g.title}: first episode (blue: nominal, red: filter)"))
+            if "controls" in g.figures and traces:
+                made.append(plot_controls(traces, fig_dir / f"{stem}-controls.png",
+                                          control_names=list(g.control_names) or None,
+                                          title=f"{g.title}: control profiles, first episode"))
+            if "metrics" in g.figures and summaries:
+                made.append(plot_metrics(summaries, fig_dir / f"{stem}-metrics.png", title=g.title))
+            if "gamma_sweep" in g.figures:
+                path = _gamma_figure(g, entries, done, summaries, fig_dir / f"{stem}-gamma.png", plot_gamma_sweep)
+                if path is not None:
+                    made.append(path)
+            if "timestep" in g.figures and traces:
+                made.append(plot_timestep(traces, g.env_id, fig_dir / f"{stem}-timestep.png", title=g.title))
+        except ImportError as exc:
+            echo(f"no figures: {exc}")
+        for p in made:
+            lines += [f"![{p.stem}](figures/{p.name})", ""]
+    lines += ["## Columns", "",
+              "Per episode (see `hjgym.metrics.metrics`), then the mean over episodes: **success** (safety: the "
+              "goal reached with no violating step; liveness: the target reached), **min l** (min over the "
+              "episode's states of the signed distance l(x) to the obstacles -- negative inside one -- or, for "
+              "liveness, to the target set; mean over episodes and the worst episode), **total cost** (minus the "
+              "environment's return: its objective), **control energy** (sum ||u_k||^2 delta), **jerk energy** "
+              "(sum ||(u_k - u_{k-1}) / delta||^2 delta), **nominal / filter ms/step** (wall-clock time of the "
+              "nominal controller's call and of the filter, per step: mean and p95, averaged over episodes), "
+              "**intervened** (the fraction of steps whose applied action differs from the nominal one), "
+              "**violations/ep** (steps whose constraint cost `info['cost']` is positive).", "",
+              "Raw rows: `results.jsonl` (one episode a line, with its configuration and fingerprint).", ""]
+    return "\n".join(lines)
+
+
+def _gamma_figure(group, entries, done, summaries, path, plot):
+    by_label = {s.label: s for s in summaries}
+    base = by_label.get(group.baseline)
+    if base is None or base.total_cost == 0:
+        return None
+    points, refs = [], {}
+    for i, s in zip(done, summaries, strict=True):
+        spec = entries[i].config.filter
+        if spec.name == "smooth_blending" and "gamma" in spec.kwargs:
+            points.append((float(spec.kwargs["gamma"]), s.total_cost / base.total_cost))
+        elif s.label != group.baseline:
+            refs[s.label] = s.total_cost / base.total_cost
+    if not points:
+        return None
+    return plot(points, path, references=refs, title=f"{group.title}: total cost / {group.baseline}'s")
+
+
+def write_index(root: str | os.PathLike = "leaderboards") -> Path:
+    """``root/README.md``: every board under ``root`` with its state (from its summary.json)."""
+    root = Path(root)
+    lines = ["# Leaderboards", "",
+             "<!-- generated by `hjgym leaderboard`: edit the manifests, not this file -->", "",
+             "Every filter x nominal-controller pair scored on one metric harness (`hjgym.metrics`). Each board is "
+             "generated from its `manifest.json` by `hjgym leaderboard BOARD` (add `--quick` for reduced "
+             "settings); finished episodes are kept in `results.jsonl` and reused, so an interrupted run resumes.",
+             "", "To put your own controller or filter on a board, name it by import path, in a manifest entry "
+             "(`\"nominal\": \"mypkg.policies:MyPolicy\"`, `\"filter\": \"mypkg.filters:make_filter\"`) or on the "
+             "command line: `hjgym evaluate dubins --nominal mypkg.policies:MyPolicy --filter smooth_blending "
+             "--gamma 2`.", "", "| board | environment | state | entries | blocked |", "|---|---|---|---:|---:|"]
+    for folder in sorted(p for p in root.iterdir() if (p / "manifest.json").is_file()):
+        manifest = json.loads((folder / "manifest.json").read_text())
+        env = manifest.get("defaults", {}).get("env_id", "")
+        summary_path = folder / "summary.json"
+        if summary_path.is_file():
+            s = json.loads(summary_path.read_text())
+            state = f"{s['generated']}{' (quick settings)' if s.get('quick') else ''}"
+            n, b = s["entries"], len(s["blocked"])
+        else:
+            state, n, b = "not generated yet", sum(len(g.get("entries", [])) for g in manifest.get("groups", [])), ""
+        lines.append(f"| [{manifest.get('title', folder.name)}]({folder.name}/README.md) | `{env}` | {state} | {n} "
+                     f"| {b} |")
+    path = root / "README.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
