@@ -1,0 +1,111 @@
+"""`TrainConfig`: the network, loss and optimisation settings of a DeepReach training run."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hjgym.reach.neural.value_function import FORMS
+
+__all__ = ["TrainConfig", "auto_value_scale"]
+
+#: fields that change how fast a run goes or how it is recorded, not what it computes
+_NOT_FINGERPRINTED = ("steps", "chunk_size", "checkpoint_every", "log_every")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of a training run (DeepReach's defaults where it has them).
+
+    Network: ``depth`` sine layers of ``width`` units, SIREN frequency ``w0``; ``form`` is
+    ``"exact"`` (V = l + (T - t) s NN) or ``"additive"`` (V = l + s NN with a boundary loss of
+    weight ``dirichlet_weight``); ``value_scale`` is s (None: `auto_value_scale`).
+
+    Samples: ``batch_size`` states uniform in the domain per step; times uniform in
+    [T - w, T], the curriculum width w = 0 for ``pretrain_steps``, then growing linearly to T
+    over ``curriculum_steps``, then T. ``boundary_fraction`` of every batch sits at t = T
+    (DeepReach's source samples).
+
+    Optimisation: optax Adam, ``learning_rate``, optional global-norm ``grad_clip``; ``steps``
+    in all (pretraining included); ``seed`` fixes the initialisation and every batch (batch i
+    uses the key fold_in(seed's data key, i), so a resumed run sees the same batches).
+
+    ``chunk_size`` (None: 1024 on a CPU, the whole batch elsewhere), ``checkpoint_every`` and
+    ``log_every`` only change speed and records; they and ``steps`` are left out of the
+    fingerprint, so a run can be resumed with more steps or another chunk size.
+    """
+
+    width: int = 128
+    depth: int = 3
+    w0: float = 30.0
+    form: str = "exact"
+    value_scale: float | None = None
+    batch_size: int = 16384
+    learning_rate: float = 2e-5
+    grad_clip: float | None = None
+    pretrain_steps: int = 1000
+    curriculum_steps: int = 10000
+    steps: int = 12000
+    boundary_fraction: float = 0.05
+    dirichlet_weight: float = 1.0
+    seed: int = 0
+    chunk_size: int | None = None
+    checkpoint_every: int = 500
+    log_every: int = 50
+
+    def __post_init__(self):
+        if self.form not in FORMS:
+            raise ValueError(f"unknown form {self.form!r}; expected one of {FORMS}")
+        for name in ("width", "depth", "batch_size", "steps", "checkpoint_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1; got {getattr(self, name)}")
+        if self.pretrain_steps < 0 or self.curriculum_steps < 1:
+            raise ValueError("pretrain_steps must be >= 0 and curriculum_steps >= 1")
+        if not 0.0 <= self.boundary_fraction < 1.0:
+            raise ValueError(f"boundary_fraction must be in [0, 1); got {self.boundary_fraction}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate must be > 0; got {self.learning_rate}")
+        if self.value_scale is not None and not self.value_scale > 0:
+            raise ValueError(f"value_scale must be > 0; got {self.value_scale}")
+
+    def replace(self, **changes) -> TrainConfig:
+        return replace(self, **changes)
+
+    def describe(self) -> dict:
+        return asdict(self)
+
+    def fingerprint_fields(self) -> dict:
+        return {k: v for k, v in asdict(self).items() if k not in _NOT_FINGERPRINTED}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+    def resolved_chunk(self) -> int:
+        """The chunk size that divides the batch (the largest divisor <= the requested one)."""
+        want = self.chunk_size
+        if want is None:
+            want = 1024 if jax.default_backend() == "cpu" else self.batch_size
+        want = max(1, min(int(want), self.batch_size))
+        while self.batch_size % want:
+            want -= 1
+        return want
+
+    def n_boundary(self) -> int:
+        return int(round(self.boundary_fraction * self.batch_size))
+
+
+def auto_value_scale(problem, n: int = 4096, seed: int = 12345) -> float:
+    """A value scale s from the problem: the mean |H(x, grad l(x))| over uniform states, the
+    rate at which V leaves l at t = T, so that the network's output is of order 1."""
+    key = jax.random.PRNGKey(seed)
+    lo, hi = jnp.asarray(problem.lo, jnp.float32), jnp.asarray(problem.hi, jnp.float32)
+    x = lo + (hi - lo) * jax.random.uniform(key, (n, problem.state_dim))
+    grads = jax.vmap(jax.grad(problem.target))(x)
+    ham = jax.vmap(lambda xi, pi: problem.dynamics.hamiltonian(xi, pi, problem.mode))(x, grads)
+    scale = float(np.mean(np.abs(np.asarray(ham))))
+    return float(np.float32(scale if scale > 0 else 1.0))

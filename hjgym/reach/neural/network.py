@@ -1,0 +1,152 @@
+"""The sine-activation MLP of DeepReach (SIREN), with its value and input gradient in one pass.
+
+``h_{k+1} = sin(w0 (W_k h_k + b_k))`` for the hidden layers, a linear output layer, the SIREN
+initialisation (first layer U(-1/n, 1/n), the others U(-sqrt(6/n)/w0, sqrt(6/n)/w0); biases as
+PyTorch's ``nn.Linear``, U(-1/sqrt(n), 1/sqrt(n)), as DeepReach keeps them).
+
+The HJI-VI loss needs the network's input gradient, and its parameter gradient through that
+input gradient. `value_and_input_grad` computes output and input gradient with a hand-written
+forward and reverse pass over the batch (batched matmuls, the cosines saved from the forward
+sine), and its `custom_vjp` backward propagates the loss cotangents through both passes by hand:
+six batch x width x width matmuls per hidden layer and a few fused elementwise products, nothing
+recomputed. Generic autodiff of ``vmap(grad)`` computes the same quantities, but on XLA:CPU it
+was 2.4x slower (see bench/neural.py).
+"""
+
+from __future__ import annotations
+
+import math
+from functools import partial
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from hjgym.reach.neural.sine import sincos
+
+__all__ = ["SineNetwork"]
+
+
+class SineNetwork(eqx.Module):
+    """An MLP with ``depth`` sine layers of ``width`` units and one linear output.
+
+    Attributes:
+        weights: per layer, shape (out, in); the last is the output layer (1, width).
+        biases: per layer, shape (out,).
+        w0: the SIREN frequency (30 in SIREN and DeepReach).
+    """
+
+    weights: tuple[jnp.ndarray, ...]
+    biases: tuple[jnp.ndarray, ...]
+    w0: float = eqx.field(static=True, default=30.0)
+
+    @classmethod
+    def init(cls, key, in_dim: int, width: int, depth: int, w0: float = 30.0) -> SineNetwork:
+        if depth < 1 or width < 1 or in_dim < 1:
+            raise ValueError(f"SineNetwork needs in_dim, width, depth >= 1; got {in_dim}, {width}, {depth}")
+        sizes = [in_dim] + [width] * depth + [1]
+        weights, biases = [], []
+        for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+            key, kw, kb = jax.random.split(key, 3)
+            bound = 1.0 / n_in if i == 0 else math.sqrt(6.0 / n_in) / w0
+            weights.append(jax.random.uniform(kw, (n_out, n_in), jnp.float32, -bound, bound))
+            b = 1.0 / math.sqrt(n_in)
+            biases.append(jax.random.uniform(kb, (n_out,), jnp.float32, -b, b))
+        return cls(tuple(weights), tuple(biases), float(w0))
+
+    @property
+    def in_dim(self) -> int:
+        return self.weights[0].shape[1]
+
+    @property
+    def width(self) -> int:
+        return self.weights[0].shape[0]
+
+    @property
+    def depth(self) -> int:
+        return len(self.weights) - 1
+
+    def num_parameters(self) -> int:
+        return sum(w.size + b.size for w, b in zip(self.weights, self.biases, strict=True))
+
+    def forward(self, z) -> jnp.ndarray:
+        """The output for inputs of shape (..., in_dim): shape (...)."""
+        h = z
+        for w, b in zip(self.weights[:-1], self.biases[:-1], strict=True):
+            h = sincos(self.w0 * (h @ w.T + b))[0]
+        return h @ self.weights[-1][0] + self.biases[-1][0]
+
+    def value_and_input_grad(self, z, fused_backward: bool = True):
+        """(output (B,), d output / d input (B, in_dim)) for a batch z of shape (B, in_dim).
+
+        With ``fused_backward`` the parameter gradient through both results uses the
+        hand-written backward pass (reverse mode only: no jvp through it); without, the same
+        forward code differentiated by JAX (any order, any mode).
+        """
+        if fused_backward:
+            return _value_and_grad_fused(self.w0, self.weights, self.biases, z)
+        o, g, _ = _forward(self.w0, self.weights, self.biases, z)
+        return o, g
+
+
+def _forward(w0, weights, biases, z):
+    """Forward and reverse pass; returns (o, g, residuals for the backward pass)."""
+    n_hidden = len(weights) - 1
+    hs, cs = [z], []
+    for k in range(n_hidden):
+        s, c = sincos(w0 * (hs[-1] @ weights[k].T + biases[k]))
+        hs.append(s)
+        cs.append(c)
+    w_out = weights[-1][0]
+    o = hs[-1] @ w_out + biases[-1][0]
+    gs = [None] * (n_hidden + 1)
+    ds = [None] * n_hidden
+    gs[n_hidden] = w_out[None, :]  # d o / d h_L, the same for every sample (broadcast)
+    for k in range(n_hidden - 1, -1, -1):
+        ds[k] = gs[k + 1] * (w0 * cs[k])  # d o / d(pre-activation of layer k), without w0 inside
+        gs[k] = ds[k] @ weights[k]
+    return o, gs[0], (hs, cs, gs, ds)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _value_and_grad_fused(w0, weights, biases, z):
+    o, g, _ = _forward(w0, weights, biases, z)
+    return o, g
+
+
+def _fused_fwd(w0, weights, biases, z):
+    o, g, res = _forward(w0, weights, biases, z)
+    return (o, g), (weights, res)
+
+
+def _fused_bwd(w0, saved, cotangents):
+    """Cotangents of (o, g) -> cotangents of (weights, biases, z).
+
+    Notation: a_k = h_k W_k^T + b_k, h_{k+1} = sin(w0 a_k), c_k = cos(w0 a_k);
+    d_k = g_{k+1} * w0 c_k, g_k = d_k W_k (g_L = w_out). The reverse pass over g runs from the
+    input layer up, the one over h from the output down; the second derivative of the sine
+    enters through c_k: d c_k / d a_k = -w0 h_{k+1}.
+    """
+    weights, (hs, cs, gs, ds) = saved
+    o_bar, g_bar = cotangents
+    n_hidden = len(weights) - 1
+    w_out = weights[-1][0]
+    dw_chain, a_bar_chain = [None] * n_hidden, [None] * n_hidden
+    for k in range(n_hidden):
+        dw_chain[k] = ds[k].T @ g_bar
+        d_bar = g_bar @ weights[k].T
+        a_bar_chain[k] = (-(w0 * w0)) * d_bar * gs[k + 1] * hs[k + 1]
+        g_bar = (w0 * d_bar) * cs[k]  # the cotangent of g_{k+1}
+    dw_out = o_bar @ hs[-1] + jnp.sum(g_bar, axis=0)
+    db_out = jnp.sum(o_bar)[None]
+    h_bar = o_bar[:, None] * w_out[None, :]
+    dws, dbs = [None] * n_hidden, [None] * n_hidden
+    for k in range(n_hidden - 1, -1, -1):
+        a_bar = h_bar * (w0 * cs[k]) + a_bar_chain[k]
+        dws[k] = dw_chain[k] + a_bar.T @ hs[k]
+        dbs[k] = jnp.sum(a_bar, axis=0)
+        h_bar = a_bar @ weights[k]  # for k = 0: the cotangent of z
+    return tuple(dws) + (dw_out[None, :],), tuple(dbs) + (db_out,), h_bar
+
+
+_value_and_grad_fused.defvjp(_fused_fwd, _fused_bwd)

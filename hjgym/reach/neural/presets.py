@@ -1,0 +1,47 @@
+"""Named neural reachability problems: the paper's rocket and a Dubins car avoiding a disk."""
+
+from __future__ import annotations
+
+import math
+
+from hjgym.dynamics import Dubins3D, Rocket6D
+from hjgym.reach.neural.config import TrainConfig
+from hjgym.reach.neural.problem import NeuralProblem
+from hjgym.sets import Box, Rectangle, Sphere
+
+__all__ = ["NEURAL_PROBLEMS", "ROCKET_CONFIG", "dubins_disk", "get_neural_problem", "rocket"]
+
+
+def rocket() -> NeuralProblem:
+    """The paper's rocket landing (DESIGN.md): reach the pad |y| < 20, 0 < z < 20 within 1 s.
+
+    l(x) = max(|y| - 20, z - 20, -z); DeepReach's domain y in [-150, 150], z in [10, 150],
+    theta in [-pi, pi], y', z' in [-200, 200], theta' in [-10, 10].
+    """
+    return NeuralProblem(
+        "rocket", Rocket6D(), Rectangle((-20.0, 0.0), (20.0, 20.0), dims=(0, 1), exact=False),
+        lo=(-150.0, 10.0, -math.pi, -200.0, -200.0, -10.0), hi=(150.0, 150.0, math.pi, 200.0, 200.0, 10.0),
+        horizon=1.0, mode="liveness")
+
+
+def dubins_disk(speed: float = 0.6, turn_rate: float = 1.1, radius: float = 0.25,
+                horizon: float = 1.0) -> NeuralProblem:
+    """A Dubins car avoiding a disk at the origin (DeepReach's Dubins3D avoid case, its numbers:
+    speed 0.6, turn rate 1.1, radius 0.25, T = 1 s) on x, y in [-1, 1]; safety."""
+    return NeuralProblem(
+        "dubins_disk", Dubins3D(speed=speed, control_set=Box.symmetric(turn_rate)),
+        Sphere((0.0, 0.0), radius, dims=(0, 1)), lo=(-1.0, -1.0, -math.pi), hi=(1.0, 1.0, math.pi),
+        horizon=horizon, mode="safety")
+
+
+#: the shipped rocket network's settings (see leaderboards/rocket/verification.md)
+ROCKET_CONFIG = TrainConfig(width=128, depth=3, batch_size=16384, learning_rate=2e-5, pretrain_steps=500,
+                            curriculum_steps=8000, steps=10000, seed=0)
+
+NEURAL_PROBLEMS = {"rocket": rocket, "dubins_disk": dubins_disk}
+
+
+def get_neural_problem(name: str) -> NeuralProblem:
+    if name not in NEURAL_PROBLEMS:
+        raise ValueError(f"unknown neural problem {name!r}; expected one of {sorted(NEURAL_PROBLEMS)}")
+    return NEURAL_PROBLEMS[name]()

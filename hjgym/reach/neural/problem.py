@@ -1,0 +1,84 @@
+"""What a learned value function is computed for: dynamics, target, state domain, horizon, mode.
+
+A `NeuralProblem` plays the role of the grid solver's (dynamics, grid, target, horizon, mode):
+the domain box is where states are sampled for training and verification and what the network's
+inputs are normalised by; it is not a boundary (V is defined everywhere, but only trained and
+verified inside). Angle components (the dynamics' ``angle_dims``) enter the network as
+(sin, cos), so V is exactly periodic in them, as the grid solver's periodic dimensions are.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hjgym.dynamics.base import MODES, ControlAffineDynamics
+from hjgym.reach import io
+from hjgym.sets import TargetFunction
+
+__all__ = ["NeuralProblem"]
+
+
+@dataclass(frozen=True)
+class NeuralProblem:
+    """A reachability problem for a neural value function.
+
+    Attributes:
+        name: a short name (file names, progress bars).
+        dynamics: the `ControlAffineDynamics` (the same object the filters and envs use).
+        target: l(x), a `TargetFunction` (an equinox module, so it enters the fingerprint).
+        lo, hi: the state domain box; for angle dims use (-pi, pi).
+        horizon: T; V(x, T) = l(x).
+        mode: ``"safety"`` or ``"liveness"`` (DESIGN.md's sign conventions).
+        angle_dims: periodic components; defaults to ``dynamics.angle_dims``.
+    """
+
+    name: str
+    dynamics: ControlAffineDynamics
+    target: TargetFunction
+    lo: tuple[float, ...]
+    hi: tuple[float, ...]
+    horizon: float
+    mode: str
+    angle_dims: tuple[int, ...] | None = field(default=None)
+
+    def __post_init__(self):
+        lo = tuple(float(v) for v in self.lo)
+        hi = tuple(float(v) for v in self.hi)
+        object.__setattr__(self, "lo", lo)
+        object.__setattr__(self, "hi", hi)
+        if self.angle_dims is None:
+            object.__setattr__(self, "angle_dims", tuple(self.dynamics.angle_dims))
+        n = self.dynamics.state_dim
+        if len(lo) != n or len(hi) != n:
+            raise ValueError(f"{self.name}: domain lo/hi need {n} entries; got {len(lo)}, {len(hi)}")
+        if not all(a < b for a, b in zip(lo, hi, strict=True)):
+            raise ValueError(f"{self.name}: domain needs lo < hi; got lo={lo}, hi={hi}")
+        if self.mode not in MODES:
+            raise ValueError(f"unknown mode {self.mode!r}; expected one of {MODES}")
+        if not (math.isfinite(self.horizon) and self.horizon > 0):
+            raise ValueError(f"horizon must be a positive number of seconds; got {self.horizon}")
+        if any(not 0 <= d < n for d in self.angle_dims):
+            raise ValueError(f"angle_dims {self.angle_dims} out of range for a {n}D state")
+
+    @property
+    def state_dim(self) -> int:
+        return self.dynamics.state_dim
+
+    def volume(self) -> float:
+        """The domain's volume (the product of its side lengths)."""
+        return float(np.prod(np.subtract(self.hi, self.lo)))
+
+    def describe(self) -> dict:
+        """A JSON-able description for fingerprints: every number that changes the problem."""
+        return {
+            "dynamics": io.describe_pytree(self.dynamics),
+            "target": io.describe_pytree(self.target),
+            "lo": list(self.lo),
+            "hi": list(self.hi),
+            "horizon": float(self.horizon),
+            "mode": self.mode,
+            "angle_dims": list(self.angle_dims),
+        }

@@ -1,0 +1,268 @@
+"""DeepReach training: sampling with the time curriculum, one jit-compiled Adam step, and
+resumable, atomically written checkpoints.
+
+``train(problem, config)`` runs until ``config.steps`` (or a time limit), writing a checkpoint
+every ``config.checkpoint_every`` steps to ``<checkpoint_dir>/<name>-<fingerprint>.ckpt.npz``
+(`hjgym.reach.io.atomic_write_bytes`: a reader sees the old file or the whole new one). Called
+again with the same problem and config it continues from the last checkpoint; batch i always
+uses the key ``fold_in(data_key, i)``, so an interrupted and resumed run computes the same steps
+as an uninterrupted one. Runs on jax's default device (a GPU when jax has one).
+"""
+
+from __future__ import annotations
+
+import io as _io
+import json
+import platform
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from hjgym.reach import io
+from hjgym.reach.neural.config import TrainConfig, auto_value_scale
+from hjgym.reach.neural.loss import loss_and_grad
+from hjgym.reach.neural.network import SineNetwork
+from hjgym.reach.neural.problem import NeuralProblem
+from hjgym.reach.neural.value_function import NeuralValueFunction
+
+__all__ = ["TrainResult", "checkpoint_path", "fingerprint", "initial_value_function", "load_checkpoint",
+           "resolve_config", "train"]
+
+CHECKPOINT_KIND = "neural-checkpoint"
+
+
+@dataclass
+class TrainResult:
+    """What `train` returns: the value function and the run's record."""
+
+    value_function: NeuralValueFunction
+    step: int
+    finished: bool
+    history: np.ndarray = field(repr=False)  # rows (step, loss, earliest sampled t)
+    wall_time_s: float = 0.0  # over all sessions of this run
+    checkpoint: Path | None = None
+
+
+def resolve_config(problem: NeuralProblem, config: TrainConfig) -> TrainConfig:
+    """The config with ``value_scale`` filled in (`auto_value_scale` when None)."""
+    if config.value_scale is None:
+        config = config.replace(value_scale=auto_value_scale(problem))
+    return config
+
+
+def fingerprint(problem: NeuralProblem, config: TrainConfig) -> str:
+    """SHA-256 of everything that determines the trained network (not steps or chunking)."""
+    config = resolve_config(problem, config)
+    return io.fingerprint({"kind": "neural", "problem": problem.describe(), "config": config.fingerprint_fields()})
+
+
+def checkpoint_path(directory, problem: NeuralProblem, config: TrainConfig) -> Path:
+    return Path(directory) / f"{problem.name}-{fingerprint(problem, config)[:16]}.ckpt.npz"
+
+
+def _keys(seed: int):
+    k_init, k_data = jax.random.split(jax.random.PRNGKey(seed))
+    return k_init, k_data
+
+
+def initial_value_function(problem: NeuralProblem, config: TrainConfig) -> NeuralValueFunction:
+    """The untrained value function (SIREN initialisation from the config's seed)."""
+    config = resolve_config(problem, config)
+    in_dim = 1 + problem.state_dim + len(problem.angle_dims)
+    net = SineNetwork.init(_keys(config.seed)[0], in_dim, config.width, config.depth, config.w0)
+    return NeuralValueFunction(
+        network=net, target=problem.target, lo=jnp.asarray(problem.lo, jnp.float32),
+        hi=jnp.asarray(problem.hi, jnp.float32), level=jnp.zeros((), jnp.float32),
+        horizon=float(problem.horizon), value_scale=float(config.value_scale), mode=problem.mode,
+        form=config.form, angle_dims=tuple(problem.angle_dims))
+
+
+def _optimizer(config: TrainConfig):
+    adam = optax.adam(config.learning_rate)
+    return adam if config.grad_clip is None else optax.chain(optax.clip_by_global_norm(config.grad_clip), adam)
+
+
+def curriculum_width(step, config: TrainConfig, horizon: float):
+    """How far back from T the times of batch ``step`` reach (0 while pretraining)."""
+    progress = jnp.clip((step - config.pretrain_steps + 1) / config.curriculum_steps, 0.0, 1.0)
+    return jnp.where(step < config.pretrain_steps, 0.0, progress) * horizon
+
+
+def sample_batch(key, step, problem: NeuralProblem, config: TrainConfig):
+    """(x, t, boundary mask) of batch ``step``: uniform states, curriculum times."""
+    kx, kt = jax.random.split(jax.random.fold_in(key, step))
+    b, n = config.batch_size, problem.state_dim
+    lo, hi = jnp.asarray(problem.lo, jnp.float32), jnp.asarray(problem.hi, jnp.float32)
+    x = lo + (hi - lo) * jax.random.uniform(kx, (b, n), jnp.float32)
+    width = curriculum_width(step, config, problem.horizon)
+    t = problem.horizon - width * jax.random.uniform(kt, (b,), jnp.float32)
+    boundary = jnp.arange(b) >= b - config.n_boundary()
+    t = jnp.where(boundary, jnp.float32(problem.horizon), t)
+    return x, t, boundary
+
+
+def _make_steps(problem: NeuralProblem, config: TrainConfig, n_steps: int):
+    """A jitted function running ``n_steps`` training steps from step index ``start``."""
+    optimizer = _optimizer(config)
+    chunk = config.resolved_chunk()
+    data_key = _keys(config.seed)[1]
+
+    @eqx.filter_jit
+    def run(vf, dynamics, opt_state, start):
+        def one(carry, i):
+            network, opt_state = carry
+            x, t, boundary = sample_batch(data_key, i, problem, config)
+            loss, grads = loss_and_grad(vf.with_network(network), dynamics, x, t, boundary, chunk=chunk,
+                                        n_boundary=config.n_boundary(), dirichlet_weight=config.dirichlet_weight)
+            updates, opt_state = optimizer.update(grads, opt_state, network)
+            return (eqx.apply_updates(network, updates), opt_state), loss
+
+        (network, opt_state), losses = jax.lax.scan(one, (vf.network, opt_state), start + jnp.arange(n_steps))
+        return network, opt_state, losses
+
+    return run
+
+
+# ---- checkpoints ---------------------------------------------------------------------------------
+def _write_checkpoint(path: Path, fp: str, problem, config, network, opt_state, step, history, wall):
+    net_leaves = [np.asarray(a) for a in jax.tree.leaves(network)]
+    opt_leaves = [np.asarray(a) for a in jax.tree.leaves(opt_state)]
+    arrays = {f"net_{i}": a for i, a in enumerate(net_leaves)}
+    arrays.update({f"opt_{i}": a for i, a in enumerate(opt_leaves)})
+    arrays["history"] = np.asarray(history, np.float64).reshape(-1, 3)
+    header = {"format": io.FORMAT_VERSION, "kind": CHECKPOINT_KIND, "fingerprint": fp, "problem": problem.name,
+              "config": config.describe(), "step": int(step), "wall_time_s": float(wall),
+              "n_net": len(net_leaves), "n_opt": len(opt_leaves),
+              "sha256": io.array_digest(*[arrays[k] for k in sorted(arrays)])}
+    buf = _io.BytesIO()
+    np.savez(buf, header=np.frombuffer(json.dumps(header).encode(), np.uint8), **arrays)
+    io.atomic_write_bytes(path, buf.getvalue())
+
+
+def load_checkpoint(path, problem: NeuralProblem, config: TrainConfig):
+    """(value function, optimizer state, step, history, wall time) from a checkpoint of this
+    problem and config; raises `ValueFunctionFileError` if it is corrupted or for another one."""
+    path = Path(path)
+    config = resolve_config(problem, config)
+    fp = fingerprint(problem, config)
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            header = json.loads(bytes(archive["header"]).decode())
+            arrays = {k: archive[k] for k in archive.files if k != "header"}
+    except Exception as exc:
+        raise io.ValueFunctionFileError(f"checkpoint {path} is unreadable or corrupted: {exc}") from exc
+    if header.get("kind") != CHECKPOINT_KIND or header.get("format") != io.FORMAT_VERSION:
+        raise io.ValueFunctionFileError(f"{path} is not a format-{io.FORMAT_VERSION} neural checkpoint")
+    if io.array_digest(*[arrays[k] for k in sorted(arrays)]) != header.get("sha256"):
+        raise io.ValueFunctionFileError(f"checkpoint {path} is corrupted: its checksum does not match")
+    if header.get("fingerprint") != fp:
+        raise io.ValueFunctionFileError(f"checkpoint {path} belongs to another problem or config")
+    vf = initial_value_function(problem, config)
+    opt_state = _optimizer(config).init(vf.network)
+    net_leaves, net_def = jax.tree.flatten(vf.network)
+    opt_leaves, opt_def = jax.tree.flatten(opt_state)
+    if header["n_net"] != len(net_leaves) or header["n_opt"] != len(opt_leaves):
+        raise io.ValueFunctionFileError(f"checkpoint {path} does not match the network's structure")
+    net = jax.tree.unflatten(net_def, [jnp.asarray(arrays[f"net_{i}"]) for i in range(len(net_leaves))])
+    opt_state = jax.tree.unflatten(opt_def, [jnp.asarray(arrays[f"opt_{i}"]) for i in range(len(opt_leaves))])
+    return vf.with_network(net), opt_state, int(header["step"]), arrays["history"], float(header["wall_time_s"])
+
+
+# ---- the loop ------------------------------------------------------------------------------------
+def train(problem: NeuralProblem, config: TrainConfig | None = None, *, checkpoint_dir=None, resume: bool = True,
+          progress: bool = True, time_limit: float | None = None) -> TrainResult:
+    """Train (or continue training) a `NeuralValueFunction` for ``problem``.
+
+    Args:
+        checkpoint_dir: where checkpoints go (None: no checkpoints, no resuming).
+        resume: continue from this problem's and config's checkpoint when there is one.
+        progress: a tqdm bar with the loss and the earliest sampled time.
+        time_limit: stop (with a checkpoint) once this many seconds have passed; call again to
+            continue.
+    """
+    config = resolve_config(problem, TrainConfig() if config is None else config)
+    fp = fingerprint(problem, config)
+    ckpt = None if checkpoint_dir is None else checkpoint_path(checkpoint_dir, problem, config)
+    vf = initial_value_function(problem, config)
+    opt_state = _optimizer(config).init(vf.network)
+    step, history, wall_before = 0, np.zeros((0, 3)), 0.0
+    if ckpt is not None and resume and ckpt.exists():
+        vf, opt_state, step, history, wall_before = load_checkpoint(ckpt, problem, config)
+    started = time.perf_counter()
+    block = max(1, min(config.log_every, config.checkpoint_every))
+    runners: dict[int, object] = {}
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=config.steps, initial=min(step, config.steps), desc=f"training {problem.name}", unit="step")
+    rows = [history]
+    last_ckpt = step
+    try:
+        while step < config.steps:
+            n = min(block, config.steps - step)
+            if n not in runners:
+                runners[n] = _make_steps(problem, config, n)
+            net, opt_state, losses = runners[n](vf, problem.dynamics, opt_state, jnp.int32(step))
+            vf = vf.with_network(net)
+            losses = np.asarray(losses)
+            if not np.all(np.isfinite(losses)):
+                raise FloatingPointError(f"training {problem.name}: non-finite loss at steps {step}..{step + n}")
+            step += n
+            t_min = problem.horizon - float(curriculum_width(step - 1, config, problem.horizon))
+            rows.append(np.array([[step, float(losses[-1]), t_min]]))
+            if bar is not None:
+                bar.update(n)
+                bar.set_postfix_str(f"loss={losses[-1]:.4g} t>={t_min:.3f}")
+            elapsed = time.perf_counter() - started
+            if ckpt is not None and (step - last_ckpt >= config.checkpoint_every or step >= config.steps):
+                _write_checkpoint(ckpt, fp, problem, config, vf.network, opt_state, step,
+                                  np.concatenate(rows), wall_before + elapsed)
+                last_ckpt = step
+            if time_limit is not None and elapsed >= time_limit and step < config.steps:
+                break
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = wall_before + time.perf_counter() - started
+    history = np.concatenate(rows)
+    if ckpt is not None and last_ckpt != step:
+        _write_checkpoint(ckpt, fp, problem, config, vf.network, opt_state, step, history, wall)
+    vf = vf.with_metadata(
+        problem=problem.name, fingerprint=fp, config=config.describe(),
+        training={"steps": step, "finished": step >= config.steps, "wall_time_s": wall,
+                  "final_loss": float(history[-1, 1]) if len(history) else None,
+                  "backend": jax.default_backend(), "device": str(jax.devices()[0]),
+                  "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+                  "cpu_count": _cpu_count(), "jax": jax.__version__,
+                  "network": f"{config.depth} x {config.width} sine, {vf.network.num_parameters()} parameters"})
+    return TrainResult(vf, step, step >= config.steps, history, wall, ckpt)
+
+
+def _cpu_count() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def steps_per_second(problem: NeuralProblem, config: TrainConfig, n: int = 5, block: int = 1) -> float:
+    """Measured training steps per second (after compilation), for sizing runs."""
+    config = resolve_config(problem, config)
+    vf = initial_value_function(problem, config)
+    opt_state = _optimizer(config).init(vf.network)
+    run = _make_steps(problem, config, block)
+    net, opt_state, losses = run(vf, problem.dynamics, opt_state, jnp.int32(0))
+    jax.block_until_ready(losses)
+    t0 = time.perf_counter()
+    for i in range(n):
+        net, opt_state, losses = run(vf.with_network(net), problem.dynamics, opt_state, jnp.int32(block * (i + 1)))
+    jax.block_until_ready(losses)
+    return n * block / (time.perf_counter() - t0)
+
+
