@@ -113,3 +113,28 @@ def test_sac_trains_and_the_rocket_has_no_grid_value_function(tmp_path):
     assert result.summary["training"]["timesteps"] >= 200
     with pytest.raises(ValueError, match="no grid value function"):
         train(TrainConfig("rocket", filter="least_restrictive"), tmp_path / "lr", progress=False)
+
+
+def test_experiment_runs_resumes_and_summarizes(tmp_path):
+    from hjgym.baselines.experiment import load_manifest, run, summarize
+
+    manifest_path = tmp_path / "exp" / "manifest.json"
+    manifest_path.parent.mkdir()
+    manifest_path.write_text(json.dumps({
+        "name": "tiny", "seeds": [0], "n_envs": 1, "eval_episodes": 1, "ship_seed": 0,
+        "agents_dir": str(tmp_path / "agents"),
+        "envs": {"blimp": {"algo": "ppo", "steps": 128, "algo_kwargs": SMALL_PPO,
+                           "arms": {"none": {"filter": "none", "label": "no filter"}}}}}))
+    manifest = load_manifest(manifest_path)
+    run(manifest, progress=False, root=tmp_path)
+    run(manifest, progress=False, root=tmp_path)  # finished runs are kept, not retrained
+    results = summarize(manifest)
+    entry = results["envs"]["blimp"]["none"]
+    assert entry["seeds"] == [0] and entry["commands"][0].startswith("hjgym train blimp")
+    for name in ("results.json", "README.md", "training.png"):
+        assert (tmp_path / "exp" / name).is_file()
+    assert (tmp_path / "agents" / "blimp-ppo-none" / "model.zip").is_file()
+    assert not (tmp_path / "exp" / "runs" / "blimp-none-s0" / "model.zip").exists()
+    with pytest.raises(ValueError, match="unknown manifest keys"):
+        manifest_path.write_text(json.dumps({"name": "x", "seeds": [0], "envs": {}, "sedes": 1}))
+        load_manifest(manifest_path)

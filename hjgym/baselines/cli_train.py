@@ -11,7 +11,7 @@ import json
 import shlex
 import sys
 
-__all__ = ["add_train_parser"]
+__all__ = ["add_train_parser", "train_command"]
 
 
 def _json_dict(text: str) -> dict:
@@ -34,22 +34,29 @@ def _grid(text: str) -> tuple[int, ...]:
     return shape
 
 
-def _canonical_command(args, out: str) -> str:
-    """The command line that reproduces this run (every option that differs from its default)."""
-    parts = ["hjgym", "train", args.env]
-    for flag, value, default in (("--algo", args.algo, "ppo"), ("--filter", args.filter, "none"),
-                                 ("--gamma", args.gamma, None), ("--epsilon", args.epsilon, None),
-                                 ("--steps", args.steps, None), ("--seed", args.seed, None),
-                                 ("--n-envs", args.n_envs, 4), ("--eval-episodes", args.eval_episodes, 10),
-                                 ("--threads", args.threads, 1), ("--out", out, None)):
+def train_command(config, out: str) -> str:
+    """The ``hjgym train`` command line that reproduces a `TrainConfig` (non-default options only)."""
+    short = {v: k for k, v in _aliases().items()}.get(config.env_id, config.env_id)
+    parts = ["hjgym", "train", short]
+    for flag, value, default in (("--algo", config.algo, "ppo"), ("--filter", config.filter, "none"),
+                                 ("--gamma", config.gamma, None), ("--epsilon", config.epsilon, None),
+                                 ("--steps", config.steps, None), ("--seed", config.seed, None),
+                                 ("--n-envs", config.n_envs, 4), ("--eval-episodes", config.eval_episodes, 10),
+                                 ("--threads", config.threads, 1), ("--out", out, None)):
         if value != default or flag in ("--steps", "--seed"):
             parts += [flag, str(value)]
-    if args.value_grid is not None:
-        parts += ["--value-grid", ",".join(map(str, args.value_grid))]
-    for flag, value in (("--env-kwargs", args.env_kwargs), ("--algo-kwargs", args.algo_kwargs)):
+    if config.value_grid is not None:
+        parts += ["--value-grid", ",".join(map(str, config.value_grid))]
+    for flag, value in (("--env-kwargs", config.env_kwargs), ("--algo-kwargs", config.algo_kwargs)):
         if value:
             parts += [flag, json.dumps(value, separators=(",", ":"))]
-    return " ".join(shlex.quote(p) for p in parts)
+    return " ".join(shlex.quote(str(p)) for p in parts)
+
+
+def _aliases() -> dict:
+    from hjgym.baselines.training import ENV_ALIASES
+
+    return ENV_ALIASES
 
 
 def _cmd_train(args) -> int:
@@ -65,7 +72,7 @@ def _cmd_train(args) -> int:
         return 2
     short = resolve_env_id(args.env).split("/")[-1].split("-")[0].lower()
     out = args.out or f"runs/{short}-{config.algo}-{config.filter}-s{config.seed}"
-    command = _canonical_command(args, out)
+    command = train_command(config, out)
     print(f"training {config.algo} on {config.env_id} under filter {config.filter!r} for {config.steps:,} steps "
           f"(seed {config.seed}, {config.n_envs} envs) -> {out}")
     result = train(config, out, progress=not args.quiet, command=command)

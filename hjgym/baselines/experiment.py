@@ -1,0 +1,273 @@
+"""The training-under-a-filter experiment: agents trained with no filter, with LR and with smooth blending.
+
+A manifest (JSON, the only place a configuration is untyped) names, per environment, the
+algorithm, the steps, the environment's arguments and the arms (filter and parameters), and the
+seeds. `run` trains every (environment, arm, seed) with `hjgym.baselines.train` into
+``<out>/runs/<env>-<arm>-s<seed>/`` (a finished run is kept, so an interrupted sweep resumes),
+deletes the models but those of the ``ship_seed``, which go to ``leaderboards/agents/`` as nominal
+controllers; `summarize` writes ``results.json``, ``README.md`` (the table) and ``training.png``
+(cumulative violations and episode return against training steps, mean and range over seeds).
+
+    python -m hjgym.baselines.experiment leaderboards/training_under_filter/manifest.json [--only dubins]
+    python -m hjgym.baselines.experiment leaderboards/training_under_filter/manifest.json --summarize
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["Manifest", "load_manifest", "run", "summarize"]
+
+
+@dataclass
+class Manifest:
+    name: str
+    seeds: list[int]
+    envs: dict[str, dict]
+    n_envs: int = 4
+    eval_episodes: int = 10
+    ship_seed: int | None = 0
+    agents_dir: str = "leaderboards/agents"
+    notes: list[str] = field(default_factory=list)
+    path: Path | None = None
+
+    @property
+    def out(self) -> Path:
+        return self.path.parent if self.path is not None else Path(self.name)
+
+
+def load_manifest(path) -> Manifest:
+    path = Path(path)
+    data = json.loads(path.read_text())
+    unknown = set(data) - set(Manifest.__dataclass_fields__)
+    if unknown:
+        raise ValueError(f"{path}: unknown manifest keys {sorted(unknown)}")
+    manifest = Manifest(**data, path=path)
+    for env, spec in manifest.envs.items():
+        missing = {"algo", "steps", "arms"} - set(spec)
+        if missing:
+            raise ValueError(f"{path}: environment {env!r} needs {sorted(missing)}")
+    return manifest
+
+
+def _config(manifest: Manifest, env: str, arm: str, seed: int):
+    from hjgym.baselines.training import TrainConfig
+
+    spec = manifest.envs[env]
+    a = spec["arms"][arm]
+    return TrainConfig(env_id=env, algo=spec["algo"], filter=a.get("filter", "none"), gamma=a.get("gamma"),
+                       epsilon=a.get("epsilon"), steps=spec["steps"], seed=seed, n_envs=manifest.n_envs,
+                       env_kwargs=spec.get("env_kwargs", {}), value_grid=spec.get("value_grid"),
+                       algo_kwargs=spec.get("algo_kwargs", {}), eval_episodes=manifest.eval_episodes)
+
+
+def _run_dir(manifest: Manifest, env: str, arm: str, seed: int) -> Path:
+    return manifest.out / "runs" / f"{env}-{arm}-s{seed}"
+
+
+def run(manifest: Manifest, only: list[str] | None = None, seeds: list[int] | None = None,
+        progress: bool = True, root: Path = Path(".")) -> None:
+    """Train what is missing (see the module docstring)."""
+    from hjgym.baselines.cli_train import train_command
+    from hjgym.baselines.training import train, training_value_function
+
+    for env in manifest.envs:
+        if only and env not in only:
+            continue
+        vfs = {}
+        for arm in manifest.envs[env]["arms"]:
+            for seed in seeds if seeds is not None else manifest.seeds:
+                folder = _run_dir(manifest, env, arm, seed)
+                if (folder / "config.json").is_file():
+                    continue
+                config = _config(manifest, env, arm, seed)
+                key = (config.filter in ("none", "cbf"), config.value_grid)
+                if key not in vfs:
+                    vfs[key] = training_value_function(config, progress=progress)
+                command = train_command(config, str(folder))
+                print(f"== {env} / {arm} / seed {seed}: {command}", flush=True)
+                result = train(config, folder, progress=progress, command=command, value_function=vfs[key])
+                t, ev = result.summary["training"], result.summary["evaluation"]
+                print(f"   {result.summary['wall_time_s']:.0f} s, {t['violations']:g} violations, "
+                      f"{t['interventions']} interventions; final: "
+                      + "; ".join(f"{k} return {v['mean_return']:.1f}, violation rate {v['violation_rate']:.2f}"
+                                  for k, v in ev.items()), flush=True)
+                if manifest.ship_seed is not None and seed == manifest.ship_seed:
+                    target = root / manifest.agents_dir / f"{env}-{config.algo}-{arm}"
+                    target.mkdir(parents=True, exist_ok=True)
+                    for name in ("model.zip", "config.json", "episodes.csv"):
+                        shutil.copy2(folder / name, target / name)
+                (folder / "model.zip").unlink()  # the shipped copy is enough; the run keeps its record
+
+
+def _read_rows(folder: Path) -> list[dict]:
+    with open(folder / "episodes.csv") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _curve(rows, column: str, grid: np.ndarray) -> np.ndarray:
+    """The cumulative ``column`` at each training step of ``grid`` (a step function of the episodes' ends)."""
+    t = np.array([int(r["timesteps"]) for r in rows])
+    v = np.array([float(r[column]) for r in rows])
+    idx = np.searchsorted(t, grid, side="right") - 1
+    return np.where(idx >= 0, v[np.maximum(idx, 0)], 0.0)
+
+
+def _return_curve(rows, grid: np.ndarray, window: int = 20) -> np.ndarray:
+    t = np.array([int(r["timesteps"]) for r in rows])
+    r = np.array([float(x["return"]) for x in rows])
+    smooth = np.array([r[max(0, i - window + 1): i + 1].mean() for i in range(len(r))])
+    idx = np.searchsorted(t, grid, side="right") - 1
+    return np.where(idx >= 0, smooth[np.maximum(idx, 0)], np.nan)
+
+
+def _mean_std(values) -> dict:
+    a = np.asarray(values, np.float64)
+    return {"mean": float(a.mean()), "std": float(a.std()), "values": a.tolist()}
+
+
+def summarize(manifest: Manifest) -> dict:
+    """Aggregate the runs into results.json, README.md and training.png (next to the manifest)."""
+    results: dict = {"name": manifest.name, "seeds": manifest.seeds, "envs": {}}
+    curves: dict = {}
+    for env, spec in manifest.envs.items():
+        results["envs"][env] = {}
+        grid = np.linspace(0, spec["steps"], 101)
+        for arm in spec["arms"]:
+            runs = [(seed, _run_dir(manifest, env, arm, seed)) for seed in manifest.seeds]
+            runs = [(s, f) for s, f in runs if (f / "config.json").is_file()]
+            if not runs:
+                continue
+            cfgs = [json.loads((f / "config.json").read_text()) for _, f in runs]
+            rows = [_read_rows(f) for _, f in runs]
+            entry = {
+                "seeds": [s for s, _ in runs],
+                "filter": spec["arms"][arm],
+                "training_violations": _mean_std([c["training"]["violations"] for c in cfgs]),
+                "training_interventions": _mean_std([c["training"]["interventions"] for c in cfgs]),
+                "training_episodes": _mean_std([c["training"]["episodes"] for c in cfgs]),
+                "wall_time_s": _mean_std([c["wall_time_s"] for c in cfgs]),
+                "commands": [c["command"] for c in cfgs],
+            }
+            for which in ("filtered", "unfiltered"):
+                evals = [c["evaluation"].get(which) for c in cfgs]
+                if all(evals):
+                    entry[f"final_{which}"] = {k: _mean_std([e[k] for e in evals])
+                                               for k in ("mean_return", "violation_rate", "success_rate",
+                                                         "mean_interventions")}
+            results["envs"][env][arm] = entry
+            curves[(env, arm)] = (grid, np.array([_curve(r, "cum_violations", grid) for r in rows]),
+                                  np.array([_return_curve(r, grid) for r in rows]))
+        results["envs"][env]["_spec"] = {k: v for k, v in spec.items() if k != "arms"}
+    results["machine"] = next(iter(_all_configs(manifest)), {}).get("machine")
+    results["versions"] = next(iter(_all_configs(manifest)), {}).get("versions")
+    out = manifest.out
+    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    _figure(manifest, curves, out / "training.png")
+    (out / "README.md").write_text(_table(manifest, results))
+    return results
+
+
+def _all_configs(manifest: Manifest):
+    for folder in sorted((manifest.out / "runs").glob("*/config.json")):
+        yield json.loads(folder.read_text())
+
+
+def _figure(manifest: Manifest, curves: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    envs = list(manifest.envs)
+    fig, axes = plt.subplots(len(envs), 2, figsize=(10, 3.4 * len(envs)), squeeze=False)
+    colors = {"none": "#c0392b", "lr": "#2874a6", "sb": "#229954"}
+    for row, env in enumerate(envs):
+        for arm in manifest.envs[env]["arms"]:
+            if (env, arm) not in curves:
+                continue
+            grid, viol, ret = curves[(env, arm)]
+            color = colors.get(arm)
+            label = manifest.envs[env]["arms"][arm].get("label", arm)
+            for ax, data in ((axes[row, 0], viol), (axes[row, 1], ret)):
+                mean = np.nanmean(data, axis=0)
+                ax.plot(grid, mean, color=color, label=label)
+                ax.fill_between(grid, np.nanmin(data, axis=0), np.nanmax(data, axis=0), color=color, alpha=0.2)
+        axes[row, 0].set_title(f"{env}: cumulative violations during training")
+        axes[row, 1].set_title(f"{env}: episode return (mean of the last 20)")
+        for ax in axes[row]:
+            ax.set_xlabel("training steps")
+            ax.grid(alpha=0.3)
+        axes[row, 0].legend()
+    fig.suptitle(f"{manifest.name}: mean and range over seeds {manifest.seeds}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _fmt(d: dict | None, digits: int = 2) -> str:
+    if not d:
+        return "-"
+    return f"{d['mean']:.{digits}f} ± {d['std']:.{digits}f}"
+
+
+def _table(manifest: Manifest, results: dict) -> str:
+    lines = [f"# {manifest.name}", "",
+             "Agents trained with no filter, under the least-restrictive filter (LR) and under smooth blending "
+             "(SB); the agent learns from the action it proposed (the filter is part of its environment). "
+             "Violations: steps with `info['cost'] = 1` during training (a collision ends the episode). Final: "
+             f"{manifest.eval_episodes} deterministic episodes of the final policy, under the filter it was "
+             "trained with and without any filter. Mean ± std over the seeds.", ""]
+    lines += [f"- {n}" for n in manifest.notes]
+    lines += ["", "![training curves](training.png)", ""]
+    lines += ["| env | algo | arm | steps | violations in training | interventions in training | "
+              "final return (filtered) | final violation rate (filtered) | final success (filtered) | "
+              "final return (no filter) | final violation rate (no filter) | wall time s |",
+              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for env, arms in results["envs"].items():
+        spec = manifest.envs[env]
+        for arm, e in arms.items():
+            if arm.startswith("_"):
+                continue
+            filt = e.get("final_filtered") or {}
+            unf = e.get("final_unfiltered") or {}
+            if arm == "none" or spec["arms"][arm].get("filter", "none") == "none":
+                unf = filt
+            lines.append(f"| {env} | {spec['algo']} | {spec['arms'][arm].get('label', arm)} | {spec['steps']:,} | "
+                         f"{_fmt(e['training_violations'], 1)} | {_fmt(e['training_interventions'], 0)} | "
+                         f"{_fmt(filt.get('mean_return'), 1)} | {_fmt(filt.get('violation_rate'))} | "
+                         f"{_fmt(filt.get('success_rate'))} | {_fmt(unf.get('mean_return'), 1)} | "
+                         f"{_fmt(unf.get('violation_rate'))} | {_fmt(e['wall_time_s'], 0)} |")
+    m = results.get("machine") or {}
+    lines += ["", f"Machine: {m.get('cpu', '?')}, {m.get('cores', '?')} cores (shared), one torch thread per run; "
+              f"versions: {results.get('versions')}.", "",
+              "Reproduce: `python -m hjgym.baselines.experiment " + str(manifest.path) + "` (resumes; "
+              "`--summarize` rebuilds this page). Each run's `hjgym train` command is in `results.json` "
+              "and in `runs/*/config.json`.", ""]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("manifest")
+    parser.add_argument("--only", nargs="+", default=None, help="environments to train")
+    parser.add_argument("--seeds", nargs="+", type=int, default=None)
+    parser.add_argument("--summarize", action="store_true", help="only aggregate the finished runs")
+    parser.add_argument("--quiet", action="store_true")
+    args = parser.parse_args(argv)
+    manifest = load_manifest(args.manifest)
+    if not args.summarize:
+        run(manifest, only=args.only, seeds=args.seeds, progress=not args.quiet)
+    summarize(manifest)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
