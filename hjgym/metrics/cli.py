@@ -79,7 +79,7 @@ def _cmd_evaluate(args) -> int:
 
 def _cmd_leaderboard(args) -> int:
     from hjgym.metrics.harness import Blocked
-    from hjgym.metrics.leaderboard import manifest_path, run_board, write_index
+    from hjgym.metrics.leaderboard import board_names, manifest_path, run_board, write_index
     from hjgym.metrics.specs import SpecError
 
     try:
@@ -88,9 +88,7 @@ def _cmd_leaderboard(args) -> int:
             return 0
         boards = args.board.split(",")
         if boards == ["all"]:
-            from pathlib import Path
-
-            boards = sorted(p.name for p in Path(args.root).iterdir() if (p / "manifest.json").is_file())
+            boards = board_names(args.root)
         for board in boards:
             run_board(manifest_path(board, args.root), quick=args.quick, root=args.root, workers=args.workers,
                       backend=args.backend, address=args.address, figures=not args.no_figures,

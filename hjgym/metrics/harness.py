@@ -42,7 +42,7 @@ class _Chunk:
 class SweepResult:
     """``rows`` in sweep order (entry, then episode); ``traces`` by row key for the recorded
     episodes; ``blocked`` maps an entry's index to the reason it did not run; ``computed`` and
-    ``reused`` count the episodes run now and those found in the store."""
+    ``reused`` count the distinct episodes run now and those found in the store."""
 
     rows: list[Row] = field(default_factory=list)
     traces: dict[str, Trace] = field(default_factory=dict)
@@ -209,15 +209,19 @@ def sweep(configs: Sequence[EvalConfig], *, store: ResultStore | str | os.PathLi
         raise Blocked(f"entry {i} ({configs[i].display_label} on {configs[i].env_id}) cannot run: {reason}")
 
     tasks: list[_Chunk] = []
+    scheduled: set[str] = set()
     for i, config in enumerate(configs):
         if i in result.blocked:
             continue
         todo = []
         for episode in range(config.episodes):
             key = config.key(episode, version)
+            if key in scheduled:  # the same episode in another entry (a shared baseline)
+                continue
             need_trace = episode < record_traces and (store is None or store.load_trace(key) is None)
             if key not in have or need_trace:
                 todo.append((episode, episode < record_traces))
+                scheduled.add(key)
         for s in range(0, len(todo), chunk_size):
             part = todo[s:s + chunk_size]
             tasks.append(_Chunk(config, tuple(e for e, _ in part), tuple(r for _, r in part), version))
@@ -245,6 +249,7 @@ def sweep(configs: Sequence[EvalConfig], *, store: ResultStore | str | os.PathLi
         if bar is not None:
             bar.close()
 
+    counted: set[str] = set()
     for i, config in enumerate(configs):
         if i in result.blocked:
             continue
@@ -253,10 +258,12 @@ def sweep(configs: Sequence[EvalConfig], *, store: ResultStore | str | os.PathLi
             row = fresh.get(key) or have.get(key)
             if row is None:  # pragma: no cover - every chunk either ran or raised
                 raise RuntimeError(f"no row for episode {episode} of entry {i}")
-            if key in fresh:
-                result.computed += 1
-            else:
-                result.reused += 1
+            if key not in counted:  # an episode shared by two entries counts once
+                counted.add(key)
+                if key in fresh:
+                    result.computed += 1
+                else:
+                    result.reused += 1
             result.rows.append(row)
             if episode < record_traces and key not in result.traces and store is not None:
                 trace = store.load_trace(key)

@@ -37,7 +37,8 @@ from hjgym.metrics.rows import EvalConfig, ResultStore, software_version
 from hjgym.metrics.specs import SpecError
 from hjgym.metrics.tables import markdown_table, summarize
 
-__all__ = ["ENV_ALIASES", "FIGURES", "Board", "Entry", "Group", "load_manifest", "run_board", "write_index"]
+__all__ = ["ENV_ALIASES", "FIGURES", "Board", "Entry", "Group", "board_names", "is_board_manifest", "load_manifest",
+           "manifest_path", "run_board", "write_index"]
 
 ENV_ALIASES = {"dubins": "hjgym/DubinsClutter-v0", "dubins_physics": "hjgym/DubinsClutterPhysics-v0",
                "blimp": "hjgym/Blimp-v0", "rocket": "hjgym/RocketLanding-v0"}
@@ -92,6 +93,23 @@ def _check_keys(data: dict, allowed: set, where: str) -> None:
         raise SpecError(f"{where}: unknown keys {unknown}; allowed {sorted(allowed)}")
 
 
+def is_board_manifest(data: dict) -> bool:
+    """Whether a parsed manifest.json is a leaderboard of this module (it has ``groups``)."""
+    return isinstance(data, dict) and isinstance(data.get("groups"), list)
+
+
+def board_names(root: str | os.PathLike = "leaderboards") -> list[str]:
+    """The leaderboards under ``root`` (folders whose manifest.json is a board manifest)."""
+    names = []
+    for p in sorted(Path(root).iterdir()) if Path(root).is_dir() else []:
+        try:
+            if is_board_manifest(json.loads((p / "manifest.json").read_text())):
+                names.append(p.name)
+        except (OSError, json.JSONDecodeError):
+            continue
+    return names
+
+
 def manifest_path(board: str, root: str | os.PathLike = "leaderboards") -> Path:
     """``board`` as a manifest path: a JSON file, a folder holding manifest.json, or a board name
     under ``root``."""
@@ -103,8 +121,7 @@ def manifest_path(board: str, root: str | os.PathLike = "leaderboards") -> Path:
     q = Path(root) / board / "manifest.json"
     if q.is_file():
         return q
-    here = Path(root)
-    boards = sorted(d.name for d in here.iterdir() if (d / "manifest.json").is_file()) if here.is_dir() else []
+    boards = board_names(root)
     raise SpecError(f"no leaderboard manifest {board!r} (looked for {q}); boards under {root}: {boards} "
                     "(run from the repository root or pass --root)")
 
@@ -116,6 +133,9 @@ def load_manifest(path: str | os.PathLike, *, quick: bool = False) -> Board:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise SpecError(f"{path}: not valid JSON: {exc}") from exc
+    if not is_board_manifest(data):
+        raise SpecError(f"{path} is not a leaderboard manifest (it has no 'groups'); it may belong to another "
+                        "experiment")
     _check_keys(data, {"board", "title", "description", "defaults", "quick", "groups", "notes"}, str(path))
     defaults = dict(data.get("defaults") or {})
     quick_over = dict(data.get("quick") or {}) if quick else {}
@@ -244,9 +264,28 @@ def _group_of(board: Board, index: int) -> str:
     return ""
 
 
-def _settings_text(config: EvalConfig) -> str:
-    kw = ", ".join(f"{k}={json.dumps(v)}" for k, v in sorted(config.env_kwargs.items()))
-    return f"`{config.env_id}`" + (f" ({kw})" if kw else "")
+def _group_settings(configs: list[EvalConfig]) -> str:
+    """What the run entries of a group share (and in what they differ), in words."""
+
+    def common(values):
+        values = [json.dumps(v, sort_keys=True) for v in values]
+        return json.loads(values[0]) if len(set(values)) == 1 else None
+
+    envs = sorted({c.env_id for c in configs})
+    keys = sorted({k for c in configs for k in c.env_kwargs})
+    shared = {k: common([c.env_kwargs.get(k) for c in configs]) for k in keys}
+    differ = [k for k in keys if shared[k] is None]
+    kw = ", ".join(f"{k}={json.dumps(v)}" for k, v in shared.items() if v is not None)
+    nominals = sorted({c.nominal.name for c in configs})
+    episodes = sorted({c.episodes for c in configs})
+    seeds = sorted({c.seed for c in configs})
+    text = f"Environment {', '.join(f'`{e}`' for e in envs)}" + (f" ({kw})" if kw else "")
+    if differ:
+        text += f"; entries differ in {', '.join(differ)}"
+    text += f"; nominal {', '.join(f'`{n}`' for n in nominals)}; {'/'.join(map(str, episodes))} episodes per entry"
+    if len(episodes) == 1 and len(seeds) == 1:
+        text += f", reset seeds {seeds[0]}..{seeds[0] + episodes[0] - 1}"
+    return text + "."
 
 
 def _board_readme(board, entries, rows_by_entry, blocked, result, summary, figures, echo) -> str:
@@ -281,9 +320,7 @@ def _board_readme(board, entries, rows_by_entry, blocked, result, summary, figur
         index += len(g.entries)
         done = [i for i in group_entries if i in rows_by_entry]
         if done:
-            first = entries[done[0]].config
-            lines += [f"Environment {_settings_text(first)}; nominal `{first.nominal.name}`; {first.episodes} "
-                      f"episodes per entry, reset seeds {first.seed}..{first.seed + first.episodes - 1}.", ""]
+            lines += [_group_settings([entries[i].config for i in done]), ""]
         summaries = [summarize(entries[i].label, rows_by_entry[i]) for i in done]
         lines += [markdown_table(summaries, blocked=[(entries[i].label, blocked[i]) for i in group_entries
                                                      if i in blocked]), ""]
@@ -364,6 +401,12 @@ def write_index(root: str | os.PathLike = "leaderboards") -> Path:
              "--gamma 2`.", "", "| board | environment | state | entries | blocked |", "|---|---|---|---:|---:|"]
     for folder in sorted(p for p in root.iterdir() if (p / "manifest.json").is_file()):
         manifest = json.loads((folder / "manifest.json").read_text())
+        if not is_board_manifest(manifest):  # another experiment's manifest (e.g. training under a filter)
+            title = manifest.get("title") or manifest.get("name") or folder.name
+            has_readme = (folder / "README.md").is_file()
+            link = f"[{title}]({folder.name}/README.md)" if has_readme else f"{title} (`{folder.name}/`)"
+            lines.append(f"| {link} | | a separate experiment with its own manifest | | |")
+            continue
         env = manifest.get("defaults", {}).get("env_id", "")
         summary_path = folder / "summary.json"
         if summary_path.is_file():

@@ -1,0 +1,138 @@
+"""``hjgym demo``, ``hjgym evaluate`` and ``hjgym leaderboard`` end to end, at reduced sizes."""
+
+from __future__ import annotations
+
+import json
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from hjgym.cli import main
+from hjgym.metrics import ResultStore
+from hjgym.metrics.demo import DEMO_FILTERS
+from hjgym.metrics.leaderboard import board_names, load_manifest
+
+LEADERBOARDS = Path(__file__).resolve().parents[1] / "leaderboards"
+
+
+@pytest.fixture
+def cache(tmp_path_factory, monkeypatch):
+    folder = tmp_path_factory.getbasetemp() / "hjgym-metrics-cache"
+    folder.mkdir(exist_ok=True)
+    monkeypatch.setenv("HJGYM_CACHE_DIR", str(folder))
+    return folder
+
+
+def test_demo_quick_end_to_end(cache, tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--quick", "--out", str(out), "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "41x101x61 grid" in text and "value function solved and cached" in text
+    for label, _, _ in DEMO_FILTERS:
+        assert label in text
+    for column in ("success", "min l", "total cost", "control energy", "jerk energy", "nominal ms/step",
+                   "filter ms/step", "intervened", "violations"):
+        assert column in text
+    for name in ("trajectories.png", "controls.png", "metrics.png", "results.jsonl"):
+        assert (out / name).stat().st_size > 0, name
+    rows = ResultStore(out / "results.jsonl").load()
+    assert len(rows) == 2 * len(DEMO_FILTERS)
+    by_filter = {}
+    for r in rows.values():
+        by_filter.setdefault(r.config["filter"]["name"], []).append(r)
+    # the unfiltered MPC drives through the obstacles; every filter keeps the car outside them
+    assert min(r.metrics.min_distance for r in by_filter["none"]) < 0
+    for name in ("least_restrictive", "smooth_least_restrictive", "reach"):
+        assert all(r.metrics.min_distance > 0 and r.metrics.violations == 0 for r in by_filter[name]), name
+    # warm: the value function comes from the cache
+    assert main(["demo", "--quick", "--episodes", "1", "--out", str(out), "--quiet", "--no-figures"]) == 0
+    assert "loaded from the cache" in capsys.readouterr().out
+
+
+PLUGIN = '''
+import numpy as np
+
+class Turn:
+    def __init__(self, env, rate=0.2):
+        self.rate = np.array([rate], np.float32)
+
+    def __call__(self, obs):
+        return self.rate
+'''
+
+
+def test_evaluate_command_with_an_import_path(cache, tmp_path, monkeypatch, capsys):
+    (tmp_path / "hjgym_cli_plugin.py").write_text(textwrap.dedent(PLUGIN))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    out = tmp_path / "rows.jsonl"
+    args = ["evaluate", "dubins", "--nominal", "hjgym_cli_plugin:Turn", "--nominal-arg", "rate=-0.1", "--filter",
+            "smooth_blending", "--gamma", "2", "--episodes", "2", "--value-grid", "21,51,31", "--env-arg",
+            "horizon=2.0", "--out", str(out), "--quiet", "--per-episode"]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "SB gamma=2" in text and "episode 1 (seed 1)" in text and "2 computed, 0 reused" in text
+    rows = list(ResultStore(out).load().values())
+    assert rows[0].config["nominal"] == {"name": "hjgym_cli_plugin:Turn", "kwargs": {"rate": -0.1}}
+    assert rows[0].config["env_kwargs"] == {"horizon": 2.0, "value_grid": [21, 51, 31]}
+    assert main(args) == 0 and "0 computed, 2 reused" in capsys.readouterr().out
+
+    assert main(["evaluate", "dubins", "--filter", "smooth", "--quiet"]) == 2
+    assert "unknown filter 'smooth'" in capsys.readouterr().err
+    assert main(["evaluate", "dubins", "--nominal", "nowhere.at_all:Policy", "--quiet"]) == 2
+    assert "cannot import module 'nowhere.at_all'" in capsys.readouterr().err
+    assert main(["evaluate", "dubins", "--filter", "lr", "--gamma", "2", "--quiet"]) == 2
+    assert "got unexpected ['gamma']" in capsys.readouterr().err
+
+
+def test_leaderboard_from_a_manifest_resumes(cache, tmp_path, capsys):
+    root = tmp_path / "boards"
+    (root / "tiny").mkdir(parents=True)
+    manifest = {
+        "board": "tiny", "title": "Tiny board",
+        "defaults": {"env_id": "dubins", "nominal": "zero", "episodes": 2,
+                     "env_kwargs": {"value_grid": [21, 51, 31], "horizon": 2.0, "terminate_on_collision": False}},
+        "quick": {"episodes": 1, "env_kwargs": {"horizon": 1.5}},
+        "groups": [
+            {"name": "main", "title": "Main", "figures": ["trajectories", "controls", "metrics"],
+             "entries": [{"label": "free", "filter": "none"},
+                         {"label": "SB gamma=2", "filter": "sb", "params": {"gamma": 2.0}},
+                         {"label": "later", "filter": "lr", "blocked": "waiting for something"},
+                         {"label": "agent", "nominal": "agent", "nominal_kwargs": {"path": "no-such-agent"}}]},
+            {"name": "gamma", "title": "Gamma", "figures": ["gamma_sweep"], "baseline": "pi*",
+             "entries": [{"label": "pi*", "filter": "reach"},
+                         {"label": "SB gamma=2", "filter": "sb", "params": {"gamma": 2.0}},
+                         {"label": "SB gamma=0.5", "filter": "sb", "params": {"gamma": 0.5}}]},
+        ],
+    }
+    (root / "tiny" / "manifest.json").write_text(json.dumps(manifest))
+    assert main(["leaderboard", "tiny", "--quick", "--root", str(root), "--quiet"]) == 0
+    board = root / "tiny"
+    readme = (board / "README.md").read_text()
+    assert "| free | 0/1 |" in readme and "blocked: waiting for something" in readme
+    assert "blocked: no trained agent 'no-such-agent'" in readme and "Reduced settings" in readme
+    for name in ("tiny-main-trajectories.png", "tiny-main-controls.png", "tiny-main-metrics.png",
+                 "tiny-gamma-gamma.png"):
+        assert (board / "figures" / name).is_file(), name
+    assert len(ResultStore(board / "results.jsonl").load()) == 4  # SB gamma=2 is shared by both groups
+    assert "[Tiny board](tiny/README.md)" in (root / "README.md").read_text()
+    capsys.readouterr()
+    assert main(["leaderboard", "tiny", "--quick", "--root", str(root), "--quiet", "--no-figures"]) == 0
+    assert "0 computed, 4 reused" in capsys.readouterr().out
+    # the full settings replace the quick rows in results.jsonl
+    assert main(["leaderboard", "tiny", "--root", str(root), "--quiet", "--no-figures"]) == 0
+    assert "8 computed, 0 reused" in capsys.readouterr().out
+    assert len(ResultStore(board / "results.jsonl").load()) == 8
+    assert main(["leaderboard", "nope", "--root", str(root)]) == 2
+    assert "boards under" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("quick", [False, True])
+def test_shipped_manifests_are_valid(quick):
+    names = board_names(LEADERBOARDS)
+    assert {"dubins", "blimp", "rocket"} <= set(names)
+    for name in names:
+        board = load_manifest(LEADERBOARDS / name / "manifest.json", quick=quick)
+        assert board.groups and all(g.entries for g in board.groups)
+    rocket = load_manifest(LEADERBOARDS / "rocket" / "manifest.json")
+    assert all(e.blocked for g in rocket.groups for e in g.entries if e.config.filter.needs_value_function)
