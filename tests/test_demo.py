@@ -28,7 +28,7 @@ def test_demo_quick_end_to_end(cache, tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--quick", "--out", str(out), "--quiet"]) == 0
     text = capsys.readouterr().out
-    assert "41x101x61 grid" in text and "value function solved and cached" in text
+    assert "7 filters x 2 episodes" in text and "41x101x61 grid" in text and "value function solved and cached" in text
     for label, _, _ in DEMO_FILTERS:
         assert label in text
     for column in ("success", "min l", "total cost", "control energy", "jerk energy", "nominal ms/step",
