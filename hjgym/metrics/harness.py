@@ -13,7 +13,6 @@ a progress bar -- so the workers only load them from the cache (`hjgym.problems.
 from __future__ import annotations
 
 import os
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -297,8 +296,6 @@ def evaluate(env_id: str, nominal: str | NominalSpec = "default", filter: str | 
     config = EvalConfig.make(env_id, nominal, filter, filter_params={**(filter_params or {}), **params},
                              nominal_kwargs=nominal_kwargs, episodes=episodes, start_states=start_states, seed=seed,
                              env_kwargs=env_kwargs, max_steps=max_steps, label=label)
-    with warnings.catch_warnings():
-        warnings.simplefilter("default")
-        result = sweep([config], store=store, workers=workers, backend=backend, address=address,
-                       chunk_size=chunk_size, progress=progress)
+    result = sweep([config], store=store, workers=workers, backend=backend, address=address, chunk_size=chunk_size,
+                   progress=progress)
     return result.rows
