@@ -9,8 +9,8 @@ input gradient. `value_and_input_grad` computes output and input gradient with a
 forward and reverse pass over the batch (batched matmuls, the cosines saved from the forward
 sine), and its `custom_vjp` backward propagates the loss cotangents through both passes by hand:
 six batch x width x width matmuls per hidden layer and a few fused elementwise products, nothing
-recomputed. Generic autodiff of ``vmap(grad)`` computes the same quantities, but on XLA:CPU it
-was 2.4x slower (see bench/neural.py).
+recomputed. Generic autodiff of ``vmap(value_and_grad)`` computes the same quantities more
+slowly (bench/neural.py has the numbers).
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from functools import partial
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jax import lax
 
 from hjgym.reach.neural.sine import sincos
 
@@ -89,23 +90,47 @@ class SineNetwork(eqx.Module):
         return o, g
 
 
+def _nt(a, b):
+    """a b^T for a (m, B), b (n, B): the batch is contracted on both operands' minor axis."""
+    return lax.dot_general(a, b, (((1,), (1,)), ((), ())))
+
+
+def _row_sums(a):
+    # a matvec with ones: on XLA:CPU a reduction whose producer fuses into it runs scalar code
+    return a @ jnp.ones((a.shape[1],), a.dtype)
+
+
+def _sincos_stacked(a):
+    """sin and cos of ``a`` from one fused pass (one output holding both)."""
+    n = a.shape[0]
+    both = jnp.concatenate(sincos(a), axis=0)
+    return both[:n], both[n:]
+
+
 def _forward(w0, weights, biases, z):
-    """Forward and reverse pass; returns (o, g, residuals for the backward pass)."""
+    """Forward and reverse pass in feature-major layout (activations (width, B)).
+
+    Returns (o (B,), g (B, in_dim), residuals for the backward pass). Feature-major makes every
+    matmul a plain or an "A B^T" product, the forms XLA:CPU's fast matmul path takes (the
+    batch-contracting "A^T B" of a batch-major layout ran 1.7x slower); the transposed weights
+    are materialised once (``optimization_barrier``) for the same reason.
+    """
     n_hidden = len(weights) - 1
-    hs, cs = [z], []
+    weights_t = lax.optimization_barrier(tuple(w.T for w in weights[:-1]))
+    hs, cs = [z.T], []
     for k in range(n_hidden):
-        s, c = sincos(w0 * (hs[-1] @ weights[k].T + biases[k]))
+        s, c = _sincos_stacked(w0 * (weights[k] @ hs[-1] + biases[k][:, None]))
         hs.append(s)
         cs.append(c)
     w_out = weights[-1][0]
-    o = hs[-1] @ w_out + biases[-1][0]
+    o = w_out @ hs[-1] + biases[-1][0]
     gs = [None] * (n_hidden + 1)
     ds = [None] * n_hidden
-    gs[n_hidden] = w_out[None, :]  # d o / d h_L, the same for every sample (broadcast)
+    gs[n_hidden] = w_out[:, None]  # d o / d h_L, the same for every sample (broadcast)
     for k in range(n_hidden - 1, -1, -1):
-        ds[k] = gs[k + 1] * (w0 * cs[k])  # d o / d(pre-activation of layer k), without w0 inside
-        gs[k] = ds[k] @ weights[k]
-    return o, gs[0], (hs, cs, gs, ds)
+        ds[k] = gs[k + 1] * (w0 * cs[k])  # d o / d(pre-activation of layer k), w0 outside
+        gs[k] = weights_t[k] @ ds[k]
+    return o, gs[0].T, (hs, cs, gs, ds, weights_t)
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(0,))
@@ -122,31 +147,32 @@ def _fused_fwd(w0, weights, biases, z):
 def _fused_bwd(w0, saved, cotangents):
     """Cotangents of (o, g) -> cotangents of (weights, biases, z).
 
-    Notation: a_k = h_k W_k^T + b_k, h_{k+1} = sin(w0 a_k), c_k = cos(w0 a_k);
-    d_k = g_{k+1} * w0 c_k, g_k = d_k W_k (g_L = w_out). The reverse pass over g runs from the
-    input layer up, the one over h from the output down; the second derivative of the sine
+    Notation (feature-major): a_k = W_k h_k + b_k, h_{k+1} = sin(w0 a_k), c_k = cos(w0 a_k);
+    d_k = g_{k+1} * w0 c_k, g_k = W_k^T d_k (g_L = w_out). The reverse pass over g runs from
+    the input layer up, the one over h from the output down; the second derivative of the sine
     enters through c_k: d c_k / d a_k = -w0 h_{k+1}.
     """
-    weights, (hs, cs, gs, ds) = saved
+    weights, (hs, cs, gs, ds, weights_t) = saved
     o_bar, g_bar = cotangents
+    g_bar = g_bar.T
     n_hidden = len(weights) - 1
     w_out = weights[-1][0]
     dw_chain, a_bar_chain = [None] * n_hidden, [None] * n_hidden
     for k in range(n_hidden):
-        dw_chain[k] = ds[k].T @ g_bar
-        d_bar = g_bar @ weights[k].T
+        dw_chain[k] = _nt(ds[k], g_bar)
+        d_bar = weights[k] @ g_bar
         a_bar_chain[k] = (-(w0 * w0)) * d_bar * gs[k + 1] * hs[k + 1]
         g_bar = (w0 * d_bar) * cs[k]  # the cotangent of g_{k+1}
-    dw_out = o_bar @ hs[-1] + jnp.sum(g_bar, axis=0)
+    dw_out = hs[-1] @ o_bar + _row_sums(g_bar)
     db_out = jnp.sum(o_bar)[None]
-    h_bar = o_bar[:, None] * w_out[None, :]
+    h_bar = w_out[:, None] * o_bar[None, :]
     dws, dbs = [None] * n_hidden, [None] * n_hidden
     for k in range(n_hidden - 1, -1, -1):
         a_bar = h_bar * (w0 * cs[k]) + a_bar_chain[k]
-        dws[k] = dw_chain[k] + a_bar.T @ hs[k]
-        dbs[k] = jnp.sum(a_bar, axis=0)
-        h_bar = a_bar @ weights[k]  # for k = 0: the cotangent of z
-    return tuple(dws) + (dw_out[None, :],), tuple(dbs) + (db_out,), h_bar
+        dws[k] = dw_chain[k] + _nt(a_bar, hs[k])
+        dbs[k] = _row_sums(a_bar)
+        h_bar = weights_t[k] @ a_bar if k > 0 else weights[0].T @ a_bar  # k = 0: the cotangent of z
+    return tuple(dws) + (dw_out[None, :],), tuple(dbs) + (db_out,), h_bar.T
 
 
 _value_and_grad_fused.defvjp(_fused_fwd, _fused_bwd)
