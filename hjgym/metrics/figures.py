@@ -27,6 +27,12 @@ def _plt():
     return plt
 
 
+def _wrap(text: str, width: int) -> str:
+    import textwrap
+
+    return "\n".join(textwrap.wrap(text, width)) if text else text
+
+
 def _save(fig, path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -111,10 +117,10 @@ def plot_trajectories(traces: Mapping[str, Trace], env_id: str, path, title: str
         _segments(ax, tr.state[:, [i, j]], tr.intervened)
         ax.plot(*tr.state[0, [i, j]], "o", color="black", ms=3, zorder=4)
         ax.set_aspect("equal")
-        ax.set_title(label, fontsize=9)
+        ax.set_title(_wrap(label, 16 if tall else 30), fontsize=8)
         if ax is not axes[0][0]:
             ax.set_ylabel("")
-    fig.suptitle(title or "trajectories (blue: nominal applied, red: filter intervened)", fontsize=10)
+    fig.suptitle(_wrap(title or "trajectories (blue: nominal applied, red: filter intervened)", 20 * n), fontsize=10)
     fig.tight_layout()
     return _save(fig, path)
 
@@ -136,11 +142,11 @@ def plot_controls(traces: Mapping[str, Trace], path, control_names: Sequence[str
             k = tr.intervened
             ax.plot(t[k], tr.action[k, c], ".", color="black", ms=2.5, label="intervened")
             name = control_names[c] if control_names else f"u{c + 1}"
-            ax.set_ylabel(f"{label}\n{name}", fontsize=8)
+            ax.set_ylabel(f"{_wrap(label, 18)}\n{name}", fontsize=7)
     for c in range(m):
         axes[-1][c].set_xlabel("t [s]")
     axes[0][0].legend(loc="upper right", fontsize=7, ncol=3)
-    fig.suptitle(title or "control profiles", fontsize=10)
+    fig.suptitle(_wrap(title or "control profiles", 90 * m), fontsize=10)
     fig.tight_layout()
     return _save(fig, path)
 
@@ -163,7 +169,7 @@ def plot_metrics(summaries: Sequence[Summary], path, title: str = "") -> Path:
         if attr in ("jerk_energy",) and all(getattr(s, attr) > 0 for s in summaries):
             ax.set_yscale("log")
         ax.axhline(0, color="black", lw=0.6)
-    fig.suptitle(title or "comparison", fontsize=10)
+    fig.suptitle(_wrap(title or "comparison", 150), fontsize=10)
     fig.tight_layout()
     return _save(fig, path)
 
@@ -182,7 +188,7 @@ def plot_gamma_sweep(points: Sequence[tuple[float, float]], path, references: Ma
     ax.set_xlabel("gamma")
     ax.set_ylabel("total cost / total cost of pi*")
     ax.legend(fontsize=8)
-    ax.set_title(title or "effect of gamma", fontsize=10)
+    ax.set_title(_wrap(title or "effect of gamma", 60), fontsize=9)
     fig.tight_layout()
     return _save(fig, path)
 
@@ -199,6 +205,6 @@ def plot_timestep(traces: Mapping[str, Trace], env_id: str, path, title: str = "
         ax.plot(tr.state[:, i], tr.state[:, j], color=cmap(k), lw=1.4, label=label, zorder=3)
     ax.set_aspect("equal")
     ax.legend(fontsize=7, loc="lower right")
-    ax.set_title(title or "effect of the time step", fontsize=10)
+    ax.set_title(_wrap(title or "effect of the time step", 40 if tall else 60), fontsize=9)
     fig.tight_layout()
     return _save(fig, path)

@@ -50,8 +50,9 @@ class SweepResult:
     reused: int = 0
 
     def rows_of(self, config: EvalConfig) -> list[Row]:
-        keys = set(config.keys())
-        return [r for r in self.rows if r.key in keys]
+        """The rows of one entry, in episode order (once each, also where entries share episodes)."""
+        by_key = {r.key: r for r in self.rows}
+        return [by_key[k] for k in config.keys() if k in by_key]
 
 
 # ---- in the worker ------------------------------------------------------------------------------
