@@ -156,6 +156,17 @@ def bench_shooting(repeats: int) -> dict:
             "ms": _median_ms(run, repeats)}
 
 
+def bench_trig(repeats: int, k: int = 4096) -> dict:
+    """cos + sin of k float32 numbers in XLA and in NumPy: the dynamics' dominant cost."""
+    x = np.random.default_rng(0).uniform(-3, 3, k).astype(np.float32)
+    f = jax.jit(lambda v: jnp.cos(v) + jnp.sin(v))
+    xj = jnp.asarray(x)
+    jax.block_until_ready(f(xj))
+    jax_us = 1e3 * _median_ms(lambda: jax.block_until_ready(f(xj)), repeats * 10)
+    numpy_us = 1e3 * _median_ms(lambda: np.cos(x) + np.sin(x), repeats * 10)
+    return {"k": k, "jax_us": jax_us, "numpy_us": numpy_us}
+
+
 def _cpu() -> str:
     try:
         for line in open("/proc/cpuinfo"):
@@ -166,7 +177,7 @@ def _cpu() -> str:
     return platform.processor()
 
 
-def report(rows, shooting, args) -> str:
+def report(rows, shooting, trig, args) -> str:
     import importlib.metadata as md
     import os
 
@@ -191,7 +202,10 @@ def report(rows, shooting, args) -> str:
                      f"{r['numpy_ms']:.2f} | {r['ratio']:.1f}x | {r['max_rel_diff']:.1e} |")
     lines += ["", f"Shooting MPC (Dubins preset: horizon {shooting['horizon']}, {shooting['iterations']} "
               f"gradient iterations, {shooting['candidates']} candidates): {shooting['ms']:.2f} ms per control step.",
-              ""]
+              "",
+              f"For scale: cos + sin of {trig['k']} float32 numbers take {trig['jax_us']:.1f} us in XLA (one jitted "
+              f"call, dispatch included) and {trig['numpy_us']:.1f} us in NumPy; each RK4 step of the blimp evaluates "
+              "them four times per sample.", ""]
     return "\n".join(lines)
 
 
@@ -214,7 +228,9 @@ def main(argv=None) -> int:
                 raise SystemExit(f"{name}: JAX and NumPy plans differ by {r['max_rel_diff']:.2e} of the range")
     shooting = bench_shooting(max(args.repeats, 50))
     print(f"shooting MPC (Dubins preset): {shooting['ms']:.2f} ms per control step")
-    text = report(rows, shooting, args)
+    trig = bench_trig(args.repeats)
+    print(f"cos + sin of {trig['k']} float32: XLA {trig['jax_us']:.1f} us, NumPy {trig['numpy_us']:.1f} us")
+    text = report(rows, shooting, trig, args)
     print()
     print(text)
     if args.write:

@@ -18,6 +18,7 @@ import argparse
 import csv
 import json
 import shutil
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -197,9 +198,11 @@ def _figure(manifest: Manifest, curves: dict, path: Path) -> None:
             color = colors.get(arm)
             label = manifest.envs[env]["arms"][arm].get("label", arm)
             for ax, data in ((axes[row, 0], viol), (axes[row, 1], ret)):
-                mean = np.nanmean(data, axis=0)
+                with warnings.catch_warnings():  # steps before the first episode ended: NaN, not plotted
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    mean, lo, hi = np.nanmean(data, axis=0), np.nanmin(data, axis=0), np.nanmax(data, axis=0)
                 ax.plot(grid, mean, color=color, label=label)
-                ax.fill_between(grid, np.nanmin(data, axis=0), np.nanmax(data, axis=0), color=color, alpha=0.2)
+                ax.fill_between(grid, lo, hi, color=color, alpha=0.2)
         axes[row, 0].set_title(f"{env}: cumulative violations during training")
         axes[row, 1].set_title(f"{env}: episode return (mean of the last 20)")
         for ax in axes[row]:

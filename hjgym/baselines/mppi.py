@@ -25,7 +25,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hjgym.baselines.rollout import control_centre, control_half_range, make_integrator, rollout_cost, shift_plan
+from hjgym.baselines.rollout import (
+    control_centre,
+    control_half_range,
+    make_integrator,
+    rollout_cost,
+    rollout_costs,
+    shift_plan,
+)
 
 __all__ = ["MPPI", "MPPI_MODES", "MPPIConfig", "MPPIInfo", "mppi_step", "mppi_update", "sample_noise"]
 
@@ -97,7 +104,7 @@ def mppi_step(dynamics, cost, config: MPPIConfig, dt: float, x0, plan, eps):
     step = make_integrator(config.integrator, dt, config.substeps)
     cset = dynamics.control_set
     controls = cset.project(plan[None] + eps)
-    costs = jax.vmap(lambda u: rollout_cost(dynamics, cost, step, x0, u))(controls)
+    costs = rollout_costs(dynamics, cost, step, x0, controls)
     costs = jnp.where(jnp.isfinite(costs), costs, jnp.inf)
     if config.mode == "best":
         new = controls[jnp.argmin(costs)]

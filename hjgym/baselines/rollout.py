@@ -8,10 +8,12 @@ control (zero-order hold, as the environments do).
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jax import lax
 
-__all__ = ["INTEGRATORS", "control_centre", "control_half_range", "make_integrator", "rollout_cost", "rollout_states",
+__all__ = ["INTEGRATORS", "control_centre", "control_half_range", "make_integrator", "rollout_cost", "rollout_costs",
+           "rollout_states",
            "shift_plan"]
 
 
@@ -67,6 +69,28 @@ def rollout_cost(dynamics, cost, step, x0, plan):
 
     x_end, stages = lax.scan(body, x0, plan)
     return jnp.sum(stages) + cost.terminal(x_end)
+
+
+def rollout_costs(dynamics, cost, step, x0, controls):
+    """`rollout_cost` of each of K sequences ``controls`` (K, H, m) from one ``x0``, as (K,).
+
+    The samples ride on the last axis (the states are (n, K), the controls of a step (m, K)), so
+    that every elementwise operation of the dynamics and the cost runs over K contiguous numbers;
+    vmapping `rollout_cost` over a leading sample axis gives the same numbers about twice as
+    slowly on a CPU (strided component access).
+    """
+    k = controls.shape[0]
+    per_step = jnp.transpose(controls, (1, 2, 0))  # (H, m, K)
+    one_step = jax.vmap(lambda x, u: step(dynamics, x, u), in_axes=(1, 1), out_axes=1)
+    stage = jax.vmap(cost.stage, in_axes=(1, 1))
+
+    def body(x, u):
+        x1 = one_step(x, u)
+        return x1, stage(x1, u)
+
+    x_start = jnp.broadcast_to(jnp.asarray(x0, jnp.float32)[:, None], (x0.shape[0], k))
+    x_end, stages = lax.scan(body, x_start, per_step)
+    return jnp.sum(stages, axis=0) + jax.vmap(cost.terminal, in_axes=1)(x_end)
 
 
 def shift_plan(plan):
