@@ -102,7 +102,36 @@ def build_parser() -> argparse.ArgumentParser:
     from hjgym.metrics.cli import add_metrics_parsers  # evaluate, leaderboard, demo (argparse only)
 
     add_metrics_parsers(sub)
+    _add_train_value_parser(sub)
     return parser
+
+
+def _cmd_train_value(args) -> int:
+    from hjgym.reach.neural.command import run  # jax loads here, not for --help
+
+    return run(args)
+
+
+def _add_train_value_parser(sub) -> None:
+    """``hjgym train-value NAME``: DeepReach training, resumable (hjgym.reach.neural.command)."""
+    p = sub.add_parser("train-value", help="train a neural (DeepReach) value function; run again to resume")
+    p.add_argument("problem", choices=["rocket", "dubins_disk"])
+    for flag, kind, text in [("--width", int, "units per sine layer"), ("--depth", int, "sine layers"),
+                             ("--batch", int, "states per step"), ("--steps", int, "total steps"),
+                             ("--pretrain-steps", int, None), ("--curriculum-steps", int, None),
+                             ("--lr", float, "Adam learning rate"), ("--seed", int, None),
+                             ("--chunk", int, "batch chunk (speed only)"),
+                             ("--time-limit", float, "stop after this many seconds with a checkpoint"),
+                             ("--verify", int, "then verify with this many scenario samples")]:
+        p.add_argument(flag, type=kind, default=None, help=text)
+    p.add_argument("--epsilon", type=float, default=1e-3, help="verification violation rate")
+    p.add_argument("--beta", type=float, default=1e-10, help="verification confidence 1 - beta")
+    p.add_argument("--checkpoint-dir", default=None, help="default: <cache>/neural")
+    p.add_argument("--no-resume", action="store_true", help="start over even if a checkpoint exists")
+    p.add_argument("--out", default=None, help="where to save the trained value function (.npz)")
+    p.add_argument("--report", default=None, help="write the run's record (JSON) here")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_train_value)
 
 
 def main(argv: list[str] | None = None) -> int:

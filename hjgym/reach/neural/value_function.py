@@ -18,6 +18,7 @@ enforces the verified set, with the same sign conventions as any other value fun
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import equinox as eqx
@@ -108,7 +109,7 @@ class NeuralValueFunction(ValueFunction):
     def with_metadata(self, **entries) -> NeuralValueFunction:
         meta = self.metadata
         meta.update(entries)
-        return eqx.tree_at(lambda v: v.metadata_json, self, json.dumps(meta, sort_keys=True, default=_json_default))
+        return dataclasses.replace(self, metadata_json=json.dumps(meta, sort_keys=True, default=_json_default))
 
     def with_network(self, network: SineNetwork) -> NeuralValueFunction:
         return eqx.tree_at(lambda v: v.network, self, network)

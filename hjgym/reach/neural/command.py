@@ -1,0 +1,69 @@
+"""``hjgym train-value NAME``: train (or resume) a named neural value function, save it, and
+optionally verify it. The parser is in `hjgym.cli` (argparse only); the work is here."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+__all__ = ["run"]
+
+
+def _config(args):
+    from hjgym.reach.neural.config import TrainConfig
+    from hjgym.reach.neural.presets import ROCKET_CONFIG
+
+    base = ROCKET_CONFIG if args.problem == "rocket" else TrainConfig(width=64, depth=3, batch_size=4096, steps=3000,
+                                                                        pretrain_steps=100, curriculum_steps=2000,
+                                                                        learning_rate=1e-4)
+    changes = {k: v for k, v in {"width": args.width, "depth": args.depth, "batch_size": args.batch,
+                                 "steps": args.steps, "pretrain_steps": args.pretrain_steps,
+                                 "curriculum_steps": args.curriculum_steps, "learning_rate": args.lr,
+                                 "seed": args.seed, "chunk_size": args.chunk}.items() if v is not None}
+    return base.replace(**changes)
+
+
+def run(args) -> int:
+    import jax
+
+    from hjgym.problems import cache_dir
+    from hjgym.reach.neural import io as nio
+    from hjgym.reach.neural.presets import get_neural_problem
+    from hjgym.reach.neural.training import fingerprint, resolve_config, train
+    from hjgym.reach.neural.verification import verify
+
+    problem = get_neural_problem(args.problem)
+    config = resolve_config(problem, _config(args))
+    fp = fingerprint(problem, config)
+    ckpt_dir = Path(args.checkpoint_dir) if args.checkpoint_dir else cache_dir() / "neural"
+    print(f"{problem.name}: {type(problem.dynamics).__name__}, {problem.mode}, T = {problem.horizon} s; "
+          f"{config.depth} x {config.width} sine network, batch {config.batch_size}, {config.steps} steps "
+          f"(pretrain {config.pretrain_steps}, curriculum {config.curriculum_steps}), lr {config.learning_rate}, "
+          f"value scale {config.value_scale:.4g}; jax {jax.__version__} on {jax.devices()[0]}")
+    print(f"fingerprint {fp[:16]}; checkpoints in {ckpt_dir}")
+    started = time.perf_counter()
+    result = train(problem, config, checkpoint_dir=ckpt_dir, resume=not args.no_resume, progress=not args.quiet,
+                   time_limit=args.time_limit)
+    session = time.perf_counter() - started
+    last = result.history[-1] if len(result.history) else None
+    print(f"step {result.step}/{config.steps} ({'finished' if result.finished else 'not finished: run again'}); "
+          f"this session {session:.0f} s, all sessions {result.wall_time_s:.0f} s"
+          + (f"; loss {last[1]:.4g}" if last is not None else ""))
+    record = {"problem": problem.name, "fingerprint": fp, "config": config.describe(), "step": result.step,
+              "finished": result.finished, "wall_time_s": result.wall_time_s,
+              "training": result.value_function.metadata.get("training")}
+    vf = result.value_function
+    if result.finished:
+        out = Path(args.out) if args.out else cache_dir() / "neural" / f"{problem.name}-{fp[:16]}.npz"
+        nio.save(vf, out, fp)
+        print(f"saved {out}")
+        record["saved"] = str(out)
+    if args.verify:
+        report = verify(vf, problem.dynamics, args.verify, beta=args.beta, epsilon=args.epsilon)
+        print(report.summary())
+        record["verification"] = report.to_dict()
+    if args.report:
+        Path(args.report).write_text(json.dumps(record, indent=2, sort_keys=True))
+        print(f"wrote {args.report}")
+    return 0

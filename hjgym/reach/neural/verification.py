@@ -1,0 +1,191 @@
+"""Scenario verification of a learned value function (Lin and Bansal, "Generating formal safety
+assurances for high-dimensional reachability", the method DeepReach's verification uses).
+
+Sample N states uniformly in the domain at time t0 and roll each out to T under the policy the
+learned value induces (the optimal control of grad V, and the optimal disturbance of grad V
+where the system has one), with RK4 and the inputs held over each step dt. A rollout's cost is
+the smallest l(x) along it. A sample *violates* the learned value function when
+
+* liveness: it lies in the claimed reach set {V <= delta} but its rollout never reaches the
+  target (cost > 0);
+* safety: it lies in the claimed safe set {V > delta} but its rollout enters the target
+  (cost <= 0).
+
+With k the largest number of violations such that sum_{i <= k} C(N, i) eps^i (1 - eps)^(N - i)
+<= beta (scenario optimisation with one decision variable, delta, and k discarded samples),
+delta is the level closest to 0 (liveness: delta <= 0; safety: delta >= 0) whose set holds at
+most k of the N samples' violations. Then, with confidence 1 - beta, the probability that a
+uniformly drawn state of the domain lies in the verified set and violates is at most eps.
+
+The result holds for the induced policy (and, with a disturbance, for the disturbance of
+grad V, not for every disturbance), the integration step and the sampling domain; it is a
+statement about the policy actually run, which is what a filter that uses the set executes.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hjgym.dynamics.base import ControlAffineDynamics
+from hjgym.reach.neural.value_function import NeuralValueFunction
+
+__all__ = ["VerificationReport", "max_violations", "rollout_costs", "verify"]
+
+
+@dataclass(frozen=True)
+class VerificationReport:
+    """What `verify` found. ``delta`` is absolute: ``vf.with_level(delta)`` has the verified set
+    as its zero (sub- or super-) level set."""
+
+    mode: str
+    delta: float
+    n_samples: int
+    beta: float
+    epsilon: float
+    max_violations: int  # k
+    violations_at_zero: int  # violations inside the learned set {V <= 0} / {V > 0}
+    violations_at_delta: int
+    learned_fraction: float  # of the sampled domain
+    verified_fraction: float
+    rollout_success_fraction: float  # samples whose rollout succeeds, in or out of the sets
+    domain_volume: float
+    verified_volume: float
+    t0: float
+    dt: float
+    seed: int
+    wall_time_s: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def summary(self) -> str:
+        what = "reach set {V <= delta}" if self.mode == "liveness" else "safe set {V > delta}"
+        return (f"{self.mode}: verified {what} with delta = {self.delta:.4g}: with confidence "
+                f"1 - {self.beta:.0e}, at most a fraction {self.epsilon:g} of the domain lies in it and violates; "
+                f"N = {self.n_samples}, k = {self.max_violations}; the verified set holds "
+                f"{100 * self.verified_fraction:.2f}% of the domain (learned set {100 * self.learned_fraction:.2f}%, "
+                f"rollouts succeeding {100 * self.rollout_success_fraction:.2f}%); volume {self.verified_volume:.4g}")
+
+
+def max_violations(n: int, epsilon: float, beta: float) -> int:
+    """The largest k with P[Binomial(n, epsilon) <= k] <= beta; -1 if even k = 0 fails (then
+    n < log(beta) / log(1 - epsilon) samples are too few)."""
+    from scipy.stats import binom
+
+    if not (0 < epsilon < 1 and 0 < beta < 1 and n >= 1):
+        raise ValueError(f"need 0 < epsilon, beta < 1 and n >= 1; got {epsilon}, {beta}, {n}")
+    lo, hi = -1, n  # binom.cdf is increasing in k: bisect
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if binom.cdf(mid, n, epsilon) <= beta:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+@eqx.filter_jit
+def _rollout_batch(vf: NeuralValueFunction, dynamics: ControlAffineDynamics, x0, t0, dt, n_steps: int):
+    mode = vf.mode
+
+    def inputs(x, t):
+        _, _, grad = vf.derivatives(x, jnp.full(x.shape[:1], t))
+        u = jax.vmap(lambda xi, pi: dynamics.optimal_control(xi, pi, mode))(x, grad)
+        d = jax.vmap(lambda xi, pi: dynamics.optimal_disturbance(xi, pi, mode))(x, grad)
+        return u, d
+
+    def f(x, u, d):
+        return jax.vmap(lambda xi, ui, di: dynamics(xi, ui, di if di.shape[0] else None))(x, u, d)
+
+    def step(carry, k):
+        x, cost = carry
+        t = t0 + k * dt
+        u, d = inputs(x, t)
+        k1 = f(x, u, d)
+        k2 = f(x + 0.5 * dt * k1, u, d)
+        k3 = f(x + 0.5 * dt * k2, u, d)
+        k4 = f(x + dt * k3, u, d)
+        x = x + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        return (x, jnp.minimum(cost, jax.vmap(vf.target)(x))), None
+
+    cost0 = jax.vmap(vf.target)(x0)
+    (_, cost), _ = jax.lax.scan(step, (x0, cost0), jnp.arange(n_steps, dtype=jnp.float32))
+    return cost
+
+
+def _steps(span: float, dt: float) -> tuple[int, float]:
+    """The number of steps over ``span`` and the step that lands on its end."""
+    if not (dt > 0 and span > 0):
+        raise ValueError(f"need dt > 0 and t0 < T; got dt={dt}, T - t0={span}")
+    n = max(1, int(math.ceil(span / dt - 1e-9)))
+    return n, span / n
+
+
+def rollout_costs(vf: NeuralValueFunction, dynamics: ControlAffineDynamics, x0, t0: float = 0.0,
+                  dt: float | None = None, batch_size: int = 8192) -> np.ndarray:
+    """min over the rollout of l(x) from each state of x0 (N, n), under the induced policy."""
+    n_steps, dt = _steps(vf.horizon - t0, vf.horizon / 500 if dt is None else dt)
+    x0 = np.asarray(x0, np.float32)
+    out = []
+    for i in range(0, x0.shape[0], batch_size):
+        xb = x0[i:i + batch_size]
+        pad = batch_size - xb.shape[0] if x0.shape[0] > batch_size else 0
+        if pad:  # one compiled shape for every batch
+            xb = np.concatenate([xb, np.repeat(xb[-1:], pad, axis=0)])
+        cost = np.asarray(_rollout_batch(vf, dynamics, jnp.asarray(xb), jnp.float32(t0), jnp.float32(dt), n_steps))
+        out.append(cost[:cost.shape[0] - pad])
+    return np.concatenate(out)
+
+
+def verify(vf: NeuralValueFunction, dynamics: ControlAffineDynamics, n_samples: int = 100_000, *,
+           beta: float = 1e-10, epsilon: float = 1e-3, t0: float = 0.0, dt: float | None = None, seed: int = 0,
+           batch_size: int = 8192) -> VerificationReport:
+    """Verify the learned value function at time ``t0`` (see the module docstring).
+
+    Raises ValueError when ``n_samples`` is too small for (epsilon, beta) to be certified with
+    even zero violations.
+    """
+    started = time.perf_counter()
+    k = max_violations(n_samples, epsilon, beta)
+    if k < 0:
+        need = math.ceil(math.log(beta) / math.log(1 - epsilon))
+        raise ValueError(f"{n_samples} samples cannot certify epsilon={epsilon}, beta={beta}: need at least {need}")
+    base = vf.with_level(0.0)
+    rng = np.random.default_rng(seed)
+    lo, hi = np.asarray(vf.lo, np.float64), np.asarray(vf.hi, np.float64)
+    x0 = (lo + (hi - lo) * rng.uniform(size=(n_samples, vf.state_dim))).astype(np.float32)
+    values = np.asarray(base.value(x0, jnp.float32(t0)))
+    costs = rollout_costs(base, dynamics, x0, t0, dt, batch_size)
+    if vf.mode == "liveness":
+        fails = costs > 0.0
+        viol_values = np.sort(values[fails])  # ascending: the set {V <= delta} grows with delta
+        at_zero = int(np.sum(viol_values <= 0.0))
+        if at_zero <= k:
+            delta = 0.0
+        else:
+            delta = float(np.nextafter(np.float32(viol_values[k]), np.float32(-np.inf)))
+        in_set = values <= delta
+        learned = values <= 0.0
+    else:
+        fails = costs <= 0.0
+        viol_values = np.sort(values[fails])[::-1]  # descending: the set {V > delta} shrinks with delta
+        at_zero = int(np.sum(viol_values > 0.0))
+        delta = 0.0 if at_zero <= k else float(viol_values[k])
+        in_set = values > delta
+        learned = values > 0.0
+    volume = float(np.prod(hi - lo))
+    _, dt_used = _steps(vf.horizon - t0, vf.horizon / 500 if dt is None else dt)
+    return VerificationReport(
+        mode=vf.mode, delta=delta, n_samples=n_samples, beta=beta, epsilon=epsilon,
+        max_violations=k, violations_at_zero=at_zero, violations_at_delta=int(np.sum(in_set & fails)),
+        learned_fraction=float(np.mean(learned)), verified_fraction=float(np.mean(in_set)),
+        rollout_success_fraction=float(np.mean(~fails)), domain_volume=volume,
+        verified_volume=float(np.mean(in_set)) * volume, t0=float(t0), dt=float(dt_used), seed=seed,
+        wall_time_s=time.perf_counter() - started)
