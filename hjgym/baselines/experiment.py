@@ -269,6 +269,11 @@ def main(argv=None) -> int:
     if not args.summarize:
         run(manifest, only=args.only, seeds=args.seeds, progress=not args.quiet)
     summarize(manifest)
+    agents = Path(manifest.agents_dir)
+    if agents.is_dir():
+        from hjgym.baselines.sb3 import write_agents_index
+
+        write_agents_index(agents)
     return 0
 
 

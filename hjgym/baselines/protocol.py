@@ -63,7 +63,8 @@ class SB3Controller:
         obs_transform: applied to the observation first -- the map the agent was trained on (for
             agents trained by `hjgym.baselines.train`, the affine map of the observation box onto
             [-1, 1]; `load_agent` sets it from the saved config).
-        action_space: when given, the action is reshaped to its shape (SB3 already clips Box actions).
+        action_space: when given, one action is reshaped to its shape (SB3 already clips Box actions);
+            a batch of observations (a vector environment) gives a batch of actions.
 
     A recurrent policy's hidden state is kept between calls and cleared by ``reset``.
     """
@@ -87,8 +88,8 @@ class SB3Controller:
                                                  deterministic=self.deterministic)
         self._episode_start = np.zeros((1,), bool)
         action = np.asarray(action, dtype=np.float32)
-        if self.action_space is not None:
-            action = action.reshape(self.action_space.shape)
+        if self.action_space is not None and action.size == int(np.prod(self.action_space.shape)):
+            action = action.reshape(self.action_space.shape)  # one observation in, one action out
         return action
 
     def reset(self, seed: int | None = None) -> None:

@@ -16,7 +16,8 @@ import numpy as np
 
 from hjgym.baselines.protocol import SB3Controller
 
-__all__ = ["AGENTS_DIR", "ALGORITHMS", "ObservationScaler", "load_agent", "scale_observation", "shipped_agents"]
+__all__ = ["AGENTS_DIR", "ALGORITHMS", "ObservationScaler", "agents_index", "load_agent", "scale_observation",
+           "shipped_agents", "write_agents_index"]
 
 #: the agents shipped with the repository (``leaderboards/agents/<name>/``)
 AGENTS_DIR = Path(__file__).resolve().parents[2] / "leaderboards" / "agents"
@@ -74,6 +75,48 @@ def load_agent(path, *, deterministic: bool = True, action_space=None) -> SB3Con
                                obs_transform=ObservationScaler(scaling["low"], scaling["high"]))
     controller.config = config
     return controller
+
+
+def agents_index(folder=None) -> list[dict]:
+    """One record per agent folder under ``folder`` (default `AGENTS_DIR`): what it is, the command
+    that trained it, its training time and machine, and its final evaluation."""
+    folder = Path(folder) if folder is not None else AGENTS_DIR
+    out = []
+    for cfg_path in sorted(folder.glob("*/config.json")):
+        c = json.loads(cfg_path.read_text())
+        t = c["train"]
+        out.append({"name": cfg_path.parent.name, "env_id": t["env_id"], "algo": t["algo"], "filter": t["filter"],
+                    "gamma": t["gamma"], "epsilon": t["epsilon"], "env_kwargs": t["env_kwargs"], "steps": t["steps"],
+                    "seed": t["seed"], "command": c["command"], "wall_time_s": round(c["wall_time_s"], 1),
+                    "date": c["date"], "machine": c["machine"], "training": c["training"],
+                    "evaluation": c["evaluation"]})
+    return out
+
+
+def write_agents_index(folder=None) -> Path:
+    """Write ``agents.json`` and ``README.md`` (a table) in the agents folder; returns the README."""
+    folder = Path(folder) if folder is not None else AGENTS_DIR
+    index = agents_index(folder)
+    (folder / "agents.json").write_text(json.dumps(index, indent=2) + "\n")
+    lines = ["# Shipped agents", "",
+             "stable-baselines3 agents trained by `hjgym train`, used as nominal controllers: "
+             "`hjgym.baselines.load_agent(NAME)` or `make_controller(\"agent\", env, path=NAME)` (observations "
+             "raw; the controller scales them as in training). Each folder: `model.zip`, `config.json` (config, "
+             "command, time, machine, versions, evaluation), `episodes.csv` (the training record). "
+             "Build the environment with the agent's `env_kwargs` (e.g. the rocket's `action_repeat`).", "",
+             "| agent | env | filter in training | steps | train time s | violations in training | "
+             "final return (filtered) | final success (filtered) | command |",
+             "|---|---|---|---:|---:|---:|---:|---:|---|"]
+    for a in index:
+        ev = a["evaluation"].get("filtered") or a["evaluation"].get("unfiltered") or {}
+        lines.append(f"| {a['name']} | {a['env_id']} | {a['filter']} | {a['steps']:,} | {a['wall_time_s']:.0f} | "
+                     f"{a['training']['violations']:g} | {ev.get('mean_return', float('nan')):.1f} | "
+                     f"{ev.get('success_rate', float('nan')):.2f} | `{a['command']}` |")
+    machines = {f"{a['machine']['cpu']}, {a['machine']['cores']} cores" for a in index}
+    lines += ["", f"Machine: {'; '.join(sorted(machines))} (shared; one torch thread).", ""]
+    readme = folder / "README.md"
+    readme.write_text("\n".join(lines))
+    return readme
 
 
 def shipped_agents() -> list[str]:
