@@ -95,16 +95,22 @@ def run_demo(out="hjgym-demo", *, quick: bool = False, grid=None, episodes: int 
          "minimum over its steps; violations: steps in collision (collisions do not end an episode here)")
     files = [store_path]
     if figures:
-        from hjgym.metrics import figures as fig
-
-        traces = {c.label: result.traces[c.key(0)] for c in configs if c.key(0) in result.traces}
-        files.append(fig.plot_trajectories(traces, DEMO_ENV, out / "trajectories.png",
-                                           title="Dubins car in clutter, first episode (blue: MPC applied, "
-                                                 "red: filter intervened)"))
-        files.append(fig.plot_controls(traces, out / "controls.png", control_names=["u [rad/s]"],
-                                       title="turn-rate profiles, first episode"))
-        files.append(fig.plot_metrics(summaries, out / "metrics.png", title=f"means over {episodes} episodes"))
+        try:
+            files += _figures(result, configs, summaries, out, episodes)
+        except ImportError as exc:  # matplotlib is the `plot` extra
+            echo(f"  no figures: {exc}")
     total = time.perf_counter() - started
     echo(f"  episodes in {episodes_s:.1f} s; total {total:.1f} s")
     echo(f"  wrote {', '.join(str(f) for f in files)}")
     return DemoResult(summaries, out, files, value_s, episodes_s, total)
+
+
+def _figures(result, configs, summaries, out, episodes) -> list[Path]:
+    from hjgym.metrics import figures as fig
+
+    traces = {c.label: result.traces[c.key(0)] for c in configs if c.key(0) in result.traces}
+    title = "Dubins car in clutter, first episode (blue: MPC applied, red: filter intervened)"
+    return [fig.plot_trajectories(traces, DEMO_ENV, out / "trajectories.png", title=title),
+            fig.plot_controls(traces, out / "controls.png", control_names=["u [rad/s]"],
+                              title="turn-rate profiles, first episode"),
+            fig.plot_metrics(summaries, out / "metrics.png", title=f"means over {episodes} episodes")]
