@@ -138,3 +138,22 @@ def test_experiment_runs_resumes_and_summarizes(tmp_path):
     with pytest.raises(ValueError, match="unknown manifest keys"):
         manifest_path.write_text(json.dumps({"name": "x", "seeds": [0], "envs": {}, "sedes": 1}))
         load_manifest(manifest_path)
+
+
+def test_shipped_agents_load_and_act():
+    import gymnasium as gym
+
+    from hjgym.baselines import shipped_agents
+
+    names = shipped_agents()
+    if not names:
+        pytest.skip("no agents shipped in this checkout")
+    for name in names:
+        agent = load_agent(name)
+        train_cfg = agent.config["train"]
+        env = gym.make(train_cfg["env_id"], **train_cfg["env_kwargs"])
+        obs, _ = env.reset(seed=0)
+        for _ in range(3):
+            action = agent(obs)
+            assert env.action_space.contains(action), name
+            obs, *_ = env.step(action)

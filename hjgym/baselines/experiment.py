@@ -208,7 +208,8 @@ def _figure(manifest: Manifest, curves: dict, path: Path) -> None:
         for ax in axes[row]:
             ax.set_xlabel("training steps")
             ax.grid(alpha=0.3)
-        axes[row, 0].legend()
+        if axes[row, 0].get_legend_handles_labels()[0]:
+            axes[row, 0].legend()
     fig.suptitle(f"{manifest.name}: mean and range over seeds {manifest.seeds}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
