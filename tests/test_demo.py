@@ -45,9 +45,11 @@ def test_demo_quick_end_to_end(cache, tmp_path, capsys):
     assert min(r.metrics.min_distance for r in by_filter["none"]) < 0
     for name in ("least_restrictive", "smooth_least_restrictive", "reach"):
         assert all(r.metrics.min_distance > 0 and r.metrics.violations == 0 for r in by_filter[name]), name
-    # warm: the value function comes from the cache
-    assert main(["demo", "--quick", "--episodes", "1", "--out", str(out), "--quiet", "--no-figures"]) == 0
-    assert "loaded from the cache" in capsys.readouterr().out
+    # warm: the value function comes from the cache (and --resume reuses the rows in --out)
+    assert main(["demo", "--quick", "--resume", "--out", str(out), "--quiet", "--no-figures"]) == 0
+    warm = capsys.readouterr().out
+    assert "loaded from the cache" in warm
+    assert warm.split("min l: signed")[0].split("\n")[-12:] == text.split("min l: signed")[0].split("\n")[-12:]
 
 
 PLUGIN = '''

@@ -146,22 +146,24 @@ def test_start_states_and_determinism_under_a_seed(cache):
     assert e[0].results() == d[1].results() | {"key": e[0].key, "seed": 12, "episode": 0}
 
 
-def test_process_pool_gives_the_same_rows(cache):
-    configs = _configs()
-    sequential = sweep(configs, chunk_size=2)
-    pooled = sweep(configs, chunk_size=2, workers=2)
-    assert _results(pooled.rows) == _results(sequential.rows)
+@pytest.fixture(scope="module")
+def in_process(cache):
+    """The reference: `_configs()[1:]` swept sequentially in this process, in chunks of 2."""
+    return _results(sweep(_configs()[1:], chunk_size=2).rows)
 
 
-def test_ray_backend_gives_the_same_rows(cache):
+def test_process_pool_gives_the_same_rows(cache, in_process):
+    pooled = sweep(_configs()[1:], chunk_size=2, workers=2)
+    assert _results(pooled.rows) == in_process
+
+
+def test_ray_backend_gives_the_same_rows(cache, in_process):
     ray = pytest.importorskip("ray")
-    configs = _configs()[:2]
-    local = sweep(configs, chunk_size=3)
     try:
-        distributed = sweep(configs, chunk_size=3, backend="ray", workers=2)
+        distributed = sweep(_configs()[1:], chunk_size=3, backend="ray", workers=2)  # other chunks, same rows
     finally:
         ray.shutdown()
-    assert _results(distributed.rows) == _results(local.rows)
+    assert _results(distributed.rows) == in_process
 
 
 def test_resume_skips_finished_rows(cache, tmp_path, plugin, monkeypatch):
