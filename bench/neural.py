@@ -16,6 +16,7 @@ rounds of each round's time ratio against PyTorch.
     python bench/neural.py --width 256 --rounds 5
     python bench/neural.py --quick               # small sizes, a few seconds
     python bench/neural.py --variants hjgym,torch --save bench/_neural_results.md
+    python bench/neural.py --grid                # DeepReach vs the grid solver, Dubins, 101^3
 
 JAX variants: ``hjgym`` (the package's step: fused value/input-gradient pass with a
 hand-written backward, polynomial sine, batch in cache-sized chunks), ``fused-unchunked``
@@ -191,6 +192,35 @@ def check_same_loss(problem, config, torch_variant) -> tuple[float, float]:
     return jax_loss, torch_loss
 
 
+def grid_comparison(args) -> str:
+    """Train on the Dubins-avoid-a-disk problem and compare with a 101^3 WENO5 grid solution."""
+    from hjgym.reach import Grid, solve
+    from hjgym.reach.neural import train
+    from hjgym.reach.neural.compare import compare_with_grid
+    from hjgym.reach.neural.presets import dubins_disk
+
+    problem = dubins_disk()
+    n = args.grid_nodes
+    t0 = time.perf_counter()
+    gvf = solve(problem.dynamics, Grid(problem.lo, problem.hi, (n, n, n), periodic_dims=(2,)), problem.target,
+                problem.horizon, problem.mode, times=2, progress=False)
+    solve_s = time.perf_counter() - t0
+    config = TrainConfig(width=args.width, depth=args.depth, batch_size=args.batch, steps=args.grid_steps,
+                         pretrain_steps=args.grid_steps // 20, curriculum_steps=args.grid_steps * 6 // 10,
+                         learning_rate=args.lr, log_every=250, checkpoint_every=10 ** 9)
+    result = train(problem, config, progress=True)
+    m = compare_with_grid(result.value_function, gvf)
+    text = (f"Dubins avoid (speed 0.6, turn rate 1.1, disk radius 0.25, T = 1 s), grid {n}^3 WENO5/RK3 "
+            f"({solve_s:.0f} s) vs {args.depth} x {args.width} sine network, batch {args.batch}, "
+            f"{args.grid_steps} steps, lr {args.lr} ({result.wall_time_s:.0f} s):\n\n"
+            f"| BRT IoU | mean abs V err | RMS | max | mean err within {m['band']:.3f} of the boundary "
+            f"| BRT fraction neural / grid |\n|---|---|---|---|---|---|\n"
+            f"| {m['iou']:.4f} | {m['mae']:.4f} | {m['rmse']:.4f} | {m['max_abs']:.3f} | {m['band_mae']:.4f} "
+            f"| {m['brt_fraction_neural']:.4f} / {m['brt_fraction_grid']:.4f} |")
+    print(text)
+    return text
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--width", type=int, default=128)
@@ -202,7 +232,19 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--quick", action="store_true", help="width 64, batch 4096, 3 rounds")
     ap.add_argument("--save", default=None, help="append a markdown table to this file")
+    ap.add_argument("--grid", action="store_true", help="run the grid comparison instead (Dubins, 101^3)")
+    ap.add_argument("--grid-nodes", type=int, default=101)
+    ap.add_argument("--grid-steps", type=int, default=4000)
+    ap.add_argument("--lr", type=float, default=2e-4)
     args = ap.parse_args(argv)
+    if args.grid:
+        if args.width == 128 and args.batch == 16384:
+            args.batch = 8192
+        text = grid_comparison(args)
+        if args.save:
+            with open(args.save, "a") as f:
+                f.write(f"\n### DeepReach vs grid ({time.strftime('%Y-%m-%d %H:%M')})\n\n{text}\n")
+        return 0
     if args.quick:
         args.width, args.batch, args.rounds = 64, 4096, 3
     names = [v.strip() for v in args.variants.split(",") if v.strip()]

@@ -54,7 +54,7 @@ def run(args) -> int:
               "finished": result.finished, "wall_time_s": result.wall_time_s,
               "training": result.value_function.metadata.get("training")}
     vf = result.value_function
-    if result.finished:
+    if result.finished or args.out:
         out = Path(args.out) if args.out else cache_dir() / "neural" / f"{problem.name}-{fp[:16]}.npz"
         nio.save(vf, out, fp)
         print(f"saved {out}")

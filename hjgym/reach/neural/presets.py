@@ -35,8 +35,8 @@ def dubins_disk(speed: float = 0.6, turn_rate: float = 1.1, radius: float = 0.25
 
 
 #: the shipped rocket network's settings (see leaderboards/rocket/verification.md)
-ROCKET_CONFIG = TrainConfig(width=128, depth=3, batch_size=16384, learning_rate=2e-5, pretrain_steps=500,
-                            curriculum_steps=8000, steps=10000, seed=0)
+ROCKET_CONFIG = TrainConfig(width=128, depth=3, batch_size=16384, learning_rate=1e-4, pretrain_steps=200,
+                            curriculum_steps=2600, steps=3600, seed=0)
 
 NEURAL_PROBLEMS = {"rocket": rocket, "dubins_disk": dubins_disk}
 

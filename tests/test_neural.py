@@ -1,0 +1,254 @@
+"""Neural value functions: the fast sine, the fused network pass against autodiff, the value
+function's derivatives and levels, the loss, resumable training, files and verification."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from _systems import SimpleMotion
+
+from hjgym.reach.io import ValueFunctionFileError
+from hjgym.reach.neural import NeuralProblem, SineNetwork, TrainConfig, initial_value_function, train
+from hjgym.reach.neural import io as nio
+from hjgym.reach.neural import training as tr
+from hjgym.reach.neural.loss import hji_residual, loss_and_grad
+from hjgym.reach.neural.presets import dubins_disk, rocket
+from hjgym.reach.neural.sine import sincos
+from hjgym.reach.neural.verification import max_violations, verify
+from hjgym.sets import Sphere
+
+TINY = TrainConfig(width=16, depth=2, batch_size=256, steps=6, pretrain_steps=2, curriculum_steps=3,
+                   learning_rate=1e-3, checkpoint_every=2, log_every=2)
+
+
+def test_sincos_matches_numpy():
+    x = np.concatenate([np.linspace(-500, 500, 200_001), np.linspace(-4, 4, 10_001)]).astype(np.float32)
+    s, c = (np.asarray(a) for a in sincos(jnp.asarray(x)))
+    np.testing.assert_allclose(s, np.sin(x.astype(np.float64)), atol=3e-7)
+    np.testing.assert_allclose(c, np.cos(x.astype(np.float64)), atol=3e-7)
+
+
+def test_fused_pass_matches_autodiff():
+    net = SineNetwork.init(jax.random.PRNGKey(0), 5, 24, 3)
+    z = jax.random.uniform(jax.random.PRNGKey(1), (64, 5), minval=-1, maxval=1)
+    o, g = net.value_and_input_grad(z)
+    np.testing.assert_allclose(o, net.forward(z), atol=1e-6)
+    np.testing.assert_allclose(g, jax.vmap(jax.grad(net.forward))(z), atol=1e-5)
+
+    def loss(n, fused):
+        o, g = n.value_and_input_grad(z, fused)
+        return jnp.sum(jnp.sin(o)) + jnp.sum(jnp.abs(g[:, 1:] * o[:, None])) + jnp.sum(g[:, 0] ** 2)
+
+    fused, reference = jax.grad(loss)(net, True), jax.grad(loss)(net, False)
+    for a, b in zip(jax.tree.leaves(fused), jax.tree.leaves(reference), strict=True):
+        np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-5 * float(jnp.max(jnp.abs(b))))
+
+
+def test_siren_initialisation_bounds():
+    net = SineNetwork.init(jax.random.PRNGKey(3), 7, 64, 3, w0=30.0)
+    assert float(jnp.max(jnp.abs(net.weights[0]))) <= 1 / 7
+    for w in net.weights[1:]:
+        assert float(jnp.max(jnp.abs(w))) <= math.sqrt(6 / 64) / 30 + 1e-9
+    assert [w.shape for w in net.weights] == [(64, 7), (64, 64), (64, 64), (1, 64)]
+
+
+@pytest.fixture(scope="module")
+def dubins_vf():
+    problem = dubins_disk()
+    vf = initial_value_function(problem, TINY)
+    # a network that is not almost zero, so the derivative checks mean something
+    net = jax.tree.map(lambda a: a * 3.0, vf.network)
+    return problem, vf.with_network(net)
+
+
+def test_exact_form_meets_the_boundary_condition(dubins_vf):
+    problem, vf = dubins_vf
+    x = np.random.default_rng(0).uniform(problem.lo, problem.hi, (50, 3)).astype(np.float32)
+    np.testing.assert_allclose(vf.value(x, problem.horizon), jax.vmap(problem.target)(x), atol=1e-6)
+    assert not np.allclose(vf.value(x, 0.0), jax.vmap(problem.target)(x), atol=1e-3)
+
+
+def test_derivatives_match_finite_differences(dubins_vf):
+    problem, vf = dubins_vf
+    x = jnp.asarray([[0.3, -0.4, 0.7], [-0.6, 0.5, -2.0]], jnp.float32)
+    t = jnp.asarray([0.2, 0.6], jnp.float32)
+    grad, dt = vf.gradient(x, t), vf.time_derivative(x, t)
+    h = 1e-3
+    for i in range(3):
+        e = jnp.zeros(3).at[i].set(h)
+        fd = (vf.value(x + e, t) - vf.value(x - e, t)) / (2 * h)
+        np.testing.assert_allclose(grad[:, i], fd, rtol=2e-2, atol=2e-3)
+    np.testing.assert_allclose(dt, (vf.value(x, t + h) - vf.value(x, t - h)) / (2 * h), rtol=2e-2, atol=2e-3)
+    v, dt2, grad2 = vf.value_and_derivatives(x, t)
+    np.testing.assert_allclose(grad2, grad, atol=1e-6)
+    np.testing.assert_allclose(dt2, dt, atol=1e-6)
+    assert vf.value(x[0], 0.2).shape == () and vf.gradient(x[0]).shape == (3,)
+    assert vf.value(np.zeros((4, 5, 3)), 0.1).shape == (4, 5)
+
+
+def test_periodic_in_angles_and_levels(dubins_vf):
+    _, vf = dubins_vf
+    x = jnp.asarray([[0.2, 0.1, 1.0]])
+    np.testing.assert_allclose(vf.value(x), vf.value(x + jnp.asarray([0, 0, 2 * math.pi])), atol=1e-5)
+    shifted = vf.with_level(0.25)
+    np.testing.assert_allclose(shifted.value(x), vf.value(x) - 0.25, atol=1e-6)
+    np.testing.assert_allclose(shifted.gradient(x), vf.gradient(x), atol=1e-6)
+    assert bool(vf.in_domain(jnp.asarray([0.0, 0.0, 7.0]))) and not bool(vf.in_domain(jnp.asarray([1.5, 0, 0])))
+
+
+def test_residual_is_the_variational_inequality(dubins_vf):
+    problem, vf = dubins_vf
+    x = jnp.asarray(np.random.default_rng(1).uniform(problem.lo, problem.hi, (32, 3)), jnp.float32)
+    t = jnp.linspace(0.0, problem.horizon, 32)
+    r, _ = hji_residual(vf, problem.dynamics, x, t)
+    v, dv_dt, grad = vf.derivatives(x, t)
+    ham = jax.vmap(lambda a, p: problem.dynamics.hamiltonian(a, p, "safety"))(x, grad)
+    np.testing.assert_allclose(r, jnp.minimum(dv_dt + ham, jax.vmap(problem.target)(x) - v), atol=1e-5)
+
+
+def test_chunked_loss_equals_one_pass(dubins_vf):
+    problem, vf = dubins_vf
+    cfg = TINY.replace(batch_size=512)
+    x, t, bd = tr.sample_batch(jax.random.PRNGKey(4), 5, problem, cfg)
+    l1, g1 = loss_and_grad(vf, problem.dynamics, x, t, bd, chunk=512, n_boundary=cfg.n_boundary())
+    l2, g2 = loss_and_grad(vf, problem.dynamics, x, t, bd, chunk=128, n_boundary=cfg.n_boundary())
+    np.testing.assert_allclose(l1, l2, rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5 * float(jnp.max(jnp.abs(b))))
+
+
+def test_curriculum_widens_from_the_horizon():
+    cfg = TINY.replace(pretrain_steps=10, curriculum_steps=100)
+    problem = dubins_disk()
+    _, t0, bd = tr.sample_batch(jax.random.PRNGKey(0), 3, problem, cfg)
+    assert np.all(np.asarray(t0) == problem.horizon)  # pretraining: t = T only
+    _, t, bd = tr.sample_batch(jax.random.PRNGKey(0), 59, problem, cfg)  # half-way through the curriculum
+    t = np.asarray(t)
+    assert t.min() >= problem.horizon * 0.5 - 1e-6 and t.min() < problem.horizon * 0.52
+    assert np.all(t[np.asarray(bd)] == problem.horizon) and np.asarray(bd).sum() == cfg.n_boundary()
+
+
+def test_fingerprint_ignores_speed_settings_only():
+    p = dubins_disk()
+    f = tr.fingerprint(p, TINY)
+    assert tr.fingerprint(p, TINY.replace(steps=99, chunk_size=64, checkpoint_every=7)) == f
+    assert tr.fingerprint(p, TINY.replace(seed=1)) != f
+    assert tr.fingerprint(p, TINY.replace(width=32)) != f
+    assert tr.fingerprint(dubins_disk(radius=0.3), TINY) != f
+    with pytest.raises(ValueError, match="form"):
+        TrainConfig(form="nope")
+
+
+def test_training_resumes_exactly(tmp_path):
+    p = dubins_disk()
+    straight = train(p, TINY, progress=False)
+    first = train(p, TINY.replace(steps=2), checkpoint_dir=tmp_path, progress=False)
+    assert first.step == 2  # an interrupted run: steps 0-1 done
+    resumed = train(p, TINY, checkpoint_dir=tmp_path, progress=False)
+    assert resumed.step == 6 and resumed.finished
+    for a, b in zip(jax.tree.leaves(straight.value_function.network), jax.tree.leaves(resumed.value_function.network),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert resumed.history[:, 0].tolist() == [2, 4, 6]
+    assert [f.name for f in tmp_path.iterdir()] == [tr.checkpoint_path(tmp_path, p, TINY).name]  # no temp files
+    # a damaged checkpoint is reported, not used
+    path = tr.checkpoint_path(tmp_path, p, TINY)
+    path.write_bytes(path.read_bytes()[:-50])
+    with pytest.raises(ValueFunctionFileError):
+        tr.load_checkpoint(path, p, TINY)
+
+
+def test_additive_form_trains_with_the_boundary_loss():
+    p = dubins_disk()
+    res = train(p, TINY.replace(form="additive", steps=4), progress=False)
+    assert res.value_function.form == "additive" and np.all(np.isfinite(res.history[:, 1]))
+
+
+def test_save_and_load_with_fingerprint(tmp_path, dubins_vf):
+    problem, _ = dubins_vf
+    res = train(problem, TINY, progress=False)
+    vf = res.value_function.with_level(-0.01)
+    path = nio.save(vf, tmp_path / "vf.npz")
+    back = nio.load(path, problem, expected_fingerprint=tr.fingerprint(problem, TINY))
+    x = np.random.default_rng(2).uniform(problem.lo, problem.hi, (20, 3)).astype(np.float32)
+    np.testing.assert_array_equal(back.value(x, 0.3), vf.value(x, 0.3))
+    assert back.metadata["training"]["steps"] == 6 and float(back.level) == pytest.approx(-0.01)
+    with pytest.raises(ValueFunctionFileError, match="another problem"):
+        nio.load(path, dubins_disk(radius=0.3))
+    with pytest.raises(ValueFunctionFileError, match="fingerprint"):
+        nio.load(path, problem, expected_fingerprint="0" * 64)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (tmp_path / "bad.npz").write_bytes(bytes(data))
+    with pytest.raises(ValueFunctionFileError):
+        nio.load(tmp_path / "bad.npz", problem)
+
+
+def test_max_violations_is_the_binomial_bound():
+    from scipy.stats import binom
+
+    k = max_violations(10_000, 1e-2, 1e-6)
+    assert binom.cdf(k, 10_000, 1e-2) <= 1e-6 < binom.cdf(k + 1, 10_000, 1e-2)
+    assert max_violations(100, 1e-3, 1e-6) == -1  # (1 - eps)^N > beta: too few samples
+
+
+def _constant_rate_vf(problem, rate):
+    """V = l - rate (T - t): with unit-speed simple motion towards a disk this is the true
+    value for rate = 1 (outside the disk's shadow), too optimistic for rate > 1."""
+    vf = initial_value_function(problem, TINY.replace(value_scale=1.0))
+    net = vf.network
+    weights = tuple(jnp.zeros_like(w) for w in net.weights)
+    biases = tuple(jnp.zeros_like(b) for b in net.biases[:-1]) + (jnp.full((1,), -rate, jnp.float32),)
+    return vf.with_network(SineNetwork(weights, biases, net.w0))
+
+
+@pytest.fixture(scope="module")
+def reach_problem():
+    return NeuralProblem("disk_reach", SimpleMotion(), Sphere((0.0, 0.0), 0.2, dims=(0, 1)),
+                         lo=(-2.0, -2.0), hi=(2.0, 2.0), horizon=1.0, mode="liveness")
+
+
+def test_verification_shrinks_an_optimistic_reach_set(reach_problem):
+    vf = _constant_rate_vf(reach_problem, 1.2)  # claims {|x| <= 1.4}; the truth is {|x| <= 1.2}
+    rep = verify(vf, reach_problem.dynamics, 20_000, epsilon=1e-2, beta=1e-6, dt=0.01, batch_size=4096)
+    assert rep.violations_at_zero > rep.max_violations >= 0
+    assert rep.violations_at_delta <= rep.max_violations
+    assert -0.2 - 1e-3 < rep.delta < -0.15  # back to about {|x| <= 1.2}
+    assert rep.verified_fraction < rep.learned_fraction
+    assert rep.verified_fraction == pytest.approx(math.pi * 1.2 ** 2 / 16, abs=0.02)
+    json.dumps(rep.to_dict())
+    assert "delta" in rep.summary()
+    # the verified level is what a filter then sees
+    level = vf.with_level(rep.delta)
+    x = jnp.asarray([[1.19, 0.0], [1.3, 0.0]])
+    assert np.asarray(level.value(x) <= 0).tolist() == [True, False]
+
+
+def test_verification_keeps_a_correct_reach_set(reach_problem):
+    vf = _constant_rate_vf(reach_problem, 0.9)  # conservative: {|x| <= 1.1}
+    rep = verify(vf, reach_problem.dynamics, 5_000, epsilon=1e-2, beta=1e-6, dt=0.01, batch_size=4096)
+    assert rep.delta == 0.0 and rep.violations_at_zero == 0
+    assert rep.verified_fraction == pytest.approx(rep.learned_fraction)
+
+
+def test_verification_of_a_safe_set_raises_the_level(dubins_vf):
+    problem, _ = dubins_vf
+    vf = _constant_rate_vf(problem, 0.0)  # V = l: claims every state outside the disk is safe
+    rep = verify(vf, problem.dynamics, 4_000, epsilon=2e-2, beta=1e-6, batch_size=4096)
+    assert rep.mode == "safety" and rep.delta > 0 and rep.violations_at_delta <= rep.max_violations
+    with pytest.raises(ValueError, match="need at least"):
+        verify(vf, problem.dynamics, 10, epsilon=1e-3, beta=1e-9)
+
+
+def test_rocket_problem_and_scale():
+    p = rocket()
+    assert p.state_dim == 6 and p.angle_dims == (2,) and p.mode == "liveness"
+    x = jnp.asarray([[0.0, 10.0, 0, 0, 0, 0], [30.0, 10.0, 0, 0, 0, 0], [0.0, -1.0, 0, 0, 0, 0]])
+    np.testing.assert_allclose(jax.vmap(p.target)(x), [-10.0, 10.0, 1.0])
+    vf = initial_value_function(p, TINY)
+    assert vf.network.in_dim == 8 and 50 < vf.value_scale < 200
