@@ -109,7 +109,7 @@ def test_leaderboard_from_a_manifest_resumes(cache, tmp_path, capsys):
     }
     (root / "tiny" / "manifest.json").write_text(json.dumps(manifest))
     assert main(["leaderboard", "tiny", "--quick", "--root", str(root), "--quiet"]) == 0
-    board = root / "tiny"
+    board = root / "tiny" / "quick"  # a preview never replaces the full board
     readme = (board / "README.md").read_text()
     assert "| free | 0/1 |" in readme and "blocked: waiting for something" in readme
     assert "blocked: no trained agent 'no-such-agent'" in readme and "Reduced settings" in readme
@@ -117,14 +117,16 @@ def test_leaderboard_from_a_manifest_resumes(cache, tmp_path, capsys):
                  "tiny-gamma-gamma.png"):
         assert (board / "figures" / name).is_file(), name
     assert len(ResultStore(board / "results.jsonl").load()) == 4  # SB gamma=2 is shared by both groups
-    assert "[Tiny board](tiny/README.md)" in (root / "README.md").read_text()
+    assert "[Tiny board](tiny/quick/README.md)" in (root / "README.md").read_text()
     capsys.readouterr()
     assert main(["leaderboard", "tiny", "--quick", "--root", str(root), "--quiet", "--no-figures"]) == 0
     assert "0 computed, 4 reused" in capsys.readouterr().out
-    # the full settings replace the quick rows in results.jsonl
+    # the full board goes next to the manifest, and the index then links it
     assert main(["leaderboard", "tiny", "--root", str(root), "--quiet", "--no-figures"]) == 0
     assert "8 computed, 0 reused" in capsys.readouterr().out
-    assert len(ResultStore(board / "results.jsonl").load()) == 8
+    assert len(ResultStore(root / "tiny" / "results.jsonl").load()) == 8
+    assert len(ResultStore(board / "results.jsonl").load()) == 4
+    assert "[Tiny board](tiny/README.md)" in (root / "README.md").read_text()
     assert main(["leaderboard", "nope", "--root", str(root)]) == 2
     assert "boards under" in capsys.readouterr().err
 
