@@ -120,7 +120,8 @@ def plot_trajectories(traces: Mapping[str, Trace], env_id: str, path, title: str
         ax.set_title(_wrap(label, 16 if tall else 30), fontsize=8)
         if ax is not axes[0][0]:
             ax.set_ylabel("")
-    fig.suptitle(_wrap(title or "trajectories (blue: nominal applied, red: filter intervened)", 20 * n), fontsize=10)
+    fig.suptitle(_wrap(title or "trajectories (blue: nominal applied, red: filter intervened)",
+                       max(50, (20 if tall else 35) * n)), fontsize=10)
     fig.tight_layout()
     return _save(fig, path)
 
@@ -146,7 +147,7 @@ def plot_controls(traces: Mapping[str, Trace], path, control_names: Sequence[str
     for c in range(m):
         axes[-1][c].set_xlabel("t [s]")
     axes[0][0].legend(loc="upper right", fontsize=7, ncol=3)
-    fig.suptitle(_wrap(title or "control profiles", 90 * m), fontsize=10)
+    fig.suptitle(_wrap(title or "control profiles", 80 * m), fontsize=10)
     fig.tight_layout()
     return _save(fig, path)
 
