@@ -252,3 +252,22 @@ def test_rocket_problem_and_scale():
     np.testing.assert_allclose(jax.vmap(p.target)(x), [-10.0, 10.0, 1.0])
     vf = initial_value_function(p, TINY)
     assert vf.network.in_dim == 8 and 50 < vf.value_scale < 200
+
+
+def test_shipped_rocket_value_function():
+    from hjgym.reach.neural.shipped import shipped_value_function
+
+    vf = shipped_value_function("rocket")
+    raw = shipped_value_function("rocket", verified=False)
+    meta = vf.metadata
+    assert float(vf.level) == pytest.approx(meta["verification"]["delta"]) and float(raw.level) == 0.0
+    assert meta["training"]["finished"] and meta["problem"] == "rocket"
+    x = jnp.asarray([[0.0, 10.0, 0, 0, 0, 0], [140.0, 140.0, 0, 0, 0, 0]])
+    v = np.asarray(raw.value(x))
+    assert v[0] < 0 < v[1]  # on the pad: reachable; far up at the corner at rest: not
+    assert np.all(np.isfinite(np.asarray(raw.gradient(x)))) and raw.time_derivative(x, 0.5).shape == (2,)
+    # the committed checkpoint belongs to the preset config (so the CLI resumes from it)
+    from hjgym.reach.neural.presets import ROCKET_CONFIG
+    from hjgym.reach.neural.shipped import WEIGHTS_DIR
+
+    assert tr.checkpoint_path(WEIGHTS_DIR / "checkpoints", rocket(), ROCKET_CONFIG).exists()

@@ -36,7 +36,8 @@ import numpy as np
 from hjgym.dynamics.base import ControlAffineDynamics
 from hjgym.reach.neural.value_function import NeuralValueFunction
 
-__all__ = ["VerificationReport", "max_violations", "rollout_costs", "verify"]
+__all__ = ["Scenarios", "VerificationReport", "certify", "max_violations", "rollout_costs", "sample_scenarios",
+           "verify"]
 
 
 @dataclass(frozen=True)
@@ -144,26 +145,49 @@ def rollout_costs(vf: NeuralValueFunction, dynamics: ControlAffineDynamics, x0, 
     return np.concatenate(out)
 
 
-def verify(vf: NeuralValueFunction, dynamics: ControlAffineDynamics, n_samples: int = 100_000, *,
-           beta: float = 1e-10, epsilon: float = 1e-3, t0: float = 0.0, dt: float | None = None, seed: int = 0,
-           batch_size: int = 8192) -> VerificationReport:
-    """Verify the learned value function at time ``t0`` (see the module docstring).
+@dataclass(frozen=True)
+class Scenarios:
+    """N sampled states at t0, their learned values (level 0) and rollout costs."""
 
-    Raises ValueError when ``n_samples`` is too small for (epsilon, beta) to be certified with
-    even zero violations.
-    """
+    states: np.ndarray
+    values: np.ndarray
+    costs: np.ndarray
+    mode: str
+    t0: float
+    dt: float
+    seed: int
+    domain_volume: float
+    wall_time_s: float
+
+
+def sample_scenarios(vf: NeuralValueFunction, dynamics: ControlAffineDynamics, n_samples: int, *, t0: float = 0.0,
+                     dt: float | None = None, seed: int = 0, batch_size: int = 8192) -> Scenarios:
+    """Sample ``n_samples`` states uniformly in the domain and roll them out (module docstring)."""
     started = time.perf_counter()
-    k = max_violations(n_samples, epsilon, beta)
-    if k < 0:
-        need = math.ceil(math.log(beta) / math.log(1 - epsilon))
-        raise ValueError(f"{n_samples} samples cannot certify epsilon={epsilon}, beta={beta}: need at least {need}")
     base = vf.with_level(0.0)
     rng = np.random.default_rng(seed)
     lo, hi = np.asarray(vf.lo, np.float64), np.asarray(vf.hi, np.float64)
     x0 = (lo + (hi - lo) * rng.uniform(size=(n_samples, vf.state_dim))).astype(np.float32)
     values = np.asarray(base.value(x0, jnp.float32(t0)))
     costs = rollout_costs(base, dynamics, x0, t0, dt, batch_size)
-    if vf.mode == "liveness":
+    _, dt_used = _steps(vf.horizon - t0, vf.horizon / 500 if dt is None else dt)
+    return Scenarios(x0, values, costs, vf.mode, float(t0), float(dt_used), seed, float(np.prod(hi - lo)),
+                     time.perf_counter() - started)
+
+
+def certify(scenarios: Scenarios, epsilon: float = 1e-3, beta: float = 1e-10) -> VerificationReport:
+    """The verified level for (epsilon, beta) from rolled-out scenarios (module docstring).
+
+    Raises ValueError when there are too few scenarios for (epsilon, beta) even with no
+    violation.
+    """
+    n_samples = scenarios.values.shape[0]
+    k = max_violations(n_samples, epsilon, beta)
+    if k < 0:
+        need = math.ceil(math.log(beta) / math.log(1 - epsilon))
+        raise ValueError(f"{n_samples} samples cannot certify epsilon={epsilon}, beta={beta}: need at least {need}")
+    values, costs = scenarios.values, scenarios.costs
+    if scenarios.mode == "liveness":
         fails = costs > 0.0
         viol_values = np.sort(values[fails])  # ascending: the set {V <= delta} grows with delta
         at_zero = int(np.sum(viol_values <= 0.0))
@@ -180,12 +204,26 @@ def verify(vf: NeuralValueFunction, dynamics: ControlAffineDynamics, n_samples: 
         delta = 0.0 if at_zero <= k else float(viol_values[k])
         in_set = values > delta
         learned = values > 0.0
-    volume = float(np.prod(hi - lo))
-    _, dt_used = _steps(vf.horizon - t0, vf.horizon / 500 if dt is None else dt)
+    volume = scenarios.domain_volume
     return VerificationReport(
-        mode=vf.mode, delta=delta, n_samples=n_samples, beta=beta, epsilon=epsilon,
+        mode=scenarios.mode, delta=delta, n_samples=n_samples, beta=beta, epsilon=epsilon,
         max_violations=k, violations_at_zero=at_zero, violations_at_delta=int(np.sum(in_set & fails)),
         learned_fraction=float(np.mean(learned)), verified_fraction=float(np.mean(in_set)),
         rollout_success_fraction=float(np.mean(~fails)), domain_volume=volume,
-        verified_volume=float(np.mean(in_set)) * volume, t0=float(t0), dt=float(dt_used), seed=seed,
-        wall_time_s=time.perf_counter() - started)
+        verified_volume=float(np.mean(in_set)) * volume, t0=scenarios.t0, dt=scenarios.dt, seed=scenarios.seed,
+        wall_time_s=scenarios.wall_time_s)
+
+
+def verify(vf: NeuralValueFunction, dynamics: ControlAffineDynamics, n_samples: int = 100_000, *,
+           beta: float = 1e-10, epsilon: float = 1e-3, t0: float = 0.0, dt: float | None = None, seed: int = 0,
+           batch_size: int = 8192) -> VerificationReport:
+    """Verify the learned value function at time ``t0``: `sample_scenarios` then `certify`.
+
+    Raises ValueError when ``n_samples`` is too small for (epsilon, beta) to be certified with
+    even zero violations (before any rollout).
+    """
+    if max_violations(n_samples, epsilon, beta) < 0:
+        need = math.ceil(math.log(beta) / math.log(1 - epsilon))
+        raise ValueError(f"{n_samples} samples cannot certify epsilon={epsilon}, beta={beta}: need at least {need}")
+    return certify(sample_scenarios(vf, dynamics, n_samples, t0=t0, dt=dt, seed=seed, batch_size=batch_size),
+                   epsilon, beta)
