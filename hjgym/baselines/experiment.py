@@ -232,23 +232,23 @@ def _table(manifest: Manifest, results: dict) -> str:
     lines += [f"- {n}" for n in manifest.notes]
     lines += ["", "![training curves](training.png)", ""]
     lines += ["| env | algo | arm | steps | violations in training | interventions in training | "
-              "final return (filtered) | final violation rate (filtered) | final success (filtered) | "
-              "final return (no filter) | final violation rate (no filter) | wall time s |",
-              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+              "final return (training filter) | final violation rate (training filter) | "
+              "final success (training filter) | final return (no filter) | final violation rate (no filter) | "
+              "final success (no filter) | wall time s |",
+              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for env, arms in results["envs"].items():
         spec = manifest.envs[env]
         for arm, e in arms.items():
             if arm.startswith("_"):
                 continue
-            filt = e.get("final_filtered") or {}
             unf = e.get("final_unfiltered") or {}
-            if arm == "none" or spec["arms"][arm].get("filter", "none") == "none":
-                unf = filt
+            filt = e.get("final_filtered") or unf  # an agent trained without a filter: the same episodes
             lines.append(f"| {env} | {spec['algo']} | {spec['arms'][arm].get('label', arm)} | {spec['steps']:,} | "
                          f"{_fmt(e['training_violations'], 1)} | {_fmt(e['training_interventions'], 0)} | "
                          f"{_fmt(filt.get('mean_return'), 1)} | {_fmt(filt.get('violation_rate'))} | "
                          f"{_fmt(filt.get('success_rate'))} | {_fmt(unf.get('mean_return'), 1)} | "
-                         f"{_fmt(unf.get('violation_rate'))} | {_fmt(e['wall_time_s'], 0)} |")
+                         f"{_fmt(unf.get('violation_rate'))} | {_fmt(unf.get('success_rate'))} | "
+                         f"{_fmt(e['wall_time_s'], 0)} |")
     m = results.get("machine") or {}
     lines += ["", f"Machine: {m.get('cpu', '?')}, {m.get('cores', '?')} cores (shared), one torch thread per run; "
               f"versions: {results.get('versions')}.", "",
