@@ -111,7 +111,7 @@ def test_sac_trains_and_the_rocket_has_no_grid_value_function(tmp_path):
                          algo_kwargs={"learning_starts": 100, "batch_size": 32})
     result = train(config, tmp_path / "sac", progress=False)
     assert result.summary["training"]["timesteps"] >= 200
-    with pytest.raises(ValueError, match="no grid value function"):
+    with pytest.raises(ValueError, match="needs a value function"):
         train(TrainConfig("rocket", filter="least_restrictive"), tmp_path / "lr", progress=False)
 
 

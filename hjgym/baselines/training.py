@@ -124,14 +124,19 @@ def training_value_function(config: TrainConfig, progress: bool = True):
     probe = gym.make(config.env_id, **config.env_kwargs)
     try:
         problem = getattr(probe.unwrapped.core, "problem_name", "")
+        if problem in ("dubins", "blimp"):  # a grid value function, on the requested grid
+            import hjgym
+
+            return hjgym.value_function(problem, grid_shape=config.value_grid, out_of_domain="clamp",
+                                        progress=progress)
+        if config.value_grid is not None:
+            raise ValueError(f"{config.env_id} has no grid value function; value_grid does not apply")
+        try:  # whatever the environment provides (e.g. a value_function given in env_kwargs)
+            return probe.unwrapped.value_function()
+        except NotImplementedError as exc:
+            raise ValueError(f"the {config.filter!r} filter needs a value function: {exc}") from None
     finally:
         probe.close()
-    import hjgym
-
-    if problem not in ("dubins", "blimp"):
-        raise ValueError(f"{config.env_id} has no grid value function for the {config.filter!r} filter; "
-                         "use --filter none (or give the environment a value_function)")
-    return hjgym.value_function(problem, grid_shape=config.value_grid, out_of_domain="clamp", progress=progress)
 
 
 def make_training_env(config: TrainConfig, value_function=None, *, filter: str | None = None) -> gym.Env:
