@@ -19,7 +19,9 @@ rounds of each round's time ratio against PyTorch.
     python bench/neural.py --grid                # DeepReach vs the grid solver, Dubins, 101^3
 
 JAX variants: ``hjgym`` (the package's step: fused value/input-gradient pass with a
-hand-written backward, polynomial sine, batch in cache-sized chunks), ``fused-unchunked``
+hand-written backward, polynomial sine, batch in cache-sized chunks), ``hjgym-bf16`` (the same
+with ``backward_precision="bfloat16"``: the backward pass's matmuls on bfloat16 operands with
+float32 accumulation; loss and forward pass float32), ``fused-unchunked``
 (the same without chunks), ``autodiff-fastsin`` (vmap(value_and_grad) of the network with the
 polynomial sine), ``autodiff`` (vmap(value_and_grad) with jnp.sin: the straightforward JAX
 formulation).
@@ -44,7 +46,7 @@ from hjgym.reach.neural import TrainConfig, initial_value_function  # noqa: E402
 from hjgym.reach.neural import training as tr  # noqa: E402
 from hjgym.reach.neural.presets import rocket  # noqa: E402
 
-VARIANTS = ("hjgym", "fused-unchunked", "autodiff-fastsin", "autodiff", "torch")
+VARIANTS = ("hjgym", "hjgym-bf16", "fused-unchunked", "autodiff-fastsin", "autodiff", "torch", "torch-1t")
 
 
 # ---- JAX variants ------------------------------------------------------------------------------
@@ -88,7 +90,9 @@ class JaxVariant:
         self.name = name
         self.problem = problem
         cfg = config.replace(chunk_size=config.batch_size) if name == "fused-unchunked" else config
-        if name in ("hjgym", "fused-unchunked"):
+        if name == "hjgym-bf16":
+            cfg = config.replace(backward_precision="bfloat16")
+        if name in ("hjgym", "hjgym-bf16", "fused-unchunked"):
             self.run = tr._make_steps(problem, cfg, 1)
             opt = tr._optimizer(cfg)
         else:
@@ -113,11 +117,13 @@ class JaxVariant:
 
 # ---- the PyTorch loop ----------------------------------------------------------------------------
 class TorchVariant:
-    name = "torch"
+    """The PyTorch loop; ``threads`` intra-op threads (set on every call: one process runs the
+    2-thread and the 1-thread variants in turn)."""
 
-    def __init__(self, problem, config, threads: int):
+    def __init__(self, problem, config, threads: int, name: str = "torch"):
         import torch
 
+        self.name, self.threads = name, threads
         torch.set_num_threads(threads)
         self.torch = torch
         vf = initial_value_function(problem, config)
@@ -170,6 +176,7 @@ class TorchVariant:
         return x, t
 
     def steps(self, n):
+        self.torch.set_num_threads(self.threads)
         for _ in range(n):
             x, t = self.sample()
             loss = self.loss(x, t)
@@ -259,8 +266,8 @@ def main(argv=None) -> int:
           f"jax {jax.__version__} ({jax.default_backend()}), chunk {config.resolved_chunk()}")
     variants = []
     for name in names:
-        if name == "torch":
-            tv = TorchVariant(problem, config, args.threads)
+        if name in ("torch", "torch-1t"):
+            tv = TorchVariant(problem, config, args.threads if name == "torch" else 1, name)
             jl, tl = check_same_loss(problem, config, tv)
             print(f"initial loss on one batch: jax {jl:.6g}, torch {tl:.6g} (rel. diff {abs(jl - tl) / abs(tl):.1e})")
             if abs(jl - tl) > 1e-3 * abs(tl):
@@ -277,12 +284,17 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             v.steps(args.steps_per_round)
             times[v.name].append((time.perf_counter() - t0) / args.steps_per_round)
-    lines = ["| variant | ms / step | steps / s | speed-up vs torch |", "|---|---|---|---|"]
+    # the reference per round: the faster PyTorch configuration (on a loaded machine 1 thread
+    # can beat 2, whose OpenMP workers then wait for each other)
+    torch_names = [n for n in times if n.startswith("torch")]
+    best_torch = [min(ts) for ts in zip(*(times[n] for n in torch_names), strict=True)] if torch_names else None
+    lines = ["| variant | ms / step (median) | steps / s | speed-up vs the faster torch, median over rounds |",
+             "|---|---|---|---|"]
     for v in variants:
         ms = statistics.median(times[v.name]) * 1e3
         ratio = ""
-        if "torch" in times and v.name != "torch":
-            ratio = f"{statistics.median([a / b for a, b in zip(times['torch'], times[v.name], strict=True)]):.2f}x"
+        if best_torch is not None and not v.name.startswith("torch"):
+            ratio = f"{statistics.median([a / b for a, b in zip(best_torch, times[v.name], strict=True)]):.2f}x"
         lines.append(f"| {v.name} | {ms:.1f} | {1e3 / ms:.2f} | {ratio} |")
     table = "\n".join(lines)
     print(table)
