@@ -153,12 +153,17 @@ def test_rocket_landing_crash_and_horizon():
     assert env.unwrapped.time == pytest.approx(1.0)
 
 
-def test_rocket_value_function_is_not_shipped_yet():
+def test_rocket_value_function_is_the_shipped_network():
+    from hjgym.reach.neural.shipped import shipped_value_function
+
     env = gym.make("hjgym/RocketLanding-v0")
-    with pytest.raises(NotImplementedError, match="DeepReach"):
-        env.unwrapped.value_function()
-    with pytest.raises(NotImplementedError, match="value_function="):
-        SafetyFilterWrapper(env, filter="smooth_blending")
+    vf = env.unwrapped.value_function()
+    x = np.array([60.0, 60.0, 0.0, 0.0, 0.0, 0.0], np.float32)
+    assert float(vf.value(x, 0.0)) == pytest.approx(float(shipped_value_function("rocket").value(x, 0.0)))
+    env = SafetyFilterWrapper(env, filter="smooth_blending", gamma=1.0)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.zeros(2, np.float32))
+    assert np.all(np.abs(info["safety_filter"]["action"]) <= 250.0)
     assert env.unwrapped.reach_mode == "liveness"
     assert float(env.unwrapped.target_function(np.array([0.0, 10.0, 0, 0, 0, 0]))) == pytest.approx(-10.0)
     marker = object()

@@ -38,11 +38,12 @@ class RocketCore(Core):
         self._scene = None
 
     def value_function(self):
+        """The value function passed in, else the shipped DeepReach one at its verified level
+        (``hjgym.reach.neural.shipped_value_function("rocket")``), loaded on first use."""
         if self._vf is None:
-            raise NotImplementedError(
-                "RocketLanding-v0 has no value function yet: the 6D rocket's value function is learned "
-                "(DeepReach), which hjgym does not ship yet. Pass one with gym.make('hjgym/RocketLanding-v0', "
-                "value_function=vf), or use a filter that needs none (filter='none').")
+            from hjgym.reach.neural.shipped import shipped_value_function
+
+            self._vf = shipped_value_function("rocket")
         return self._vf
 
     def sample_start(self, rng):
@@ -128,9 +129,9 @@ class RocketLandingEnv(HJEnv):
     l(x) = max(|y| - 20, z - 20, -z) and ``reach_mode`` is ``"liveness"``. The simulation step
     is the paper's 0.0005 s (RK4 of the Dynamics object); an environment step applies one action
     for ``action_repeat`` simulation steps. The ground is z = 0.
-    The value function is learned (DeepReach) and hjgym does not ship it yet:
-    ``value_function()`` raises NotImplementedError unless one is passed (``value_function=...``);
-    filters that need none (``SafetyFilterWrapper(env, filter="none")``) work.
+    The value function is learned (DeepReach): ``value_function()`` gives the one passed in
+    (``value_function=...``), else the shipped 3 x 128 network at its scenario-verified level
+    (``leaderboards/rocket/verification.md`` says how good it is: far smaller than the paper's).
 
     ## Action Space
     ``Box(-250, 250, (2,), float32)``: the thrusts (u_y, u_z), the paper's box. Out-of-bounds or
