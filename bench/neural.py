@@ -279,6 +279,7 @@ def main(argv=None) -> int:
             variants.append(JaxVariant(name, problem, config))
             print(f"compiled {name} in {time.perf_counter() - t0:.1f} s")
     times = {v.name: [] for v in variants}
+    load_before = os.getloadavg()[0]
     for _ in range(args.rounds):
         for v in variants:
             t0 = time.perf_counter()
@@ -301,7 +302,8 @@ def main(argv=None) -> int:
     if args.save:
         head = (f"\n### rocket 6D, {args.depth} x {args.width}, batch {args.batch} "
                 f"({platform.processor() or platform.machine()}, {args.threads} threads, jax {jax.__version__}, "
-                f"{args.rounds} rounds x {args.steps_per_round} steps, {time.strftime('%Y-%m-%d %H:%M')})\n\n")
+                f"{args.rounds} rounds x {args.steps_per_round} steps, {time.strftime('%Y-%m-%d %H:%M')}, "
+                f"1-min load average {load_before:.1f} before / {os.getloadavg()[0]:.1f} after)\n\n")
         with open(args.save, "a") as f:
             f.write(head + table + "\n")
     return 0

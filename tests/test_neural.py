@@ -182,11 +182,14 @@ def test_save_and_load_with_fingerprint(tmp_path, dubins_vf):
         nio.load(path, dubins_disk(radius=0.3))
     with pytest.raises(ValueFunctionFileError, match="fingerprint"):
         nio.load(path, problem, expected_fingerprint="0" * 64)
-    data = bytearray(path.read_bytes())
-    data[len(data) // 2] ^= 0xFF
-    (tmp_path / "bad.npz").write_bytes(bytes(data))
-    with pytest.raises(ValueFunctionFileError):
-        nio.load(tmp_path / "bad.npz", problem)
+    raw = path.read_bytes()
+    header_at = raw.index(b'"final_loss": ') + len(b'"final_loss": ')  # a digit of the recorded loss
+    for where in (header_at, raw.index(b"w0.npy") + 200, len(raw) - 10):  # header, weights, zip directory
+        data = bytearray(raw)
+        data[where] = ord("7") if data[where] != ord("7") else ord("3")
+        (tmp_path / "bad.npz").write_bytes(bytes(data))
+        with pytest.raises(ValueFunctionFileError):
+            nio.load(tmp_path / "bad.npz", problem)
 
 
 def test_max_violations_is_the_binomial_bound():

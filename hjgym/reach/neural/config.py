@@ -8,12 +8,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hjgym.reach.neural.network import PRECISIONS
 from hjgym.reach.neural.value_function import FORMS
 
 __all__ = ["TrainConfig", "auto_value_scale"]
 
 #: fields that change how fast a run goes or how it is recorded, not what it computes
 _NOT_FINGERPRINTED = ("steps", "chunk_size", "checkpoint_every", "log_every")
+#: fields added after weights were shipped: fingerprinted only away from their default, so
+#: existing files and checkpoints keep their fingerprints
+_LATER_FIELDS = {"backward_precision": "float32"}
 
 
 @dataclass(frozen=True)
@@ -29,7 +33,10 @@ class TrainConfig:
     over ``curriculum_steps``, then T. ``boundary_fraction`` of every batch sits at t = T
     (DeepReach's source samples).
 
-    Optimisation: optax Adam, ``learning_rate``, optional global-norm ``grad_clip``; ``steps``
+    Optimisation: optax Adam, ``learning_rate``, optional global-norm ``grad_clip``;
+    ``backward_precision`` ``"bfloat16"`` runs the backward pass's matmuls on bfloat16 operands
+    (float32 accumulation; loss and forward pass float32), faster where the hardware has bfloat16
+    matrix units (this CPU's AMX; GPU tensor cores); ``steps``
     in all (pretraining included); ``seed`` fixes the initialisation and every batch (batch i
     uses the key fold_in(seed's data key, i), so a resumed run sees the same batches).
 
@@ -46,6 +53,7 @@ class TrainConfig:
     batch_size: int = 16384
     learning_rate: float = 2e-5
     grad_clip: float | None = None
+    backward_precision: str = "float32"
     pretrain_steps: int = 1000
     curriculum_steps: int = 10000
     steps: int = 12000
@@ -59,6 +67,8 @@ class TrainConfig:
     def __post_init__(self):
         if self.form not in FORMS:
             raise ValueError(f"unknown form {self.form!r}; expected one of {FORMS}")
+        if self.backward_precision not in PRECISIONS:
+            raise ValueError(f"unknown backward precision {self.backward_precision!r}; expected one of {PRECISIONS}")
         for name in ("width", "depth", "batch_size", "steps", "checkpoint_every", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1; got {getattr(self, name)}")
@@ -78,7 +88,8 @@ class TrainConfig:
         return asdict(self)
 
     def fingerprint_fields(self) -> dict:
-        return {k: v for k, v in asdict(self).items() if k not in _NOT_FINGERPRINTED}
+        return {k: v for k, v in asdict(self).items()
+                if k not in _NOT_FINGERPRINTED and not (k in _LATER_FIELDS and v == _LATER_FIELDS[k])}
 
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:

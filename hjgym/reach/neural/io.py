@@ -2,7 +2,7 @@
 
 One ``.npz`` archive: the network's weights and biases and a JSON header (the network's shape,
 the form, value scale, domain, horizon, mode, level, the training metadata, the fingerprint of
-the problem and config that produced it, and a SHA-256 of the arrays). Written atomically
+the problem and config that produced it, and SHA-256s of the arrays and of the header itself). Written atomically
 (`hjgym.reach.io.atomic_write_bytes`). `load` needs the `NeuralProblem` (it supplies l(x), which
 is code, not data); it checks the checksum, that the file was trained for this problem (the
 fingerprint recomputed from the problem and the stored config), and optionally an expected
@@ -37,6 +37,14 @@ def _arrays(vf: NeuralValueFunction) -> dict[str, np.ndarray]:
     return out
 
 
+def header_digest(header: dict) -> str:
+    """SHA-256 of the header's canonical JSON without its own ``header_sha256`` entry."""
+    import hashlib
+
+    body = {k: v for k, v in header.items() if k != "header_sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
 def save(vf: NeuralValueFunction, path: str | os.PathLike, fingerprint: str | None = None) -> Path:
     """Save ``vf`` atomically; ``fingerprint`` defaults to the one in its training metadata."""
     arrays = _arrays(vf)
@@ -58,6 +66,7 @@ def save(vf: NeuralValueFunction, path: str | os.PathLike, fingerprint: str | No
         "metadata": meta,
         "sha256": io.array_digest(*[arrays[k] for k in sorted(arrays)]),
     }
+    header["header_sha256"] = header_digest(header)
     buf = _io.BytesIO()
     np.savez(buf, header=np.frombuffer(json.dumps(header, sort_keys=True).encode(), np.uint8), **arrays)
     io.atomic_write_bytes(path, buf.getvalue())
@@ -82,7 +91,8 @@ def load(path: str | os.PathLike, problem: NeuralProblem, expected_fingerprint: 
     if header.get("kind") != KIND or header.get("format") != io.FORMAT_VERSION:
         raise io.ValueFunctionFileError(
             f"{path} is not a format-{io.FORMAT_VERSION} neural value function (kind {header.get('kind')!r})")
-    if io.array_digest(*[arrays[k] for k in sorted(arrays)]) != header.get("sha256"):
+    if (io.array_digest(*[arrays[k] for k in sorted(arrays)]) != header.get("sha256")
+            or header_digest(header) != header.get("header_sha256")):
         raise io.ValueFunctionFileError(f"value-function file {path} is corrupted: its checksum does not match")
     stored = header.get("fingerprint")
     config = header.get("metadata", {}).get("config")

@@ -25,7 +25,9 @@ from jax import lax
 
 from hjgym.reach.neural.sine import sincos
 
-__all__ = ["SineNetwork"]
+__all__ = ["PRECISIONS", "SineNetwork"]
+
+PRECISIONS = ("float32", "bfloat16")
 
 
 class SineNetwork(eqx.Module):
@@ -77,22 +79,37 @@ class SineNetwork(eqx.Module):
             h = sincos(self.w0 * (h @ w.T + b))[0]
         return h @ self.weights[-1][0] + self.biases[-1][0]
 
-    def value_and_input_grad(self, z, fused_backward: bool = True):
+    def value_and_input_grad(self, z, fused_backward: bool = True, backward_precision: str = "float32"):
         """(output (B,), d output / d input (B, in_dim)) for a batch z of shape (B, in_dim).
 
         With ``fused_backward`` the parameter gradient through both results uses the
         hand-written backward pass (reverse mode only: no jvp through it); without, the same
-        forward code differentiated by JAX (any order, any mode).
+        forward code differentiated by JAX (any order, any mode). ``backward_precision=
+        "bfloat16"`` runs that backward pass's matmuls on bfloat16 operands with float32
+        accumulation (the forward pass, the loss and everything elementwise stay float32):
+        about 4x the matmul throughput where the CPU has AMX or the GPU tensor cores, at a
+        relative gradient error of about 1e-2.
         """
+        if backward_precision not in PRECISIONS:
+            raise ValueError(f"unknown backward precision {backward_precision!r}; expected one of {PRECISIONS}")
         if fused_backward:
-            return _value_and_grad_fused(self.w0, self.weights, self.biases, z)
+            return _value_and_grad_fused(self.w0, backward_precision, self.weights, self.biases, z)
         o, g, _ = _forward(self.w0, self.weights, self.biases, z)
         return o, g
 
 
-def _nt(a, b):
+def _nt(a, b, precision: str = "float32"):
     """a b^T for a (m, B), b (n, B): the batch is contracted on both operands' minor axis."""
+    if precision == "bfloat16":
+        return lax.dot_general(a.astype(jnp.bfloat16), b.astype(jnp.bfloat16), (((1,), (1,)), ((), ())),
+                               preferred_element_type=jnp.float32)
     return lax.dot_general(a, b, (((1,), (1,)), ((), ())))
+
+
+def _mm(a, b, precision: str = "float32"):
+    if precision == "bfloat16":
+        return jnp.matmul(a.astype(jnp.bfloat16), b.astype(jnp.bfloat16), preferred_element_type=jnp.float32)
+    return a @ b
 
 
 def _row_sums(a):
@@ -133,18 +150,18 @@ def _forward(w0, weights, biases, z):
     return o, gs[0].T, (hs, cs, gs, ds, weights_t)
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _value_and_grad_fused(w0, weights, biases, z):
+@partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _value_and_grad_fused(w0, precision, weights, biases, z):
     o, g, _ = _forward(w0, weights, biases, z)
     return o, g
 
 
-def _fused_fwd(w0, weights, biases, z):
+def _fused_fwd(w0, precision, weights, biases, z):
     o, g, res = _forward(w0, weights, biases, z)
     return (o, g), (weights, res)
 
 
-def _fused_bwd(w0, saved, cotangents):
+def _fused_bwd(w0, precision, saved, cotangents):
     """Cotangents of (o, g) -> cotangents of (weights, biases, z).
 
     Notation (feature-major): a_k = W_k h_k + b_k, h_{k+1} = sin(w0 a_k), c_k = cos(w0 a_k);
@@ -159,8 +176,8 @@ def _fused_bwd(w0, saved, cotangents):
     w_out = weights[-1][0]
     dw_chain, a_bar_chain = [None] * n_hidden, [None] * n_hidden
     for k in range(n_hidden):
-        dw_chain[k] = _nt(ds[k], g_bar)
-        d_bar = weights[k] @ g_bar
+        dw_chain[k] = _nt(ds[k], g_bar, precision)
+        d_bar = _mm(weights[k], g_bar, precision)
         a_bar_chain[k] = (-(w0 * w0)) * d_bar * gs[k + 1] * hs[k + 1]
         g_bar = (w0 * d_bar) * cs[k]  # the cotangent of g_{k+1}
     dw_out = hs[-1] @ o_bar + _row_sums(g_bar)
@@ -169,9 +186,9 @@ def _fused_bwd(w0, saved, cotangents):
     dws, dbs = [None] * n_hidden, [None] * n_hidden
     for k in range(n_hidden - 1, -1, -1):
         a_bar = h_bar * (w0 * cs[k]) + a_bar_chain[k]
-        dws[k] = dw_chain[k] + _nt(a_bar, hs[k])
+        dws[k] = dw_chain[k] + _nt(a_bar, hs[k], precision)
         dbs[k] = _row_sums(a_bar)
-        h_bar = weights_t[k] @ a_bar if k > 0 else weights[0].T @ a_bar  # k = 0: the cotangent of z
+        h_bar = _mm(weights_t[k], a_bar, precision) if k > 0 else weights[0].T @ a_bar  # k = 0: z's cotangent
     return tuple(dws) + (dw_out[None, :],), tuple(dbs) + (db_out,), h_bar.T
 
 

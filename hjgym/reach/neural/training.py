@@ -26,6 +26,7 @@ import optax
 
 from hjgym.reach import io
 from hjgym.reach.neural.config import TrainConfig, auto_value_scale
+from hjgym.reach.neural.io import header_digest
 from hjgym.reach.neural.loss import loss_and_grad
 from hjgym.reach.neural.network import SineNetwork
 from hjgym.reach.neural.problem import NeuralProblem
@@ -119,7 +120,8 @@ def _make_steps(problem: NeuralProblem, config: TrainConfig, n_steps: int):
             network, opt_state = carry
             x, t, boundary = sample_batch(data_key, i, problem, config)
             loss, grads = loss_and_grad(vf.with_network(network), dynamics, x, t, boundary, chunk=chunk,
-                                        n_boundary=config.n_boundary(), dirichlet_weight=config.dirichlet_weight)
+                                        n_boundary=config.n_boundary(), dirichlet_weight=config.dirichlet_weight,
+                                        backward_precision=config.backward_precision)
             updates, opt_state = optimizer.update(grads, opt_state, network)
             return (eqx.apply_updates(network, updates), opt_state), loss
 
@@ -140,6 +142,7 @@ def _write_checkpoint(path: Path, fp: str, problem, config, network, opt_state, 
               "config": config.describe(), "step": int(step), "wall_time_s": float(wall),
               "n_net": len(net_leaves), "n_opt": len(opt_leaves),
               "sha256": io.array_digest(*[arrays[k] for k in sorted(arrays)])}
+    header["header_sha256"] = header_digest(header)
     buf = _io.BytesIO()
     np.savez(buf, header=np.frombuffer(json.dumps(header).encode(), np.uint8), **arrays)
     io.atomic_write_bytes(path, buf.getvalue())
@@ -159,7 +162,8 @@ def load_checkpoint(path, problem: NeuralProblem, config: TrainConfig):
         raise io.ValueFunctionFileError(f"checkpoint {path} is unreadable or corrupted: {exc}") from exc
     if header.get("kind") != CHECKPOINT_KIND or header.get("format") != io.FORMAT_VERSION:
         raise io.ValueFunctionFileError(f"{path} is not a format-{io.FORMAT_VERSION} neural checkpoint")
-    if io.array_digest(*[arrays[k] for k in sorted(arrays)]) != header.get("sha256"):
+    if (io.array_digest(*[arrays[k] for k in sorted(arrays)]) != header.get("sha256")
+            or ("header_sha256" in header and header_digest(header) != header["header_sha256"])):
         raise io.ValueFunctionFileError(f"checkpoint {path} is corrupted: its checksum does not match")
     if header.get("fingerprint") != fp:
         raise io.ValueFunctionFileError(f"checkpoint {path} belongs to another problem or config")
@@ -239,10 +243,22 @@ def train(problem: NeuralProblem, config: TrainConfig | None = None, *, checkpoi
         training={"steps": step, "finished": step >= config.steps, "wall_time_s": wall,
                   "final_loss": float(history[-1, 1]) if len(history) else None,
                   "backend": jax.default_backend(), "device": str(jax.devices()[0]),
-                  "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+                  "machine": _machine(),
                   "cpu_count": _cpu_count(), "jax": jax.__version__,
                   "network": f"{config.depth} x {config.width} sine, {vf.network.num_parameters()} parameters"})
     return TrainResult(vf, step, step >= config.steps, history, wall, ckpt)
+
+
+def _machine() -> str:
+    """The CPU's model name where the OS tells it (Linux), else the architecture."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return f"{line.split(':', 1)[1].strip()} ({platform.machine()})"
+    except OSError:
+        pass
+    return platform.machine() or "unknown"
 
 
 def _cpu_count() -> int:

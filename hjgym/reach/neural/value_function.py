@@ -134,14 +134,15 @@ class NeuralValueFunction(ValueFunction):
         l_val = jax.vmap(self.target)(x)
         return self._combine_value(l_val, o, t) - self.level
 
-    def derivatives(self, x, t, fused_backward: bool = False):
+    def derivatives(self, x, t, fused_backward: bool = False, backward_precision: str = "float32"):
         """(V - level, D_t V, grad_x V) for x of shape (B, n) and t of shape (B,).
 
         ``fused_backward`` selects the network's hand-written backward pass for the parameter
-        gradient (the training loss); the default is differentiable to any order.
+        gradient (the training loss; see `SineNetwork.value_and_input_grad` for
+        ``backward_precision``); the default is differentiable to any order.
         """
         z = jax.vmap(self.encode)(x, t)
-        o, g = self.network.value_and_input_grad(z, fused_backward)
+        o, g = self.network.value_and_input_grad(z, fused_backward, backward_precision)
 
         def input_chain(x1, t1, g1):
             _, vjp = jax.vjp(self.encode, x1, t1)
