@@ -44,7 +44,8 @@ def test_fused_pass_matches_autodiff():
         o, g = n.value_and_input_grad(z, fused)
         return jnp.sum(jnp.sin(o)) + jnp.sum(jnp.abs(g[:, 1:] * o[:, None])) + jnp.sum(g[:, 0] ** 2)
 
-    fused, reference = jax.grad(loss)(net, True), jax.grad(loss)(net, False)
+    grad = jax.jit(jax.grad(loss), static_argnums=1)
+    fused, reference = grad(net, True), grad(net, False)
     for a, b in zip(jax.tree.leaves(fused), jax.tree.leaves(reference), strict=True):
         np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-5 * float(jnp.max(jnp.abs(b))))
 
@@ -105,9 +106,9 @@ def test_residual_is_the_variational_inequality(dubins_vf):
     problem, vf = dubins_vf
     x = jnp.asarray(np.random.default_rng(1).uniform(problem.lo, problem.hi, (32, 3)), jnp.float32)
     t = jnp.linspace(0.0, problem.horizon, 32)
-    r, _ = hji_residual(vf, problem.dynamics, x, t)
-    v, dv_dt, grad = vf.derivatives(x, t)
-    ham = jax.vmap(lambda a, p: problem.dynamics.hamiltonian(a, p, "safety"))(x, grad)
+    r, _ = jax.jit(lambda vf: hji_residual(vf, problem.dynamics, x, t))(vf)
+    v, dv_dt, grad = vf.value_and_derivatives(x, t)
+    ham = jax.jit(jax.vmap(lambda a, p: problem.dynamics.hamiltonian(a, p, "safety")))(x, grad)
     np.testing.assert_allclose(r, jnp.minimum(dv_dt + ham, jax.vmap(problem.target)(x) - v), atol=1e-5)
 
 
@@ -115,8 +116,10 @@ def test_chunked_loss_equals_one_pass(dubins_vf):
     problem, vf = dubins_vf
     cfg = TINY.replace(batch_size=512)
     x, t, bd = tr.sample_batch(jax.random.PRNGKey(4), 5, problem, cfg)
-    l1, g1 = loss_and_grad(vf, problem.dynamics, x, t, bd, chunk=512, n_boundary=cfg.n_boundary())
-    l2, g2 = loss_and_grad(vf, problem.dynamics, x, t, bd, chunk=128, n_boundary=cfg.n_boundary())
+    run = jax.jit(lambda vf, chunk: loss_and_grad(vf, problem.dynamics, x, t, bd, chunk=chunk,
+                                                  n_boundary=cfg.n_boundary()), static_argnums=1)
+    l1, g1 = run(vf, 512)
+    l2, g2 = run(vf, 128)
     np.testing.assert_allclose(l1, l2, rtol=1e-5)
     for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5 * float(jnp.max(jnp.abs(b))))
