@@ -48,7 +48,7 @@ def run(args) -> int:
     session = time.perf_counter() - started
     last = result.history[-1] if len(result.history) else None
     print(f"step {result.step}/{config.steps} ({'finished' if result.finished else 'not finished: run again'}); "
-          f"this session {session:.0f} s, all sessions {result.wall_time_s:.0f} s"
+          f"this session {session:.0f} s with compilation; training time over all sessions {result.wall_time_s:.0f} s"
           + (f"; loss {last[1]:.4g}" if last is not None else ""))
     record = {"problem": problem.name, "fingerprint": fp, "config": config.describe(), "step": result.step,
               "finished": result.finished, "wall_time_s": result.wall_time_s,
