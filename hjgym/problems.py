@@ -171,12 +171,17 @@ def cache_dir() -> Path:
 def value_function(name_or_problem: str | ReachProblem, *, grid_shape=None, accuracy: str | None = None,
                    recompute: bool = False, progress: bool = True, directory: str | os.PathLike | None = None,
                    **options):
-    """The value function of a named problem: loaded from the cache, or solved and cached.
+    """The value function of a named problem: loaded from the cache, or solved and cached
+    (``"rocket"``: the shipped, scenario-verified DeepReach network).
 
     A cached file whose checksum or fingerprint does not match is reported (a warning) and
     recomputed, never used. ``options`` (``gradient_scheme``, ``out_of_domain``) go to the
     `GridValueFunction`.
     """
+    if name_or_problem == "rocket":  # learned, not gridded: the shipped DeepReach network
+        from hjgym.reach.neural.shipped import shipped_value_function
+
+        return shipped_value_function("rocket")
     problem = get_problem(name_or_problem) if isinstance(name_or_problem, str) else name_or_problem
     if grid_shape is not None:
         problem = problem.with_grid(grid_shape)

@@ -64,8 +64,9 @@ def _box_root(u0, a, c, lo, hi, equality: bool):
     lam_piece = offset / jnp.where(slope > 0, slope, 1.0)
     lam = jnp.where(slope > 0, jnp.clip(lam_piece, candidates[k_prev], candidates[k]), candidates[k])
     lam = jnp.where(values[0] <= 0, candidates[0], lam)
-    # relative to the constraint's own scale (rescaling a and c does not change the answer)
-    scale = jnp.sum(jnp.abs(a) * jnp.maximum(jnp.abs(lo), jnp.abs(hi))) + jnp.abs(c)
+    # relative to the constraint's scale, with an absolute floor of 1e-6 (in dV/dt units for the
+    # filters): a constraint violated by less than that counts as satisfied
+    scale = jnp.sum(jnp.abs(a) * jnp.maximum(jnp.abs(lo), jnp.abs(hi))) + jnp.abs(c) + 1.0
     tol = 1e-6 * scale
     if equality:
         feasible = (g_min <= tol) & (g_max >= -tol)
@@ -109,7 +110,7 @@ def project_ball(u0, a, c, ball: Ball, equality: bool = False) -> ProjectionResu
                           perp / jnp.where(perp_norm > 0, perp_norm, 1.0))
     on_circle = z_plane + rho * direction
     active_solution = jnp.where(inside, on_plane, on_circle)
-    scale = a_norm * (jnp.linalg.norm(z) + r) + jnp.abs(c)
+    scale = a_norm * (jnp.linalg.norm(z) + r) + jnp.abs(c) + 1.0
     tol = 1e-6 * scale
     zero_a = a2 <= _TINY
     if equality:

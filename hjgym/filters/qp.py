@@ -33,7 +33,7 @@ instead of stopping at a (possibly spurious) infeasibility verdict (capped at 20
 which is where a truly infeasible problem ends); the KKT check then decides feasibility. On
 well-posed problems it then agrees with an exact solver to ~2e-8; on degenerate ones (a feasible
 set without interior, zero-width box sides) it can still run to its iteration limit and fail the
-check (reported as empty). See bench/_filters_results.md for the evidence.
+check (reported as empty). See bench/RESULTS.md (filters section) for the evidence.
 
 What the check certifies is a backward error: the point is the exact projection for constraint
 data perturbed by about ``tol`` (relative). The forward error in u is that times the problem's

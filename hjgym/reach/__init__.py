@@ -5,5 +5,18 @@ from hjgym.reach.grid.solver import ACCURACY, Convergence, SolverSettings, solve
 from hjgym.reach.io import ValueFunctionFileError, load, save
 from hjgym.reach.value_function import GridValueFunction, ValueFunction
 
-__all__ = ["ACCURACY", "Convergence", "Grid", "GridValueFunction", "SolverSettings", "ValueFunction",
-           "ValueFunctionFileError", "load", "save", "solve"]
+__all__ = ["ACCURACY", "Convergence", "Grid", "GridValueFunction", "NeuralValueFunction", "SolverSettings",
+           "ValueFunction", "ValueFunctionFileError", "load", "neural", "save", "solve"]
+
+
+def __getattr__(name: str):
+    # the neural part (optax, the training code) loads only when used
+    if name == "neural":
+        import importlib
+
+        return importlib.import_module("hjgym.reach.neural")
+    if name == "NeuralValueFunction":
+        from hjgym.reach.neural.value_function import NeuralValueFunction
+
+        return NeuralValueFunction
+    raise AttributeError(f"module 'hjgym.reach' has no attribute {name!r}")
