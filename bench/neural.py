@@ -15,7 +15,7 @@ rounds of each round's time ratio against PyTorch.
     python bench/neural.py                       # 3 x 128, batch 16384, all variants
     python bench/neural.py --width 256 --rounds 5
     python bench/neural.py --quick               # small sizes, a few seconds
-    python bench/neural.py --variants hjgym,torch --save bench/_neural_results.md
+    python bench/neural.py --variants hjgym,torch --save /tmp/neural_results.md  # then merge into bench/RESULTS.md
     python bench/neural.py --grid                # DeepReach vs the grid solver, Dubins, 101^3
 
 JAX variants: ``hjgym`` (the package's step: fused value/input-gradient pass with a
