@@ -106,13 +106,16 @@ def test_cli_train(tmp_path, capsys):
     assert main(["train", "rocket", "--filter", "bogus", "--quiet"]) == 2
 
 
-def test_sac_trains_and_the_rocket_has_no_grid_value_function(tmp_path):
+def test_sac_trains_and_the_rocket_filter_uses_the_shipped_value_function(tmp_path):
     config = TrainConfig("rocket", algo="sac", steps=200, n_envs=1, eval_episodes=0, env_kwargs={"action_repeat": 20},
                          algo_kwargs={"learning_starts": 100, "batch_size": 32})
     result = train(config, tmp_path / "sac", progress=False)
     assert result.summary["training"]["timesteps"] >= 200
-    with pytest.raises(ValueError, match="needs a value function"):
-        train(TrainConfig("rocket", filter="least_restrictive"), tmp_path / "lr", progress=False)
+    # the rocket has no grid problem: the filter takes the environment's own (shipped neural) value function
+    lr = TrainConfig("rocket", filter="least_restrictive", steps=64, n_envs=1, eval_episodes=0,
+                     env_kwargs={"action_repeat": 20}, algo_kwargs={"n_steps": 64, "batch_size": 32})
+    result = train(lr, tmp_path / "lr", progress=False)
+    assert result.summary["training"]["timesteps"] >= 64
 
 
 def test_experiment_runs_resumes_and_summarizes(tmp_path):
