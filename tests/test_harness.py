@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import hjgym
+from hjgym.envs.rocket import RocketLandingEnv
 from hjgym.metrics import (
     Blocked,
     EvalConfig,
@@ -243,11 +244,21 @@ def test_specs_labels_and_aliases():
     assert FilterSpec.from_dict(spec.to_dict()) == spec
 
 
+class _RocketWithoutValueFunction(RocketLandingEnv):
+    """The rocket as it was before its network shipped: no value function to filter with."""
+
+    def value_function(self):
+        raise NotImplementedError("no value function for this test rocket (DeepReach not trained)")
+
+
 def test_an_entry_without_a_value_function_is_blocked(cache):
-    configs = [EvalConfig.make("hjgym/RocketLanding-v0", "zero", "lr", episodes=1)]
+    env_id = "hjgym-test/RocketWithoutValue-v0"
+    if env_id not in gym.registry:
+        gym.register(env_id, entry_point=_RocketWithoutValueFunction)
+    configs = [EvalConfig.make(env_id, "zero", "lr", episodes=1)]
     with pytest.raises(Blocked, match="no value function"):
         sweep(configs)
-    result = sweep(configs + [EvalConfig.make("hjgym/RocketLanding-v0", "zero", "none", episodes=1,
+    result = sweep(configs + [EvalConfig.make(env_id, "zero", "none", episodes=1,
                                               env_kwargs={"horizon": 0.01})], on_blocked="skip")
     assert list(result.blocked) == [0] and "DeepReach" in result.blocked[0]
     assert len(result.rows) == 1 and result.rows[0].mode == "liveness" and result.rows[0].metrics.steps == 20
