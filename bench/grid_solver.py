@@ -240,7 +240,8 @@ def where_differs(case: Case, v_ours: np.ndarray, v_hj: np.ndarray, l_grid: np.n
             f"(V_hj {v_hj[idx]:.4f}, V_hjgym {v_ours[idx]:.4f}, l {l_grid[idx]:.4f}); "
             f"max |dV| where |V| < 0.05: {diff[near].max() if near.any() else 0.0:.2e}; "
             f"max |dV| 3+ nodes from the non-periodic edges: {diff[interior].max():.2e}; "
-            f"mean |dV| {diff.mean():.2e}; BRT sizes {int((v_ours <= 0).sum())} / {int((v_hj <= 0).sum())}")
+            f"mean |dV| {diff.mean():.2e}; BRT sizes {int((v_ours <= 0).sum())} / {int((v_hj <= 0).sum())}, "
+            f"nodes in one BRT only: {int(((v_ours <= 0) != (v_hj <= 0)).sum())}")
 
 
 def bench_case(case: Case, repeats: int, order_offset: int, warmup_horizon: float, count_fusions: bool,
