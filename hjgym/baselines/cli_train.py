@@ -11,17 +11,9 @@ import json
 import shlex
 import sys
 
+from hjgym._options import MergeOptions
+
 __all__ = ["add_train_parser", "train_command"]
-
-
-def _json_dict(text: str) -> dict:
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise argparse.ArgumentTypeError(f"expected a JSON object like '{{\"seed\": 1}}'; {exc}") from None
-    if not isinstance(value, dict):
-        raise argparse.ArgumentTypeError(f"expected a JSON object; got {text!r}")
-    return value
 
 
 def _grid(text: str) -> tuple[int, ...]:
@@ -105,8 +97,10 @@ def add_train_parser(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--n-envs", type=int, default=4, help="environments in SB3's DummyVecEnv")
     p.add_argument("--value-grid", type=_grid, default=None, help="grid of the filter's value function, e.g. 41,101,61")
-    p.add_argument("--env-kwargs", type=_json_dict, default={}, help="JSON keyword arguments for gym.make")
-    p.add_argument("--algo-kwargs", type=_json_dict, default={}, help="JSON hyperparameters for the SB3 algorithm")
+    p.add_argument("--env-kwargs", action=MergeOptions, metavar="JSON|KEY=VALUE",
+                   help="keyword arguments for gym.make: a JSON object or KEY=VALUE (repeatable, merged)")
+    p.add_argument("--algo-kwargs", action=MergeOptions, metavar="JSON|KEY=VALUE",
+                   help="hyperparameters for the SB3 algorithm: a JSON object or KEY=VALUE (repeatable, merged)")
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes to evaluate the final policy on")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--out", default=None, help="output folder (default runs/<env>-<algo>-<filter>-s<seed>)")

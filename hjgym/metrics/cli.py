@@ -6,21 +6,12 @@ import argparse
 import json
 import sys
 
+from hjgym._options import MergeOptions
+
 __all__ = ["add_metrics_parsers"]
 
 _BOARD_ENVS = {"dubins": "hjgym/DubinsClutter-v0", "dubins_physics": "hjgym/DubinsClutterPhysics-v0",
                "blimp": "hjgym/Blimp-v0", "rocket": "hjgym/RocketLanding-v0"}
-
-
-def _assignment(text: str) -> tuple[str, object]:
-    """``key=value`` with the value parsed as JSON when it is JSON (numbers, lists, true), else text."""
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"expected key=value; got {text!r}")
-    key, value = text.split("=", 1)
-    try:
-        return key.strip(), json.loads(value)
-    except json.JSONDecodeError:
-        return key.strip(), value
 
 
 def _grid(text: str) -> tuple[int, ...]:
@@ -123,21 +114,23 @@ def add_metrics_parsers(sub) -> None:
     p.add_argument("env", help="an environment id (hjgym/DubinsClutter-v0) or dubins, dubins_physics, blimp, rocket")
     p.add_argument("--nominal", default="mpc", help="mpc (the default nominal), zero, mppi, shooting, agent, ... or "
                                                     "pkg.mod:Policy")
-    p.add_argument("--nominal-arg", type=_assignment, action="append", default=[], metavar="KEY=VALUE",
-                   help="an argument of the nominal controller (repeatable; agent: path=FOLDER)")
+    p.add_argument("--nominal-arg", action=MergeOptions, metavar="KEY=VALUE",
+                   help="an argument of the nominal controller, KEY=VALUE or a JSON object (repeatable; agent: "
+                        "path=FOLDER)")
     p.add_argument("--filter", default="none", help="none, least_restrictive (lr), smooth_least_restrictive (slr), "
                                                     "smooth_blending (sb), cbf, reach (pi*), or pkg.mod:make_filter")
     p.add_argument("--gamma", type=float, default=None)
     p.add_argument("--epsilon", type=float, default=None)
     p.add_argument("--gain", type=float, default=None)
     p.add_argument("--order", type=int, default=None)
-    p.add_argument("--param", type=_assignment, action="append", default=[], metavar="KEY=VALUE",
-                   help="another filter parameter (repeatable)")
+    p.add_argument("--param", action=MergeOptions, metavar="KEY=VALUE",
+                   help="another filter parameter, KEY=VALUE or a JSON object (repeatable)")
     p.add_argument("--episodes", type=int, default=None, help="episodes (default 10, or one per start state)")
     p.add_argument("--start-states", default=None, metavar="FILE", help="a JSON list of start states")
     p.add_argument("--seed", type=int, default=0, help="episode i resets with seed + i")
-    p.add_argument("--env-arg", type=_assignment, action="append", default=[], metavar="KEY=VALUE",
-                   help="a gym.make argument (repeatable), e.g. terminate_on_collision=false")
+    p.add_argument("--env-arg", action=MergeOptions, metavar="KEY=VALUE",
+                   help="a gym.make argument, KEY=VALUE or a JSON object (repeatable), e.g. "
+                        "terminate_on_collision=false")
     p.add_argument("--value-grid", type=lambda t: tuple(int(s) for s in t.replace("x", ",").split(",")),
                    default=None, help="the value function's grid, e.g. 41,101,61")
     p.add_argument("--max-steps", type=int, default=None)
