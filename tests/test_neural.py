@@ -195,6 +195,40 @@ def test_save_and_load_with_fingerprint(tmp_path, dubins_vf):
             nio.load(tmp_path / "bad.npz", problem)
 
 
+def test_archive_checks_kind_and_both_checksums(tmp_path):
+    arrays = {"a": np.arange(6, dtype=np.float32).reshape(2, 3), "b": np.ones(4)}
+    path = nio.write_archive(tmp_path / "x.npz", {"format": 1, "kind": "neural", "note": "abc"}, arrays)
+    header, back = nio.read_archive(path, "neural", "test file")
+    assert header["note"] == "abc" and header["header_sha256"] == nio.header_digest(header)
+    np.testing.assert_array_equal(back["a"], arrays["a"])
+    assert [f.name for f in tmp_path.iterdir()] == ["x.npz"]  # written atomically: no temp file left
+    with pytest.raises(ValueFunctionFileError, match="not a format-1 neural-checkpoint"):
+        nio.read_archive(path, "neural-checkpoint", "test file")
+    with pytest.raises(ValueFunctionFileError, match="no test file"):
+        nio.read_archive(tmp_path / "missing.npz", "neural", "test file")
+    with pytest.raises(ValueError, match="header"):
+        nio.write_archive(tmp_path / "y.npz", {}, {"header": np.zeros(1)})
+
+    def rewrite(header, arrays, name):  # an archive with a hand-made header: no digests recomputed
+        import io as _io
+
+        buf = _io.BytesIO()
+        np.savez(buf, header=np.frombuffer(json.dumps(header).encode(), np.uint8), **arrays)
+        (tmp_path / name).write_bytes(buf.getvalue())
+        return tmp_path / name
+
+    edited = rewrite({**header, "note": "abd"}, arrays, "edited.npz")  # header changed, digest not
+    with pytest.raises(ValueFunctionFileError, match="checksum"):
+        nio.read_archive(edited, "neural", "test file", require_header_digest=False)
+    swapped = rewrite(header, {**arrays, "b": np.zeros(4)}, "swapped.npz")  # arrays changed
+    with pytest.raises(ValueFunctionFileError, match="checksum"):
+        nio.read_archive(swapped, "neural", "test file")
+    old = rewrite({k: v for k, v in header.items() if k != "header_sha256"}, arrays, "old.npz")
+    with pytest.raises(ValueFunctionFileError, match="checksum"):
+        nio.read_archive(old, "neural", "test file")  # value files must carry the header digest
+    assert nio.read_archive(old, "neural", "test file", require_header_digest=False)[0]["note"] == "abc"
+
+
 def test_max_violations_is_the_binomial_bound():
     from scipy.stats import binom
 

@@ -7,6 +7,11 @@ the problem and config that produced it, and SHA-256s of the arrays and of the h
 is code, not data); it checks the checksum, that the file was trained for this problem (the
 fingerprint recomputed from the problem and the stored config), and optionally an expected
 fingerprint. Any mismatch raises `ValueFunctionFileError`.
+
+`write_archive` and `read_archive` are the container both this file and the training
+checkpoints (`hjgym.reach.neural.training`) use: arrays plus a JSON header carrying the format,
+the kind, the arrays' SHA-256 and the header's own SHA-256, written atomically and checked on
+reading.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ from hjgym.reach.neural.network import SineNetwork
 from hjgym.reach.neural.problem import NeuralProblem
 from hjgym.reach.neural.value_function import NeuralValueFunction
 
-__all__ = ["load", "save"]
+__all__ = ["header_digest", "load", "read_archive", "save", "write_archive"]
 
 KIND = "neural"
 
@@ -43,6 +48,50 @@ def header_digest(header: dict) -> str:
 
     body = {k: v for k, v in header.items() if k != "header_sha256"}
     return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
+def write_archive(path: str | os.PathLike, header: dict, arrays: dict[str, np.ndarray]) -> Path:
+    """Write ``arrays`` and ``header`` as one ``.npz`` atomically; the header written is
+    ``header`` plus ``sha256`` (of the arrays, in name order) and ``header_sha256`` (of the
+    rest of the header). ``header`` must not use the name "header" for an array."""
+    if "header" in arrays:
+        raise ValueError("an array may not be named 'header' (the archive's JSON header)")
+    header = {**header, "sha256": io.array_digest(*[arrays[k] for k in sorted(arrays)])}
+    header["header_sha256"] = header_digest(header)
+    buf = _io.BytesIO()
+    np.savez(buf, header=np.frombuffer(json.dumps(header, sort_keys=True).encode(), np.uint8), **arrays)
+    io.atomic_write_bytes(path, buf.getvalue())
+    return Path(path)
+
+
+def read_archive(path: str | os.PathLike, kind: str, what: str, require_header_digest: bool = True,
+                 ) -> tuple[dict, dict[str, np.ndarray]]:
+    """(header, arrays) of an archive written by `write_archive`, checked: it exists, reads, has
+    this ``kind`` and the current format, and its arrays' and header's SHA-256s match. ``what``
+    names the file in errors ("value-function file", "checkpoint"). ``require_header_digest``
+    False accepts a header without ``header_sha256`` (checkpoints written before it existed;
+    one that has it is still checked). Raises `ValueFunctionFileError`."""
+    path = Path(path)
+    if not path.exists():
+        raise io.ValueFunctionFileError(f"no {what} at {path}")
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            header = json.loads(bytes(archive["header"]).decode())
+            arrays = {k: archive[k] for k in archive.files if k != "header"}
+    except Exception as exc:  # a damaged zip fails in many ways (BadZipFile, ValueError, RuntimeError, ...)
+        raise io.ValueFunctionFileError(f"{what} {path} is unreadable or corrupted: {exc}") from exc
+    if not isinstance(header, dict):
+        raise io.ValueFunctionFileError(f"{what} {path} has a malformed header (not a JSON object)")
+    if header.get("kind") != kind or header.get("format") != io.FORMAT_VERSION:
+        raise io.ValueFunctionFileError(
+            f"{what} {path} is not a format-{io.FORMAT_VERSION} {kind} file "
+            f"(kind {header.get('kind')!r}, format {header.get('format')!r})")
+    has_digest = "header_sha256" in header
+    if (io.array_digest(*[arrays[k] for k in sorted(arrays)]) != header.get("sha256")
+            or (require_header_digest and not has_digest)
+            or (has_digest and header_digest(header) != header["header_sha256"])):
+        raise io.ValueFunctionFileError(f"{what} {path} is corrupted: its checksum does not match")
+    return header, arrays
 
 
 def save(vf: NeuralValueFunction, path: str | os.PathLike, fingerprint: str | None = None) -> Path:
@@ -64,13 +113,8 @@ def save(vf: NeuralValueFunction, path: str | os.PathLike, fingerprint: str | No
         "hi": np.asarray(vf.hi).tolist(),
         "level": float(vf.level),
         "metadata": meta,
-        "sha256": io.array_digest(*[arrays[k] for k in sorted(arrays)]),
     }
-    header["header_sha256"] = header_digest(header)
-    buf = _io.BytesIO()
-    np.savez(buf, header=np.frombuffer(json.dumps(header, sort_keys=True).encode(), np.uint8), **arrays)
-    io.atomic_write_bytes(path, buf.getvalue())
-    return Path(path)
+    return write_archive(path, header, arrays)
 
 
 def load(path: str | os.PathLike, problem: NeuralProblem, expected_fingerprint: str | None = None,
@@ -80,20 +124,7 @@ def load(path: str | os.PathLike, problem: NeuralProblem, expected_fingerprint: 
     from hjgym.reach.neural.training import fingerprint as _fingerprint
 
     path = Path(path)
-    if not path.exists():
-        raise io.ValueFunctionFileError(f"no value-function file at {path}")
-    try:
-        with np.load(path, allow_pickle=False) as archive:
-            header = json.loads(bytes(archive["header"]).decode())
-            arrays = {k: archive[k] for k in archive.files if k != "header"}
-    except Exception as exc:
-        raise io.ValueFunctionFileError(f"value-function file {path} is unreadable or corrupted: {exc}") from exc
-    if header.get("kind") != KIND or header.get("format") != io.FORMAT_VERSION:
-        raise io.ValueFunctionFileError(
-            f"{path} is not a format-{io.FORMAT_VERSION} neural value function (kind {header.get('kind')!r})")
-    if (io.array_digest(*[arrays[k] for k in sorted(arrays)]) != header.get("sha256")
-            or header_digest(header) != header.get("header_sha256")):
-        raise io.ValueFunctionFileError(f"value-function file {path} is corrupted: its checksum does not match")
+    header, arrays = read_archive(path, KIND, "value-function file")
     stored = header.get("fingerprint")
     config = header.get("metadata", {}).get("config")
     if config is not None and stored != _fingerprint(problem, TrainConfig.from_dict(config)):

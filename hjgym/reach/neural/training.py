@@ -11,8 +11,6 @@ as an uninterrupted one. Runs on jax's default device (a GPU when jax has one).
 
 from __future__ import annotations
 
-import io as _io
-import json
 import platform
 import time
 from dataclasses import dataclass, field
@@ -26,7 +24,7 @@ import optax
 
 from hjgym.reach import io
 from hjgym.reach.neural.config import TrainConfig, auto_value_scale
-from hjgym.reach.neural.io import header_digest
+from hjgym.reach.neural.io import read_archive, write_archive
 from hjgym.reach.neural.loss import loss_and_grad
 from hjgym.reach.neural.network import SineNetwork
 from hjgym.reach.neural.problem import NeuralProblem
@@ -140,12 +138,8 @@ def _write_checkpoint(path: Path, fp: str, problem, config, network, opt_state, 
     arrays["history"] = np.asarray(history, np.float64).reshape(-1, 3)
     header = {"format": io.FORMAT_VERSION, "kind": CHECKPOINT_KIND, "fingerprint": fp, "problem": problem.name,
               "config": config.describe(), "step": int(step), "wall_time_s": float(wall),
-              "n_net": len(net_leaves), "n_opt": len(opt_leaves),
-              "sha256": io.array_digest(*[arrays[k] for k in sorted(arrays)])}
-    header["header_sha256"] = header_digest(header)
-    buf = _io.BytesIO()
-    np.savez(buf, header=np.frombuffer(json.dumps(header).encode(), np.uint8), **arrays)
-    io.atomic_write_bytes(path, buf.getvalue())
+              "n_net": len(net_leaves), "n_opt": len(opt_leaves)}
+    write_archive(path, header, arrays)
 
 
 def load_checkpoint(path, problem: NeuralProblem, config: TrainConfig):
@@ -154,17 +148,8 @@ def load_checkpoint(path, problem: NeuralProblem, config: TrainConfig):
     path = Path(path)
     config = resolve_config(problem, config)
     fp = fingerprint(problem, config)
-    try:
-        with np.load(path, allow_pickle=False) as archive:
-            header = json.loads(bytes(archive["header"]).decode())
-            arrays = {k: archive[k] for k in archive.files if k != "header"}
-    except Exception as exc:
-        raise io.ValueFunctionFileError(f"checkpoint {path} is unreadable or corrupted: {exc}") from exc
-    if header.get("kind") != CHECKPOINT_KIND or header.get("format") != io.FORMAT_VERSION:
-        raise io.ValueFunctionFileError(f"{path} is not a format-{io.FORMAT_VERSION} neural checkpoint")
-    if (io.array_digest(*[arrays[k] for k in sorted(arrays)]) != header.get("sha256")
-            or ("header_sha256" in header and header_digest(header) != header["header_sha256"])):
-        raise io.ValueFunctionFileError(f"checkpoint {path} is corrupted: its checksum does not match")
+    # checkpoints written before the header digest existed have none; one that has it is checked
+    header, arrays = read_archive(path, CHECKPOINT_KIND, "checkpoint", require_header_digest=False)
     if header.get("fingerprint") != fp:
         raise io.ValueFunctionFileError(f"checkpoint {path} belongs to another problem or config")
     vf = initial_value_function(problem, config)
