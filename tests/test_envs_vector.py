@@ -107,6 +107,33 @@ def test_next_step_autoreset_and_protocol_attributes():
     assert len(pictures) == 2 and pictures[0].shape == pictures[1].shape and pictures[0].ndim == 3
 
 
+def test_both_shells_read_the_filter_protocol_from_one_core_shell():
+    from hjgym.envs.shell import CoreShell
+    from hjgym.envs.single import HJEnv
+    from hjgym.envs.vector import HJVectorEnv
+    from hjgym.wrappers import resolve_source
+
+    for cls in (HJEnv, HJVectorEnv):
+        for name in ("dynamics", "reach_mode", "target_function", "value_function"):
+            assert getattr(cls, name) is getattr(CoreShell, name), f"{cls.__name__}.{name} is written again"
+    marker = object()
+    single = gym.make("hjgym/Blimp-v0", value_function=marker)
+    vector = gym.make_vec("hjgym/Blimp-v0", num_envs=2, vectorization_mode="vector_entry_point",
+                          value_function=marker)
+    for env in (single.unwrapped, vector.unwrapped):
+        core = env.core
+        assert env.dynamics is core.dynamics and env.target_function is core.target_function
+        assert env.reach_mode == core.reach_mode == "safety" and env.value_function() is marker
+    source = resolve_source(single)
+    assert source.dynamics is single.unwrapped.core.dynamics and source.value_function is marker
+    assert source.mode == "safety" and source.target is single.unwrapped.core.target_function
+    wrapped = VectorSafetyFilterWrapper(vector, "none")
+    assert wrapped.source.dynamics is vector.unwrapped.core.dynamics and wrapped.source.mode == "safety"
+    for make in (hjgym.envs.BlimpEnv, lambda **kw: hjgym.envs.BlimpVectorEnv(num_envs=2, **kw)):
+        with pytest.raises(ValueError, match="render_mode 'bogus'"):
+            make(render_mode="bogus")
+
+
 def test_vector_filter_wrapper_on_the_native_env(dubins_vf):
     n = 4
     native = gym.make_vec("hjgym/DubinsClutter-v0", num_envs=n, vectorization_mode="vector_entry_point",

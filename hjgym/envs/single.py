@@ -7,7 +7,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from hjgym.envs.base import ActionCheck, Core
+from hjgym.envs.base import Core
+from hjgym.envs.shell import CoreShell
 
 __all__ = ["HJEnv", "info_row"]
 
@@ -19,43 +20,24 @@ def info_row(data: dict[str, np.ndarray], i: int) -> dict[str, Any]:
             "out_of_arena": bool(data["out_of_arena"][i])}
 
 
-class HJEnv(gym.Env):
+class HJEnv(CoreShell, gym.Env):
     """Abstract single environment over a `Core` of one; subclasses set ``core_class``.
 
-    Implements hjgym's FilterableEnv protocol: ``dynamics``, ``reach_mode``, ``target_function``,
-    ``state`` (the true state), ``time`` (seconds since reset) and ``value_function()``.
+    Implements hjgym's FilterableEnv protocol: ``dynamics``, ``reach_mode``, ``target_function`` and
+    ``value_function()`` come from `hjgym.envs.shell.CoreShell` (shared with the vector shell),
+    ``state`` (the true state) and ``time`` (seconds since reset) are this shell's.
     """
 
     core_class: type[Core]
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 20}
 
     def __init__(self, render_mode: str | None = None, **kwargs):
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"unknown render_mode {render_mode!r}; expected one of {self.metadata['render_modes']}")
-        self.render_mode = render_mode
-        self.core = self.core_class(num_envs=1, **kwargs)
-        core = self.core
-        self.observation_space = gym.spaces.Box(core.obs_low, core.obs_high, dtype=np.float32)
-        self.action_space = gym.spaces.Box(core.action_low, core.action_high, dtype=np.float32)
-        self._check = ActionCheck(core.action_low, core.action_high, (1,))
-        self._steps = np.zeros(1, np.int64)
+        self.observation_space, self.action_space = self._start_core(1, render_mode, kwargs)
         self._path: list[np.ndarray] = []
         self._window = None
         self._all = np.ones(1, bool)
 
-    # ---- the filter protocol -----------------------------------------------------------------
-    @property
-    def dynamics(self):
-        return self.core.dynamics
-
-    @property
-    def reach_mode(self) -> str:
-        return self.core.reach_mode
-
-    @property
-    def target_function(self):
-        return self.core.target_function
-
+    # ---- the filter protocol: dynamics, reach_mode, target_function, value_function() from CoreShell
     @property
     def state(self) -> np.ndarray:
         return self.core.states[0].copy()
@@ -67,9 +49,6 @@ class HJEnv(gym.Env):
     @property
     def dt(self) -> float:
         return self.core.dt
-
-    def value_function(self):
-        return self.core.value_function()
 
     # ---- Gymnasium API -------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):

@@ -5,8 +5,8 @@ and follows Gymnasium 1.x's autoreset semantics (``metadata["autoreset_mode"]``,
 default). Sub-environment ``i`` of ``reset(seed=s)`` uses the random stream of a single
 environment reset with ``seed=s + i`` (as `gymnasium.vector.SyncVectorEnv` does), so both give the
 same trajectories for the same actions. For hjgym's filter wrapper it exposes ``states``
-(num_envs, n), ``times`` (num_envs,), ``dynamics``, ``reach_mode``, ``target_function`` and
-``value_function()``.
+(num_envs, n) and ``times`` (num_envs,), and, from `hjgym.envs.shell.CoreShell` (shared with the
+single shell), ``dynamics``, ``reach_mode``, ``target_function`` and ``value_function()``.
 """
 
 from __future__ import annotations
@@ -17,7 +17,8 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from hjgym.envs.base import INFO_KEYS, ActionCheck, Core
+from hjgym.envs.base import INFO_KEYS, Core
+from hjgym.envs.shell import CoreShell
 
 __all__ = ["HJVectorEnv"]
 
@@ -34,7 +35,7 @@ def _batch_info(data: dict[str, np.ndarray], rows: np.ndarray | None = None) -> 
     return out
 
 
-class HJVectorEnv(VectorEnv):
+class HJVectorEnv(CoreShell, VectorEnv):
     """Abstract native vector environment over a `Core`; subclasses set ``core_class``.
 
     Args: ``num_envs``, ``render_mode``, ``autoreset_mode`` (an `AutoresetMode` or its value:
@@ -51,38 +52,18 @@ class HJVectorEnv(VectorEnv):
                  max_episode_steps: int | None = None, **kwargs):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1; got {num_envs}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"unknown render_mode {render_mode!r}; expected one of {self.metadata['render_modes']}")
         self.autoreset_mode = AutoresetMode(autoreset_mode)
         self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode}
         self.num_envs = int(num_envs)
-        self.render_mode = render_mode
         self.max_episode_steps = max_episode_steps
-        self.core = self.core_class(num_envs=self.num_envs, **kwargs)
-        core = self.core
-        self.single_observation_space = _gym.spaces.Box(core.obs_low, core.obs_high, dtype=np.float32)
-        self.single_action_space = _gym.spaces.Box(core.action_low, core.action_high, dtype=np.float32)
+        self.single_observation_space, self.single_action_space = self._start_core(self.num_envs, render_mode, kwargs)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self._check = ActionCheck(core.action_low, core.action_high, (self.num_envs,))
-        self._steps = np.zeros(self.num_envs, np.int64)
         self._autoreset = np.zeros(self.num_envs, bool)
         self._rngs: list[np.random.Generator] | None = None
         self._paths: list[list[np.ndarray]] = [[] for _ in range(self.num_envs)]
 
-    # ---- the filter protocol -----------------------------------------------------------------
-    @property
-    def dynamics(self):
-        return self.core.dynamics
-
-    @property
-    def reach_mode(self) -> str:
-        return self.core.reach_mode
-
-    @property
-    def target_function(self):
-        return self.core.target_function
-
+    # ---- the filter protocol: dynamics, reach_mode, target_function, value_function() from CoreShell
     @property
     def states(self) -> np.ndarray:
         return self.core.states.copy()
@@ -90,9 +71,6 @@ class HJVectorEnv(VectorEnv):
     @property
     def times(self) -> np.ndarray:
         return self._steps * self.core.dt
-
-    def value_function(self):
-        return self.core.value_function()
 
     # ---- Gymnasium API -------------------------------------------------------------------------
     def _seed(self, seed):

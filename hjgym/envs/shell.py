@@ -1,0 +1,64 @@
+"""What hjgym's two Gymnasium shells share: the `Core` they drive and the filter protocol read from it.
+
+`hjgym.envs.single.HJEnv` (a core of one) and `hjgym.envs.vector.HJVectorEnv` (a core of N) both
+inherit `CoreShell`, so the properties of hjgym's FilterableEnv protocol
+(`hjgym.wrappers.protocol`) that do not depend on the batch -- ``dynamics``, ``reach_mode``,
+``target_function`` and ``value_function()`` -- are written once, here. The batch-dependent parts
+stay with each shell: ``state``/``time`` (single) and ``states``/``times`` (vector).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hjgym.envs.base import ActionCheck, Core
+
+__all__ = ["CoreShell"]
+
+
+class CoreShell:
+    """Mixin of the single and vector shells: builds the `Core` and reads the protocol from it.
+
+    A class using it sets ``core_class`` and ``metadata["render_modes"]`` and calls `_start_core`
+    in its constructor; it must not be instantiated on its own.
+    """
+
+    core_class: type[Core]
+    core: Core
+
+    def _start_core(self, num_envs: int, render_mode: str | None, kwargs: dict):
+        """Check ``render_mode``, build ``self.core`` with ``num_envs`` rows from ``kwargs``, set the
+        action check (``self._check``) and the step counters (``self._steps``), and return the
+        observation and action spaces of one environment."""
+        import gymnasium as gym
+
+        modes = self.metadata["render_modes"]
+        if render_mode is not None and render_mode not in modes:
+            raise ValueError(f"unknown render_mode {render_mode!r}; expected one of {modes}")
+        self.render_mode = render_mode
+        self.core = core = self.core_class(num_envs=num_envs, **kwargs)
+        self._check = ActionCheck(core.action_low, core.action_high, (num_envs,))
+        self._steps = np.zeros(num_envs, np.int64)
+        return (gym.spaces.Box(core.obs_low, core.obs_high, dtype=np.float32),
+                gym.spaces.Box(core.action_low, core.action_high, dtype=np.float32))
+
+    # ---- the filter protocol (hjgym.wrappers.protocol.FilterableEnv) --------------------------
+    @property
+    def dynamics(self):
+        """The `ControlAffineDynamics` that the core integrates (and the solver and filters use)."""
+        return self.core.dynamics
+
+    @property
+    def reach_mode(self) -> str:
+        """``"safety"`` or ``"liveness"``."""
+        return self.core.reach_mode
+
+    @property
+    def target_function(self):
+        """l(x): the obstacle function of a safety problem, the target's of a liveness problem."""
+        return self.core.target_function
+
+    def value_function(self):
+        """The environment's value function: the one passed to the constructor, else solved or
+        loaded on first use (see `hjgym.envs.base.Core.value_function`)."""
+        return self.core.value_function()
