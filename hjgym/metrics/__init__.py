@@ -4,7 +4,8 @@
   total cost, control and jerk energy, per-step computation times, success, violations,
   intervention fraction.
 * `evaluate` / `sweep` -- run nominal controllers through filters on environments into typed
-  `Row` s, on local processes or Ray, resuming from a JSON-lines `ResultStore`.
+  `Row` s, on local processes or Ray, resuming from a `ResultStore` (JSON lines, or parquet with
+  pyarrow installed: ``hjgym[parquet]``).
 * `hjgym.metrics.leaderboard` and `hjgym.metrics.demo` -- the boards under ``leaderboards/`` and
   ``hjgym demo`` (they load matplotlib only when drawing).
 
@@ -24,7 +25,8 @@ from hjgym.metrics.metrics import (
     min_distance,
     timing_stats,
 )
-from hjgym.metrics.rows import EvalConfig, ResultStore, Row, fingerprint
+from hjgym.metrics.parquet import ResultFileError
+from hjgym.metrics.rows import EvalConfig, ResultStore, Row, fingerprint, store_format
 from hjgym.metrics.specs import FilterSpec, NominalSpec, SpecError, load_object
 
 __all__ = [
@@ -33,6 +35,7 @@ __all__ = [
     "EvalConfig",
     "FilterSpec",
     "NominalSpec",
+    "ResultFileError",
     "ResultStore",
     "Row",
     "SpecError",
@@ -48,6 +51,7 @@ __all__ = [
     "min_distance",
     "prepare",
     "run_episode",
+    "store_format",
     "sweep",
     "timing_stats",
 ]

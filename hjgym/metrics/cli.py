@@ -31,7 +31,7 @@ def _fail(command: str, exc: Exception) -> int:
 
 def _cmd_evaluate(args) -> int:
     from hjgym.metrics.harness import Blocked, sweep
-    from hjgym.metrics.rows import EvalConfig
+    from hjgym.metrics.rows import EvalConfig, ResultStore
     from hjgym.metrics.specs import SpecError
     from hjgym.metrics.tables import summarize, text_table
 
@@ -52,9 +52,12 @@ def _cmd_evaluate(args) -> int:
                                  episodes=None if starts is not None and args.episodes is None else args.episodes,
                                  start_states=starts, seed=args.seed, env_kwargs=env_kwargs,
                                  max_steps=args.max_steps, label=args.label or "")
-        result = sweep([config], store=args.out, workers=args.workers, backend=args.backend, address=args.address,
+        if args.format is not None and args.out is None:
+            raise ValueError(f"--format {args.format} needs --out FILE (where the rows go)")
+        store = None if args.out is None else ResultStore(args.out, format=args.format)
+        result = sweep([config], store=store, workers=args.workers, backend=args.backend, address=args.address,
                        chunk_size=args.chunk_size, progress=not args.quiet)
-    except (SpecError, Blocked, OSError, ValueError) as exc:
+    except (SpecError, Blocked, OSError, ValueError, ImportError) as exc:
         return _fail("evaluate", exc)
     rows = result.rows
     if args.per_episode:
@@ -83,8 +86,8 @@ def _cmd_leaderboard(args) -> int:
         for board in boards:
             run_board(manifest_path(board, args.root), quick=args.quick, root=args.root, workers=args.workers,
                       backend=args.backend, address=args.address, figures=not args.no_figures,
-                      progress=not args.quiet)
-    except (SpecError, Blocked, OSError) as exc:
+                      progress=not args.quiet, format=args.format, recompute=args.recompute)
+    except (SpecError, Blocked, OSError, ValueError, ImportError) as exc:
         return _fail("leaderboard", exc)
     return 0
 
@@ -135,7 +138,10 @@ def add_metrics_parsers(sub) -> None:
                    default=None, help="the value function's grid, e.g. 41,101,61")
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--label", default=None)
-    p.add_argument("--out", default=None, metavar="FILE.jsonl", help="keep the rows here (and resume from them)")
+    p.add_argument("--out", default=None, metavar="FILE", help="keep the rows here and resume from them: JSON lines "
+                                                              "(FILE.jsonl) or parquet (FILE.parquet)")
+    p.add_argument("--format", choices=["jsonl", "parquet"], default=None,
+                   help="the format of --out (default: by its suffix; parquet needs pyarrow, hjgym[parquet])")
     p.add_argument("--chunk-size", type=int, default=5)
     p.add_argument("--per-episode", action="store_true", help="print one line per episode")
     _executor_args(p)
@@ -150,6 +156,11 @@ def add_metrics_parsers(sub) -> None:
     p.add_argument("--quick", action="store_true", help="the manifest's reduced settings (coarse grid, few episodes)")
     p.add_argument("--root", default="leaderboards", help="the leaderboards folder (default ./leaderboards)")
     p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--format", choices=["jsonl", "parquet"], default="jsonl",
+                   help="the board's raw rows: results.jsonl (default) or results.parquet (needs pyarrow)")
+    p.add_argument("--recompute", action="store_true",
+                   help="ignore the stored rows and run every episode again (for instance after a value "
+                        "function was retrained: rows are keyed by configuration and hjgym version, not by weights)")
     _executor_args(p)
     p.set_defaults(func=_cmd_leaderboard)
 

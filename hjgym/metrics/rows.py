@@ -1,4 +1,4 @@
-"""Typed harness rows, their fingerprints, and the JSON-lines store that lets sweeps resume.
+"""Typed harness rows, their fingerprints, and the store (JSON lines or parquet) that lets sweeps resume.
 
 A row is one episode: its configuration (environment id and arguments, nominal spec, filter spec,
 seed, episode index, start state, software version) and its `EpisodeMetrics`. Its ``key`` is a
@@ -21,7 +21,8 @@ from typing import Any
 from hjgym.metrics.metrics import EpisodeMetrics
 from hjgym.metrics.specs import FilterSpec, NominalSpec, SpecError, _plain
 
-__all__ = ["TIMING_FIELDS", "EvalConfig", "ResultStore", "Row", "fingerprint", "software_version"]
+__all__ = ["FORMATS", "TIMING_FIELDS", "EvalConfig", "ResultStore", "Row", "fingerprint", "software_version",
+           "store_format"]
 
 #: bump when the meaning of a row changes: old rows then no longer match any key
 ROW_SCHEMA = 1
@@ -155,18 +156,63 @@ class Row:
         return row
 
 
+FORMATS = ("jsonl", "parquet")
+#: file suffixes and the format they choose (any other suffix: JSON lines, unless ``format`` says)
+SUFFIXES = {".jsonl": "jsonl", ".ndjson": "jsonl", ".json": "jsonl", ".parquet": "parquet", ".pq": "parquet"}
+
+
+def store_format(path: str | os.PathLike, format: str | None = None) -> str:  # noqa: A002
+    """The format of a results file: ``format`` if given (``"jsonl"`` or ``"parquet"``), else by
+    suffix (``.parquet``/``.pq``: parquet; anything else: JSON lines). A ``format`` that
+    contradicts a known suffix is an error."""
+    by_suffix = SUFFIXES.get(Path(path).suffix.lower())
+    if format is None:
+        return by_suffix or "jsonl"
+    if format not in FORMATS:
+        raise ValueError(f"unknown results format {format!r}; expected one of {FORMATS}")
+    if by_suffix is not None and by_suffix != format:
+        raise ValueError(f"results file {str(path)!r} has the suffix of {by_suffix}, but format {format!r} was asked "
+                         f"for; name it *.{'parquet' if format == 'parquet' else 'jsonl'} or drop the format")
+    return format
+
+
 class ResultStore:
-    """Rows in a JSON-lines file (one row a line), rewritten atomically -- a temporary file, then
-    a rename -- after every completed chunk, so an interrupted sweep leaves a valid file holding
-    every finished chunk. On load, lines that do not parse, rows whose key does not match their
+    """Rows in a results file, rewritten atomically -- a temporary file, fsync, then a rename
+    (`hjgym.reach.io.atomic_write_bytes`) -- after every completed chunk, so an interrupted sweep
+    leaves a valid file holding every finished chunk, and the next run resumes from it.
+
+    Two formats (`store_format`: by suffix, or ``format=``): JSON lines (one row a line) or
+    parquet (`hjgym.metrics.parquet`: typed columns, the version and a checksum in its metadata;
+    needs pyarrow). Both hold the same rows and both resume the same way: neither format appends,
+    the whole file is rewritten per chunk. On load, rows whose key does not match their
     configuration and rows of another hjgym version are skipped (with a warning) and dropped at
-    the next write. Traces (per-step data for figures) go to ``<stem>.traces/<key>.npz``.
+    the next write; in JSON lines so are lines that do not parse, one by one, while a parquet file
+    is one unit: a truncated or damaged one raises `ResultFileError` (nothing is read from it,
+    and it is not overwritten). Traces (per-step data for figures) go to ``<stem>.traces/<key>.npz``.
     """
 
-    def __init__(self, path: str | os.PathLike):
+    def __init__(self, path: str | os.PathLike, format: str | None = None):  # noqa: A002
         self.path = Path(path)
+        self.format = store_format(self.path, format)
         self.trace_dir = self.path.with_name(self.path.stem + ".traces")
         self._rows: dict[str, Row] | None = None
+
+    def _records(self) -> tuple[list, int]:
+        """The stored row dicts (or, for JSON lines, their lines) and how many lines did not parse."""
+        if self.format == "parquet":
+            from hjgym.metrics.parquet import read_records
+
+            return read_records(self.path)[0], 0
+        records, bad = [], 0
+        with open(self.path, encoding="utf-8") as fh:
+            for line in fh:
+                if not line.strip():
+                    continue
+                try:
+                    records.append(json.loads(line))
+                except json.JSONDecodeError:
+                    bad += 1
+        return records, bad
 
     def load(self) -> dict[str, Row]:
         """The valid rows of the current version, by key."""
@@ -176,24 +222,26 @@ class ResultStore:
         bad, stale = 0, 0
         version = software_version()
         if self.path.exists():
-            with open(self.path, encoding="utf-8") as fh:
-                for line in fh:
-                    if not line.strip():
-                        continue
-                    try:
-                        row = Row.from_dict(json.loads(line))
-                    except (ValueError, json.JSONDecodeError):
-                        bad += 1
-                        continue
-                    if row.config["version"] != version or row.config["schema"] != ROW_SCHEMA:
-                        stale += 1
-                        continue
-                    rows[row.key] = row
+            records, bad = self._records()
+            for record in records:
+                try:
+                    row = Row.from_dict(record)
+                except (ValueError, TypeError):
+                    bad += 1
+                    continue
+                if row.config["version"] != version or row.config["schema"] != ROW_SCHEMA:
+                    stale += 1
+                    continue
+                rows[row.key] = row
         if bad or stale:
             warnings.warn(f"{self.path}: skipped {bad} malformed or mismatched and {stale} stale rows "
                           f"(another hjgym version); they will be recomputed", RuntimeWarning, stacklevel=2)
         self._rows = rows
         return dict(rows)
+
+    def rows(self) -> list[Row]:
+        """The valid rows, in file order."""
+        return list(self.load().values())
 
     def __contains__(self, key: str) -> bool:
         return key in self.load()
@@ -222,14 +270,16 @@ class ResultStore:
                     f.unlink()
 
     def _write(self, rows) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
-        with open(tmp, "w", encoding="utf-8") as fh:
-            for row in rows:
-                fh.write(json.dumps(row.to_dict(), sort_keys=False, allow_nan=True) + "\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        tmp.replace(self.path)
+        records = [row.to_dict() for row in rows]
+        if self.format == "parquet":
+            from hjgym.metrics.parquet import write_records
+
+            write_records(self.path, records, software_version(), ROW_SCHEMA)
+            return
+        from hjgym.reach.io import atomic_write_bytes
+
+        text = "".join(json.dumps(r, sort_keys=False, allow_nan=True) + "\n" for r in records)
+        atomic_write_bytes(self.path, text.encode("utf-8"))
 
     def trace_path(self, key: str) -> Path:
         return self.trace_dir / f"{key[:32]}.npz"
