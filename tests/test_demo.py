@@ -127,6 +127,17 @@ def test_leaderboard_from_a_manifest_resumes(cache, tmp_path, capsys):
     assert len(ResultStore(root / "tiny" / "results.jsonl").load()) == 8
     assert len(ResultStore(board / "results.jsonl").load()) == 4
     assert "[Tiny board](tiny/README.md)" in (root / "README.md").read_text()
+    # --recompute runs every episode again; --format parquet keeps the rows in results.parquet (and resumes)
+    assert main(["leaderboard", "tiny", "--root", str(root), "--quiet", "--no-figures", "--recompute"]) == 0
+    assert "8 computed, 0 reused" in capsys.readouterr().out
+    pytest.importorskip("pyarrow")
+    for expected in ("8 computed, 0 reused", "0 computed, 8 reused"):
+        assert main(["leaderboard", "tiny", "--root", str(root), "--quiet", "--no-figures", "--format", "parquet"]) == 0
+        assert expected in capsys.readouterr().out
+    parquet_rows = ResultStore(root / "tiny" / "results.parquet").load()
+    assert sorted(parquet_rows) == sorted(ResultStore(root / "tiny" / "results.jsonl").load())
+    readme = (root / "tiny" / "README.md").read_text()
+    assert "Raw rows: `results.parquet`" in readme and "hjgym leaderboard tiny --format parquet" in readme
     assert main(["leaderboard", "nope", "--root", str(root)]) == 2
     assert "boards under" in capsys.readouterr().err
 
@@ -138,5 +149,11 @@ def test_shipped_manifests_are_valid(quick):
     for name in names:
         board = load_manifest(LEADERBOARDS / name / "manifest.json", quick=quick)
         assert board.groups and all(g.entries for g in board.groups)
-    rocket = load_manifest(LEADERBOARDS / "rocket" / "manifest.json")
-    assert all(e.blocked for g in rocket.groups for e in g.entries if e.config.filter.needs_value_function)
+    # the rocket's filters run on the shipped network: the learned V (the paper's choice) unless an
+    # entry asks for the verified level, and the manifest says so in the labels
+    rocket = load_manifest(LEADERBOARDS / "rocket" / "manifest.json", quick=quick)
+    filtered = [e for g in rocket.groups for e in g.entries if e.config.filter.needs_value_function]
+    assert filtered and not any(e.blocked for e in filtered)
+    levels = {e.label: e.config.env_kwargs["value_level"] for e in filtered}
+    assert {lvl for label, lvl in levels.items() if "verified" not in label} == {"learned"}
+    assert {lvl for label, lvl in levels.items() if "verified" in label} == {"verified"}

@@ -266,3 +266,26 @@ def test_an_entry_without_a_value_function_is_blocked(cache):
 
 def test_environment_variable_is_restored(cache):
     assert os.environ["HJGYM_CACHE_DIR"] == str(cache)
+
+
+def test_rocket_value_level_switch_reaches_the_filters():
+    """``value_level`` picks the level of the shipped network, and the harness keeps the two apart."""
+    from hjgym.metrics.harness import _VALUE_FUNCTIONS, _env_key, _make_env, _value_function_of
+
+    learned, verified = (RocketLandingEnv(value_level=level) for level in ("learned", "verified"))
+    assert float(learned.value_function().level) == 0.0
+    delta = float(verified.value_function().level)
+    assert delta < 0  # the verified set {V <= delta} lies inside the learned one
+    x = np.array([60.0, 70.0, 0.0, 0.0, 0.0, 0.0], np.float32)
+    v_learned, v_verified = (float(np.asarray(e.value_function().value(x, 0.0))) for e in (learned, verified))
+    assert v_verified == pytest.approx(v_learned - delta, abs=1e-4)
+    with pytest.raises(ValueError, match="'exact'"):
+        RocketLandingEnv(value_level="exact")
+    configs = [EvalConfig.make("hjgym/RocketLanding-v0", "zero", "lr", episodes=1, env_kwargs={"value_level": level})
+               for level in ("learned", "verified")]
+    try:
+        levels = [float(_value_function_of(_make_env(c), c).level) for c in configs]
+    finally:
+        for c in configs:
+            _VALUE_FUNCTIONS.pop(_env_key(c), None)
+    assert levels == [0.0, pytest.approx(delta)]

@@ -16,6 +16,7 @@ PAD = (20.0, 20.0)  # the landing pad L = {|y| < 20, 0 < z < 20}
 ARENA = ((-150.0, 0.0), (150.0, 150.0))  # (y, z) of the value-function domain, down to the ground
 VELOCITY_BOUND, SPIN_BOUND = 600.0, 100.0
 START = ((40.0, 40.0), (100.0, 100.0))  # |y| and z of the starting region
+VALUE_LEVELS = ("verified", "learned")  # which level of the shipped network value_function() gives
 
 
 class RocketCore(Core):
@@ -24,12 +25,16 @@ class RocketCore(Core):
     problem_name = "rocket"
 
     def __init__(self, num_envs: int = 1, *, sim_dt: float = 0.0005, action_repeat: int = 1,
-                 horizon: float | None = 1.0, violation_penalty: float = 0.0, value_function=None):
+                 horizon: float | None = 1.0, violation_penalty: float = 0.0, value_function=None,
+                 value_level: str = "verified"):
         from hjgym.dynamics import Rocket6D
         from hjgym.sets import Rectangle
 
         if int(action_repeat) != action_repeat or action_repeat < 1:
             raise ValueError(f"action_repeat must be a positive integer; got {action_repeat}")
+        if value_level not in VALUE_LEVELS:
+            raise ValueError(f"value_level must be one of {VALUE_LEVELS}; got {value_level!r}")
+        self.value_level = value_level
         (ylo, zlo), (yhi, zhi) = ARENA
         v, w = VELOCITY_BOUND, SPIN_BOUND
         self._setup(num_envs, Rocket6D(), Rectangle((-PAD[0], 0.0), PAD, dims=(0, 1), exact=False), "liveness",
@@ -38,12 +43,13 @@ class RocketCore(Core):
         self._scene = None
 
     def value_function(self):
-        """The value function passed in, else the shipped DeepReach one at its verified level
-        (``hjgym.reach.neural.shipped_value_function("rocket")``), loaded on first use."""
+        """The value function passed in, else the shipped DeepReach one, loaded on first use: at its
+        verified level (``hjgym.reach.neural.shipped_value_function("rocket")``), or with
+        ``value_level="learned"`` the learned V itself (``verified=False``; the paper filters with it)."""
         if self._vf is None:
             from hjgym.reach.neural.shipped import shipped_value_function
 
-            self._vf = shipped_value_function("rocket")
+            self._vf = shipped_value_function("rocket", verified=self.value_level == "verified")
         return self._vf
 
     def sample_start(self, rng):
@@ -162,7 +168,10 @@ class RocketLandingEnv(HJEnv):
     ## Arguments
     ``render_mode``, ``sim_dt`` (0.0005 s), ``action_repeat`` (1), ``horizon`` (1 s; None for
     none), ``violation_penalty`` (0.0), ``value_function`` (a value function V(x, t), t the time
-    since reset; rendering then draws its BRT slice).
+    since reset; rendering then draws its BRT slice), ``value_level`` (``"verified"``, the
+    default: the shipped network shifted to its scenario-verified level, V - delta, a small and
+    very conservative set; ``"learned"``: the learned V and its reach set {V <= 0}, which is
+    what the paper filters with).
 
     ## Version History
     * v0: initial version.
