@@ -229,6 +229,28 @@ def test_archive_checks_kind_and_both_checksums(tmp_path):
     assert nio.read_archive(old, "neural", "test file", require_header_digest=False)[0]["note"] == "abc"
 
 
+def test_rocket_report_error_analysis_and_slice_picture():
+    from hjgym.reach.neural.report import _error_analysis, slice_picture
+    from hjgym.reach.neural.verification import Scenarios
+
+    x = np.zeros((5, 6), np.float32)
+    x[:, 0] = [100.0, -80.0, 10.0, 30.0, 140.0]  # y
+    x[:, 1] = [40.0, 60.0, 90.0, 50.0, 20.0]  # z
+    x[:, 3], x[:, 4] = [30.0, 0.0, 3.0, 0.0, 0.0], [40.0, 50.0, 4.0, 0.0, 0.0]  # speeds 50, 50, 5, 0, 0
+    values = np.array([-3.0, -1.0, -2.0, 4.0, 5.0], np.float32)  # learned set: the first three
+    costs = np.array([2.0, 1.0, -1.0, -0.5, 3.0], np.float32)  # the first two fail, the fourth lands
+    e = _error_analysis(Scenarios(x, values, costs, "liveness", 0.0, 0.002, 0, 1.0, 0.0))
+    assert e["violations_in_learned_set"] == 2 and e["learned"] == 3
+    assert e["share_of_learned_set_failing"] == pytest.approx(2 / 3) and e["lowest_violating_value"] == -3.0
+    assert e["violating_median"] == pytest.approx({"speed": 50.0, "abs_y": 90.0, "z": 50.0})
+    assert e["correct_median"] == pytest.approx({"speed": 5.0, "abs_y": 10.0, "z": 90.0})
+    assert e["outside_learned_set_landing"] == pytest.approx(0.5)
+    picture = slice_picture({"y": [-5.0, 0.0, 5.0], "z": [10.0, 15.0],
+                             "V": [[-1.0, -1.0, 1.0], [1.0, -1.0, 1.0]],
+                             "rollout_cost": [[-1.0, 2.0, -1.0], [1.0, -1.0, 1.0]]})
+    assert picture.splitlines()[2:] == ["   15 |  + ", "   10 | +x."]  # top row first
+
+
 def test_max_violations_is_the_binomial_bound():
     from scipy.stats import binom
 

@@ -1,0 +1,286 @@
+"""The rocket's verification report: scenario verification of a trained rocket value function
+at several violation rates, the error analysis of its learned set, the paper's (y, z) slice, and
+``leaderboards/rocket/verification.{md,json}``; optionally the weights shipped with the package.
+
+    python -m hjgym.reach.neural.report VF.npz --samples 100000 \\
+        --command "hjgym train-value rocket ..." --machine "2-core Intel Xeon ..." \\
+        --previous old_verification.json --ship          # writes the leaderboard files too
+
+``VF.npz`` is a file saved by ``hjgym train-value rocket`` (`hjgym.reach.neural.io.save`). The
+scenarios are N states uniform in the domain at t = 0 (seed 0) rolled out with RK4 at dt = 0.002
+s (`sample_scenarios`); every epsilon is certified from the same rollouts (`certify`), and when N
+exceeds 50,000 also from its first 50,000 states alone (the seed-0 draw of N = 50,000 is that
+prefix), so a report at larger N stays comparable with one at N = 50,000. ``--ship`` writes the
+value function, with the epsilon = 1e-3 result as its ``verification`` record (the level that
+`shipped_value_function` applies), to ``hjgym/reach/neural/weights/rocket.npz``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main", "rocket_report"]
+
+EPSILONS = (1e-3, 1e-2, 5e-2)
+BETA = 1e-10
+DT = 0.002
+COMPARE_N = 50_000
+SLICE_Y = np.arange(-150.0, 150.0 + 1e-9, 5.0)
+SLICE_Z = np.arange(10.0, 150.0 + 1e-9, 5.0)
+
+
+def _subset(scenarios, n: int):
+    return dataclasses.replace(scenarios, states=scenarios.states[:n], values=scenarios.values[:n],
+                               costs=scenarios.costs[:n])
+
+
+def _error_analysis(scenarios) -> dict:
+    """Where the learned reach set {V <= 0} is wrong (liveness): the violating samples' median
+    speed, |y| and z against the correctly claimed ones', and how negative their values go."""
+    x, v, fails = scenarios.states, scenarios.values, scenarios.costs > 0.0
+    claimed = v <= 0.0
+    wrong, right = claimed & fails, claimed & ~fails
+
+    def med(mask):
+        if not np.any(mask):
+            return None
+        return {"speed": float(np.median(np.hypot(x[mask, 3], x[mask, 4]))),
+                "abs_y": float(np.median(np.abs(x[mask, 0]))), "z": float(np.median(x[mask, 1]))}
+
+    return {"violations_in_learned_set": int(wrong.sum()), "learned": int(claimed.sum()),
+            "share_of_learned_set_failing": float(wrong.sum() / max(int(claimed.sum()), 1)),
+            "violating_median": med(wrong), "correct_median": med(right),
+            "outside_learned_set_landing": float(np.mean(~fails[~claimed])) if np.any(~claimed) else None,
+            "lowest_violating_value": float(v[wrong].min()) if np.any(wrong) else None}
+
+
+def _slice(vf, dynamics) -> dict:
+    """V(., 0) and the rollout cost on the paper's slice theta = 0, velocities 0."""
+    from hjgym.reach.neural.verification import rollout_costs
+
+    yy, zz = np.meshgrid(SLICE_Y, SLICE_Z)  # (z, y)
+    x = np.zeros((yy.size, 6), np.float32)
+    x[:, 0], x[:, 1] = yy.ravel(), zz.ravel()
+    values = np.asarray(vf.with_level(0.0).value(x, 0.0)).reshape(yy.shape)
+    costs = rollout_costs(vf.with_level(0.0), dynamics, x, 0.0, DT, batch_size=x.shape[0]).reshape(yy.shape)
+    return {"y": SLICE_Y.tolist(), "z": SLICE_Z.tolist(), "V": np.round(values, 3).tolist(),
+            "rollout_cost": np.round(costs, 3).tolist()}
+
+
+def slice_picture(sl: dict) -> str:
+    """The slice as text: rows z from the top, columns y; see the legend line."""
+    v, c = np.asarray(sl["V"]), np.asarray(sl["rollout_cost"])
+    lines = [f" z \\ y {sl['y'][0]:g} ... {sl['y'][-1]:g}     + learned reach set, policy lands   "
+             "x learned reach set, policy fails",
+             "                        . outside the learned set, policy lands (conservative)   blank: outside, fails"]
+    for i in range(len(sl["z"]) - 1, -1, -1):
+        row = "".join(("+" if c[i, j] <= 0 else "x") if v[i, j] <= 0 else ("." if c[i, j] <= 0 else " ")
+                      for j in range(len(sl["y"])))
+        lines.append(f"  {sl['z'][i]:3.0f} | {row}")
+    return "\n".join(lines)
+
+
+def rocket_report(vf, n_samples: int, seed: int = 0) -> dict:
+    """Verification of a rocket value function (module docstring): a JSON-able dict."""
+    from hjgym.dynamics import Rocket6D
+    from hjgym.reach.neural.verification import certify, sample_scenarios
+
+    dynamics = Rocket6D()
+    scenarios = sample_scenarios(vf, dynamics, n_samples, dt=DT, seed=seed)
+    out = {"verification": [certify(scenarios, eps, BETA).to_dict() for eps in EPSILONS],
+           "errors": _error_analysis(scenarios), "scenario_wall_time_s": scenarios.wall_time_s,
+           "verification_command": (f"hjgym.reach.neural.verification.sample_scenarios(vf, Rocket6D(), {n_samples}, "
+                                    f"dt={DT}, seed={seed}) then certify(eps, beta={BETA:g})")}
+    if n_samples > COMPARE_N:
+        small = _subset(scenarios, COMPARE_N)
+        out[f"verification_n{COMPARE_N}"] = [certify(small, eps, BETA).to_dict() for eps in EPSILONS]
+    t0 = time.perf_counter()
+    out["slice"] = _slice(vf, dynamics)
+    out["slice_wall_time_s"] = time.perf_counter() - t0
+    return out
+
+
+def _table(rows) -> str:
+    head = ("| epsilon | beta | N | k | delta | violations in {V <= 0} | in {V <= delta} | verified fraction of the "
+            "domain | verified volume |\n|---|---|---|---|---|---|---|---|---|\n")
+    return head + "\n".join(
+        f"| {r['epsilon']:g} | {r['beta']:.0e} | {r['n_samples']:,} | {r['max_violations']} | {r['delta']:.2f} | "
+        f"{r['violations_at_zero']:,} | {r['violations_at_delta']} | {100 * r['verified_fraction']:.2f}% | "
+        f"{r['verified_volume']:.3g} |" for r in rows)
+
+
+def _comparison(previous: dict, record: dict) -> str:
+    """Previous shipped network against this one, both at N = 50,000 (seed 0)."""
+    new = record.get(f"verification_n{COMPARE_N}", record["verification"])
+    old = previous["verification"]
+    if old[0]["n_samples"] != new[0]["n_samples"]:
+        return ""
+    pt, nt = previous.get("training", {}), record["training"]
+    lines = ["| | previous network | this network |", "|---|---|---|",
+             f"| network, steps, wall time | {pt.get('network')}, {pt.get('steps')} steps, "
+             f"{pt.get('wall_time_s', 0):.0f} s | {nt['network']}, {nt['steps']} steps, {nt['wall_time_s']:.0f} s |",
+             f"| learned reach set {{V <= 0}} | {100 * old[0]['learned_fraction']:.2f}% | "
+             f"{100 * new[0]['learned_fraction']:.2f}% |",
+             f"| rollouts succeeding | {100 * old[0]['rollout_success_fraction']:.2f}% | "
+             f"{100 * new[0]['rollout_success_fraction']:.2f}% |",
+             f"| violations inside {{V <= 0}} | {old[0]['violations_at_zero']:,} | {new[0]['violations_at_zero']:,} |"]
+    for o, n in zip(old, new, strict=True):
+        lines.append(f"| epsilon = {o['epsilon']:g}: delta, verified share | {o['delta']:.2f}, "
+                     f"{100 * o['verified_fraction']:.2f}% | {n['delta']:.2f}, {100 * n['verified_fraction']:.2f}% |")
+    return "\n".join(lines)
+
+
+def markdown(record: dict, previous: dict | None = None) -> str:
+    t, c = record["training"], record["config"]
+    v = record["verification"]
+    e = record["errors"]
+    first = v[0]
+    ver_n = first["n_samples"]
+    wm, cm = e["violating_median"], e["correct_median"]
+    where = ("" if wm is None or cm is None else
+             f" (median speed {wm['speed']:.0f} m/s against {cm['speed']:.0f} for correctly claimed states, "
+             f"|y| {wm['abs_y']:.0f} m against {cm['abs_y']:.0f}, z {wm['z']:.0f} m against {cm['z']:.0f}; "
+             f"learned values down to {e['lowest_violating_value']:.1f})")
+    steps_after = c["steps"] - c["pretrain_steps"] - c["curriculum_steps"]
+    comparison = _comparison(previous, record) if previous else ""
+    parts = [
+        "# Rocket landing: the learned value function and its verification",
+        "",
+        "The paper's 6D rocket (liveness: reach the pad |y| < 20, 0 < z < 20 within T = 1 s; l(x) =\n"
+        "max(|y| - 20, z - 20, -z); box thrust |u_y|, |u_z| <= 250) has no grid solution: hjgym learns\n"
+        "V(x, t) with its own DeepReach implementation (`hjgym.reach.neural`) and verifies it by scenario\n"
+        "optimisation. The shipped network is `hjgym/reach/neural/weights/rocket.npz`\n"
+        "(`hjgym.reach.neural.shipped.shipped_value_function(\"rocket\")`); the raw numbers are in\n"
+        "[verification.json](verification.json). This file is written by\n"
+        "`python -m hjgym.reach.neural.report` (`hjgym/reach/neural/report.py`).",
+        "",
+        f"**Status: a small network, far from the paper's.** Its policy lands "
+        f"{100 * first['rollout_success_fraction']:.1f}% of uniformly drawn states and its learned\n"
+        f"reach set covers {100 * first['learned_fraction']:.1f}% of the domain, but "
+        f"{100 * e['share_of_learned_set_failing']:.1f}% of that set fails in rollouts, so the set verified at\n"
+        f"epsilon = 1e-3 is {100 * first['verified_fraction']:.2f}% of the domain. The issue stays open for a "
+        "full-size run (below).",
+        "",
+        "## Training",
+        "",
+        "| | |",
+        "|---|---|",
+        f"| command | `{record['command']}` (resumable: run again to continue) |",
+        f"| network | {t['network']}, SIREN w0 = {c['w0']:g}, {c['form']} boundary form V = l + (T - t) s NN, "
+        f"s = {c['value_scale']:.1f} (auto) |",
+        "| inputs | (2t/T - 1, y, z, sin theta, cos theta, y', z', theta') normalised by DeepReach's domain |",
+        "| loss | mean abs of min(D_t V + H(x, grad V), l - V), box-control Hamiltonian of `Rocket6D` |",
+        f"| schedule | {c['steps']} Adam steps (lr {c['learning_rate']:g}), batch {c['batch_size']:,}: "
+        f"{c['pretrain_steps']} at t = T, curriculum to t = 0 over {c['curriculum_steps']}, then {steps_after} at "
+        f"the full horizon; {100 * c['boundary_fraction']:.0f}% of each batch at t = T; backward matmuls "
+        f"{c.get('backward_precision', 'float32')} |",
+        f"| final loss | {t['final_loss']:.3f} (mean abs residual of the last batch, in l's units per second) |",
+        f"| wall time | {t['wall_time_s']:.0f} s ({t['wall_time_s'] / 60:.1f} min), "
+        f"{t['steps'] / t['wall_time_s']:.1f} steps/s |",
+        f"| machine | {record['machine']}; jax {t['jax']}, {t['backend']} backend |",
+        f"| fingerprint | `{record['fingerprint'][:16]}` (problem + config); checkpoint "
+        f"`hjgym/reach/neural/weights/checkpoints/rocket-{record['fingerprint'][:16]}.ckpt.npz` |",
+        "",
+    ]
+    if comparison:
+        parts += ["## Against the previously shipped network (N = 50,000, the same states)", "", comparison, ""]
+    parts += [
+        "## Verification (scenario optimisation)",
+        "",
+        f"N = {ver_n:,} states uniform in the domain (y in [-150, 150], z in [10, 150], theta in [-pi, pi],\n"
+        "y', z' in [-200, 200], theta' in [-10, 10]) at t = 0, each rolled out to T under the policy of\n"
+        f"grad V (the Hamiltonian's bang-bang box control) with RK4, dt = {first['dt']:g} s; a sample violates when "
+        "it\nlies in {V <= delta} but its rollout never enters the pad. k is the largest violation count\n"
+        "with P[Bin(N, epsilon) <= k] <= beta; delta is the largest level whose sublevel set holds at most\n"
+        "k violations. With confidence 1 - beta, the fraction of the domain that lies in {V <= delta} and\n"
+        "fails is at most epsilon.",
+        "",
+        _table(v),
+        "",
+    ]
+    if f"verification_n{COMPARE_N}" in record:
+        parts += [f"The same rollouts, first {COMPARE_N:,} states only (the seed-0 draw at N = {COMPARE_N:,}):", "",
+                  _table(record[f"verification_n{COMPARE_N}"]), ""]
+    parts += [
+        f"Learned reach set {{V <= 0}}: {100 * first['learned_fraction']:.2f}% of the domain; rollouts of the "
+        f"induced policy succeed\nfrom {100 * first['rollout_success_fraction']:.2f}% of the domain (a lower bound "
+        "on the true reach set's share). The shipped\nfile records the epsilon = 1e-3 level as its verified level: "
+        f"`shipped_value_function(\"rocket\")`\nis V - ({first['delta']:.2f}), so a filter built on it enforces the "
+        "verified set;\n`shipped_value_function(\"rocket\", verified=False)` gives the learned V. Scenario rollouts "
+        f"took\n{record['scenario_wall_time_s']:.0f} s.",
+        "",
+        f"The {e['violations_in_learned_set']:,} violating samples inside {{V <= 0}} "
+        f"({100 * e['violations_in_learned_set'] / ver_n:.1f}% of N) are the network's error:\n"
+        f"{100 * e['share_of_learned_set_failing']:.1f}% of the learned set fails{where}; "
+        f"{100 * (e['outside_learned_set_landing'] or 0):.0f}% of the states outside the learned set land "
+        "(conservative there). On the paper's slice (theta = 0, velocities 0):",
+        "",
+        "```",
+        slice_picture(record["slice"]),
+        "```",
+        "",
+        "## What a full run needs",
+        "",
+        "The same command with a larger network and more steps, e.g.\n"
+        "`hjgym train-value rocket --width 512 --batch 65536 --steps 20000 --pretrain-steps 2000\n"
+        "--curriculum-steps 15000 --lr 2e-5` (DeepReach's settings; a new fingerprint, so a fresh run).\n"
+        "On this CPU one such step would take about 6 s: about 33 h, in resumable sessions. On one GPU\n"
+        "of the size the paper used it is about 2 h; on an H100-class GPU, less. Verification at the\n"
+        "DeepReach verification paper's scale (N = 3 million, epsilon = 1e-3, beta = 1e-16) costs about\n"
+        "N x 500 network evaluations with gradients: about an hour on this CPU, minutes on a GPU.",
+        "",
+    ]
+    return "\n".join(parts)
+
+
+def main(argv=None) -> int:
+    from hjgym.reach.io import atomic_write_bytes
+    from hjgym.reach.neural import io as nio
+    from hjgym.reach.neural.presets import rocket
+    from hjgym.reach.neural.shipped import WEIGHTS_DIR
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("value_function", help="a rocket value function saved by hjgym train-value (.npz)")
+    ap.add_argument("--samples", type=int, default=COMPARE_N)
+    ap.add_argument("--command", required=True, help="the training command, for the record")
+    ap.add_argument("--machine", required=True, help="the training machine, for the record")
+    ap.add_argument("--previous", default=None, help="the previous verification.json, for a comparison")
+    ap.add_argument("--out-dir", default="leaderboards/rocket", help="where verification.{md,json} go")
+    ap.add_argument("--ship", action="store_true", help="also write hjgym/reach/neural/weights/rocket.npz")
+    args = ap.parse_args(argv)
+
+    vf = nio.load(args.value_function, rocket()).with_level(0.0)
+    meta = vf.metadata
+    if not meta.get("training", {}).get("finished"):
+        raise ValueError(f"{args.value_function} is from an unfinished run (training {meta.get('training')})")
+    record = {"problem": "rocket", "fingerprint": meta["fingerprint"], "training": meta["training"],
+              "config": meta["config"], "command": args.command, "machine": args.machine}
+    record.update(rocket_report(vf, args.samples))
+    previous = json.loads(Path(args.previous).read_text()) if args.previous else None
+    if previous is not None:
+        record["previous"] = {k: previous.get(k) for k in ("fingerprint", "training", "command", "verification")}
+    for r in record["verification"]:
+        print(f"epsilon {r['epsilon']:g}: delta {r['delta']:.3f}, verified {100 * r['verified_fraction']:.3f}%, "
+              f"learned {100 * r['learned_fraction']:.2f}%, success {100 * r['rollout_success_fraction']:.2f}%, "
+              f"violations at 0: {r['violations_at_zero']}")
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out / "verification.json", (json.dumps(record, indent=1) + "\n").encode())
+    atomic_write_bytes(out / "verification.md", markdown(record, previous).encode())
+    print(f"wrote {out / 'verification.md'} and {out / 'verification.json'}")
+    if args.ship:
+        shipped = vf.with_metadata(verification=record["verification"][0],
+                                   verification_other=record["verification"][1:])
+        nio.save(shipped, WEIGHTS_DIR / "rocket.npz", meta["fingerprint"])
+        print(f"wrote {WEIGHTS_DIR / 'rocket.npz'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
