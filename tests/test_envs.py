@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import hjgym
 from hjgym.envs import ENVIRONMENTS
 from hjgym.reach import ValueFunction
 from hjgym.wrappers import FilterableEnv, SafetyFilterWrapper
@@ -23,25 +22,6 @@ from hjgym.wrappers import FilterableEnv, SafetyFilterWrapper
 matplotlib.use("Agg")
 IDS = list(ENVIRONMENTS)
 DUBINS_IDS = ["hjgym/DubinsClutter-v0", "hjgym/DubinsClutterPhysics-v0"]
-
-
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    folder = tmp_path_factory.getbasetemp() / "hjgym-envs-cache"  # shared with test_envs_vector.py
-    folder.mkdir(exist_ok=True)
-    return folder
-
-
-@pytest.fixture(scope="module")
-def dubins_vf(cache):
-    return hjgym.value_function("dubins", grid_shape=(21, 51, 31), progress=False, directory=cache,
-                                out_of_domain="clamp")
-
-
-@pytest.fixture(scope="module")
-def blimp_vf(cache):
-    return hjgym.value_function("blimp", grid_shape=(21, 21, 11, 9), progress=False, directory=cache,
-                                out_of_domain="clamp")
 
 
 def small_vf(env_id, dubins_vf, blimp_vf):

@@ -10,26 +10,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import hjgym
 from hjgym.envs import ENVIRONMENTS
 from hjgym.problems import BLIMP_LAYOUT, DUBINS_LAYOUT
 from hjgym.wrappers import SafetyFilterWrapper
 
 IDS = list(ENVIRONMENTS)
 DUBINS_IDS = ["hjgym/DubinsClutter-v0", "hjgym/DubinsClutterPhysics-v0"]
-
-
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    folder = tmp_path_factory.getbasetemp() / "hjgym-envs-cache"  # shared with the other test_envs files
-    folder.mkdir(exist_ok=True)
-    return folder
-
-
-@pytest.fixture(scope="module")
-def dubins_vf(cache):
-    return hjgym.value_function("dubins", grid_shape=(21, 51, 31), progress=False, directory=cache,
-                                out_of_domain="clamp")
 
 
 def test_pymunk_clearance_matches_l_of_the_solver():
@@ -170,8 +156,8 @@ def test_rocket_value_function_is_the_shipped_network():
     assert gym.make("hjgym/RocketLanding-v0", value_function=marker).unwrapped.value_function() is marker
 
 
-def test_value_function_is_solved_lazily_through_the_cache(cache, monkeypatch, dubins_vf):
-    monkeypatch.setenv("HJGYM_CACHE_DIR", str(cache))
+def test_value_function_is_solved_lazily_through_the_cache(envs_cache, monkeypatch, dubins_vf):
+    monkeypatch.setenv("HJGYM_CACHE_DIR", str(envs_cache))
     env = gym.make("hjgym/DubinsClutter-v0", value_grid=(21, 51, 31), value_progress=False)
     env.reset(seed=0)
     env.step(np.zeros(1, np.float32))

@@ -19,14 +19,6 @@ CASES = [("hjgym/DubinsClutter-v0", {"horizon": 0.5}),
          ("hjgym/RocketLanding-v0", {"horizon": 0.1, "action_repeat": 20})]
 
 
-@pytest.fixture(scope="module")
-def dubins_vf(tmp_path_factory):
-    folder = tmp_path_factory.getbasetemp() / "hjgym-envs-cache"  # shared with test_envs.py
-    folder.mkdir(exist_ok=True)
-    return hjgym.value_function("dubins", grid_shape=(21, 51, 31), progress=False, directory=folder,
-                                out_of_domain="clamp")
-
-
 def assert_same_infos(a: dict, b: dict):
     assert sorted(a) == sorted(b)
     for key in a:
@@ -146,9 +138,9 @@ def test_vector_filter_wrapper_on_the_native_env(dubins_vf):
     _, _, _, _, infos = venv.step(actions)
     sf = infos["safety_filter"]
     assert sf["action"].shape == (n, 1) and sf["value"].shape == (n,)
+    single = SafetyFilterWrapper(gym.make("hjgym/DubinsClutter-v0", value_function=dubins_vf),
+                                 "smooth_blending", gamma=2.0)  # one wrapper (one compilation) for every row
     for i in range(n):
-        single = SafetyFilterWrapper(gym.make("hjgym/DubinsClutter-v0", value_function=dubins_vf),
-                                     "smooth_blending", gamma=2.0)
         single.reset(options={"state": states[i]})
         _, _, _, _, info = single.step(actions[i])
         np.testing.assert_allclose(sf["action"][i], info["safety_filter"]["action"], atol=1e-5)
