@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import textwrap
 
 import pytest
@@ -164,3 +165,12 @@ def test_sweeps_resume_from_a_parquet_store(tmp_path, monkeypatch):
     assert len(ResultStore(out, format="parquet").load()) == 2 and pq.read_table(out).num_rows == 2
     assert main(argv) == 0
     assert main(["evaluate", "dubins", "--nominal", "zero", "--episodes", "1", "--format", "parquet"]) == 2
+
+
+def test_without_pyarrow_the_error_says_what_to_install(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "pyarrow", None)  # as if it were not installed
+    monkeypatch.setitem(sys.modules, "pyarrow.parquet", None)
+    with pytest.raises(ImportError, match=r"hjgym\[parquet\]"):
+        ResultStore(tmp_path / "r.parquet").add(_rows())
+    assert not (tmp_path / "r.parquet").exists()
+    ResultStore(tmp_path / "r.jsonl").add(_rows())  # JSON lines need nothing more
