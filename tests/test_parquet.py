@@ -174,3 +174,10 @@ def test_without_pyarrow_the_error_says_what_to_install(tmp_path, monkeypatch):
         ResultStore(tmp_path / "r.parquet").add(_rows())
     assert not (tmp_path / "r.parquet").exists()
     ResultStore(tmp_path / "r.jsonl").add(_rows())  # JSON lines need nothing more
+
+
+def test_a_parquet_file_read_as_json_lines_is_reported(tmp_path):
+    ResultStore(tmp_path / "r.parquet").add(_rows())
+    (tmp_path / "r.jsonl").write_bytes((tmp_path / "r.parquet").read_bytes())  # the wrong suffix
+    with pytest.raises(ResultFileError, match="r.jsonl"):
+        ResultStore(tmp_path / "r.jsonl").load()

@@ -203,15 +203,21 @@ class ResultStore:
             from hjgym.metrics.parquet import read_records
 
             return read_records(self.path)[0], 0
+        from hjgym.metrics.parquet import ResultFileError
+
         records, bad = [], 0
-        with open(self.path, encoding="utf-8") as fh:
-            for line in fh:
-                if not line.strip():
-                    continue
-                try:
-                    records.append(json.loads(line))
-                except json.JSONDecodeError:
-                    bad += 1
+        try:
+            with open(self.path, encoding="utf-8") as fh:
+                for line in fh:
+                    if not line.strip():
+                        continue
+                    try:
+                        records.append(json.loads(line))
+                    except json.JSONDecodeError:
+                        bad += 1
+        except UnicodeDecodeError as exc:
+            raise ResultFileError(f"results file {self.path} is not UTF-8 text (damaged, or not JSON lines): {exc}") \
+                from None
         return records, bad
 
     def load(self) -> dict[str, Row]:
