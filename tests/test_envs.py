@@ -223,3 +223,38 @@ def test_rgb_array_is_a_real_picture(env_id, dubins_vf, blimp_vf):
     vf = small_vf(env_id, dubins_vf, blimp_vf) or RocketStandIn()
     shown = frame(value_function=vf)  # the BRT slice appears once a value function is at hand
     assert shown.shape == plain.shape and np.mean(np.any(shown != plain, axis=2)) > 0.01
+
+
+def test_dubins_render_draws_the_inflation_that_l_has():
+    """The dashed inflation is l(x) = 0 exactly: disks grown by the robot's radius, the box as a
+    rounded rectangle (its corners are quarter circles, as l's Euclidean distance has them) and
+    the walls moved in."""
+    from matplotlib.path import Path
+
+    from hjgym.envs.rendering import rounded_box
+    from hjgym.problems import DUBINS_LAYOUT as lay
+
+    env = gym.make("hjgym/DubinsClutter-v0", render_mode="rgb_array")
+    env.reset(seed=0)
+    env.render()
+    scene, target = env.unwrapped.core._scene, env.unwrapped.target_function
+    assert len(scene.inflation) == len(lay.circles) + len(lay.boxes) + 1
+    outlines = []
+    for patch in scene.inflation:
+        outline = patch.get_path().transformed(patch.get_patch_transform())
+        pts = np.concatenate([curve(np.linspace(0.0, 1.0, 9)) for curve, _ in outline.iter_bezier()])
+        l_values = np.asarray(target(jnp.asarray(np.column_stack([pts, np.zeros(len(pts))]), jnp.float32)))
+        assert np.max(np.abs(l_values)) < 1e-4, "a drawn inflation point off the zero level of l"
+        outlines.append(outline)
+    box, r = outlines[len(lay.circles)], lay.robot_radius
+    x1, y1 = lay.boxes[0][2:]
+    corner_out, corner_in = (x1 + 0.8 * r, y1 + 0.8 * r), (x1 + 0.6 * r, y1 + 0.6 * r)  # 1.13 r and 0.85 r away
+    assert float(target(jnp.array([*corner_out, 0.0]))) > 0 > float(target(jnp.array([*corner_in, 0.0])))
+    assert not box.contains_point(corner_out) and box.contains_point(corner_in), "square corners"
+    assert box.contains_point((x1 + 0.99 * r, 0.5 * (lay.boxes[0][1] + y1)))  # the flat side is r out
+    unit = Path(rounded_box((0, 0), (1, 2), 0.5, per_quarter=4))
+    assert unit.contains_point((-0.49, 1.0)) and not unit.contains_point((-0.4, -0.4))
+    with pytest.raises(ValueError, match="radius > 0; got -0.1"):
+        rounded_box((0, 0), (1, 1), -0.1)
+    with pytest.raises(ValueError, match=r"lo=\[2.0, 0.0\]"):
+        rounded_box((2, 0), (1, 1), 0.1)

@@ -63,7 +63,7 @@ class DubinsCore(Core):
 
     def render(self, state, path, time):
         if self._scene is None:
-            self._scene = DubinsScene(self.layout, self.target_function, "DubinsClutter-v0")
+            self._scene = DubinsScene(self.layout, "DubinsClutter-v0")
         return self._scene.frame(state, path, time, self.cached_value_function)
 
 
@@ -89,8 +89,9 @@ class DubinsClutterEnv(HJEnv):
     goal disk of radius 0.2 m at (1.0, 5.0). The world is a pymunk space: the obstacles and the
     walls are static pymunk shapes, and collisions and the robot's clearance come from pymunk
     queries. The robot is a disk of radius 0.17 m; the obstacle function l(x) that the value
-    function is solved from (``target_function``) is the same geometry inflated by that radius
-    (it agrees with pymunk's clearance except near box corners, where it is conservative).
+    function is solved from (``target_function``) is the same geometry inflated by that radius,
+    exactly (a box becomes a rounded rectangle), so it equals pymunk's clearance everywhere but
+    within the robot's radius of the arena's corners, where both are negative.
     The environment integrates the Dynamics object itself (RK4, zero-order hold over ``substeps``)
     and is a safety problem: filter it with ``hjgym.wrappers.SafetyFilterWrapper``.
 

@@ -130,7 +130,7 @@ class DubinsPhysicsCore(Core):
 
     def render(self, state, path, time):
         if self._scene is None:
-            self._scene = DubinsScene(self.layout, self.target_function, "DubinsClutterPhysics-v0")
+            self._scene = DubinsScene(self.layout, "DubinsClutterPhysics-v0")
         return self._scene.frame(state, path, time, self.cached_value_function)
 
 

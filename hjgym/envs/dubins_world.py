@@ -78,13 +78,18 @@ class DubinsWorld:
 class DubinsScene:
     """The arena seen from above: obstacles, their inflation l(x) = 0 (dashed), the goal, the
     robot with its heading, the path so far and, when a value function is at hand, the BRT slice
-    {V(x, y, phi) <= 0} at the robot's current heading."""
+    {V(x, y, phi) <= 0} at the robot's current heading.
 
-    def __init__(self, layout, target_function, title: str):
-        import jax
-        from matplotlib.patches import Circle, Rectangle
+    The inflation is drawn exactly, as l(x) has it (``layout.obstacle_function()``): each disk's
+    radius grows by the robot's, each box becomes a rounded rectangle (`rounded_box`: the box's
+    Euclidean distance equals the robot's radius, so its corners are quarter circles), and the
+    walls move in by the robot's radius. ``inflation`` holds these patches.
+    """
 
-        from hjgym.envs.rendering import GOAL_COLOR, OBSTACLE_COLOR, Scene
+    def __init__(self, layout, title: str):
+        from matplotlib.patches import Circle, Polygon, Rectangle
+
+        from hjgym.envs.rendering import GOAL_COLOR, OBSTACLE_COLOR, Scene, rounded_box
 
         lay = self.layout = layout
         self.scene = Scene(figsize=(3.2, 7.0))
@@ -95,10 +100,14 @@ class DubinsScene:
         for x0, y0, x1, y1 in lay.boxes:
             ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color=OBSTACLE_COLOR, zorder=2))
         ax.add_patch(Circle(lay.goal, lay.goal_radius, color=GOAL_COLOR, zorder=2))
-        gx, gy = np.meshgrid(np.linspace(0, lay.width, 101), np.linspace(0, lay.length, 281))
-        pts = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1).astype(np.float32)
-        l_values = np.asarray(jax.jit(jax.vmap(target_function))(pts)).reshape(gx.shape)
-        ax.contour(gx, gy, l_values, levels=[0.0], colors="0.3", linestyles="--", linewidths=0.8, zorder=2)
+        r = lay.robot_radius
+        dashed = dict(fill=False, ec="0.3", ls="--", lw=0.8, zorder=2)
+        self.inflation = [Circle((cx, cy), cr + r, **dashed) for cx, cy, cr in lay.circles]
+        self.inflation += [Polygon(rounded_box((x0, y0), (x1, y1), r), closed=True, **dashed)
+                           for x0, y0, x1, y1 in lay.boxes]
+        self.inflation.append(Rectangle((r, r), lay.width - 2 * r, lay.length - 2 * r, **dashed))  # the walls
+        for patch in self.inflation:
+            ax.add_patch(patch)
         nx, ny = 50, 140
         self.extent = (0.0, lay.width, 0.0, lay.length)
         cx = (np.arange(nx) + 0.5) * lay.width / nx

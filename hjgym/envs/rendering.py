@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["BRT_COLOR", "Scene", "Window", "values_on"]
+__all__ = ["BRT_COLOR", "Scene", "Window", "rounded_box", "values_on"]
 
 BRT_COLOR = (0.20, 0.45, 0.85, 0.35)  # the BRT slice {V <= 0}, translucent blue
 OBSTACLE_COLOR = "0.35"
@@ -23,6 +23,30 @@ def _require_matplotlib():
         import matplotlib  # noqa: F401
     except ImportError as exc:  # pragma: no cover - matplotlib is an optional dependency
         raise ImportError("rendering hjgym environments needs matplotlib: pip install 'hjgym[plot]'") from exc
+
+
+def rounded_box(lo, hi, radius: float, per_quarter: int = 32) -> np.ndarray:
+    """The boundary of the box [lo, hi] (2D) inflated by ``radius``: a rounded rectangle, whose
+    corners are quarter circles of ``radius`` about the box's corners -- the zero level of the
+    box's Euclidean distance minus ``radius`` (`hjgym.sets.Offset` of a `Rectangle`).
+
+    Returns the (4 * (per_quarter + 1), 2) vertices of a closed polygon, counter-clockwise; every
+    vertex lies on the rounded boundary, and a chord strays from it by at most
+    ``radius * (1 - cos(pi / (4 * per_quarter)))`` (5e-5 m for the Dubins robot's 0.17 m and 32).
+    """
+    (x0, y0), (x1, y1) = ((float(a), float(b)) for a, b in (np.asarray(v, np.float64).reshape(2) for v in (lo, hi)))
+    if not (x1 >= x0 and y1 >= y0):
+        raise ValueError(f"rounded_box needs lo <= hi; got lo={[x0, y0]}, hi={[x1, y1]}")
+    if not radius > 0:
+        raise ValueError(f"rounded_box needs a radius > 0; got {radius}")
+    if int(per_quarter) != per_quarter or per_quarter < 1:
+        raise ValueError(f"per_quarter must be a positive integer; got {per_quarter}")
+    corners = ((x1, y0), (x1, y1), (x0, y1), (x0, y0))  # the arcs run from -90, 0, 90 and 180 degrees
+    arcs = []
+    for k, (cx, cy) in enumerate(corners):
+        a = np.linspace(-0.5 * np.pi, 0.0, int(per_quarter) + 1) + k * 0.5 * np.pi
+        arcs.append(np.column_stack([cx + radius * np.cos(a), cy + radius * np.sin(a)]))
+    return np.concatenate(arcs)
 
 
 def values_on(vf, points: np.ndarray, t: float) -> np.ndarray:
