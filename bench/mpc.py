@@ -6,7 +6,11 @@ samples and looped over the horizon with the same integrator, the same costs and
 average. Before timing, both are fed the same perturbations and must return the same plan
 (to float32 round-off). A control step is one MPPI update of a warm-started plan from a state,
 with the first action back on the host: ``jax.block_until_ready`` for JAX (compiled beforehand).
-The shooting MPC of the Dubins car is timed too (the demo's budget is 2 ms a step).
+JAX is timed twice: with the rollouts' sin/cos as polynomials (``trig="polynomial"``, the default,
+`hjgym.baselines.polytrig`) and as XLA's own (``trig="xla"``); the time of drawing the noise alone
+is reported too. The shooting MPC of the Dubins car is timed as well (the demo's budget is 2 ms a
+step). The machine is shared: the load averages before and after are printed with the table, and
+the ratios (same process, interleaved) are the numbers to compare.
 
     python bench/mpc.py                 # blimp and rocket at (256, 20), (1024, 30), (4096, 50)
     python bench/mpc.py --quick         # the smallest size only
@@ -18,6 +22,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import math
+import os
 import platform
 import statistics
 import time
@@ -26,9 +31,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hjgym._math import sincos
 from hjgym.baselines import make_cost
 from hjgym.baselines.factory import MPPI_PRESETS, SHOOTING_PRESETS
-from hjgym.baselines.mppi import MPPIConfig, mppi_step, mppi_update
+from hjgym.baselines.mppi import MPPIConfig, mppi_step, mppi_update, sample_noise
 from hjgym.baselines.shooting import ShootingConfig, shooting_update
 from hjgym.dynamics import Blimp4D, Dubins3D, Rocket6D
 
@@ -123,10 +129,14 @@ def bench_case(name: str, samples: int, horizon: int, repeats: int) -> dict:
 
     key = jax.random.key(0)
     jplan = jnp.asarray(plan)
-    jax.block_until_ready(mppi_update(dyn, cost, config, dt, x0, jplan, key))  # compile
+    xla = config.replace(trig="xla")
+    for c in (config, xla):
+        jax.block_until_ready(mppi_update(dyn, cost, c, dt, x0, jplan, key))  # compile
+    noise = jax.jit(lambda k: sample_noise(dyn.control_set, config, (horizon, m), k))
+    jax.block_until_ready(noise(key))
 
-    def jax_step():
-        new, _ = mppi_update(dyn, cost, config, dt, x0, jplan, key)
+    def jax_step(c=config):
+        new, _ = mppi_update(dyn, cost, c, dt, x0, jplan, key)
         return np.asarray(new[0])
 
     def numpy_step():
@@ -134,10 +144,17 @@ def bench_case(name: str, samples: int, horizon: int, repeats: int) -> dict:
         e[0] = 0.0
         return numpy_mppi(case["f"], case["stage"], lo, hi, config, dt, x0, plan, e)[0]
 
-    jax_ms = _median_ms(jax_step, repeats)
-    numpy_ms = _median_ms(numpy_step, max(3, repeats // 4) if samples * horizon > 100_000 else repeats)
+    np_repeats = max(3, repeats // 4) if samples * horizon > 100_000 else repeats
+    jax_ms, xla_ms, numpy_ms = [], [], []
+    for _ in range(3):  # interleaved rounds, so that a change of load hits all three alike
+        jax_ms.append(_median_ms(jax_step, repeats))
+        xla_ms.append(_median_ms(lambda: jax_step(xla), repeats))
+        numpy_ms.append(_median_ms(numpy_step, np_repeats))
+    jax_ms, xla_ms, numpy_ms = (statistics.median(v) for v in (jax_ms, xla_ms, numpy_ms))
+    noise_ms = _median_ms(lambda: jax.block_until_ready(noise(key)), repeats)
     return {"system": name, "samples": samples, "horizon": horizon, "integrator": config.integrator,
-            "jax_ms": jax_ms, "numpy_ms": numpy_ms, "ratio": numpy_ms / jax_ms, "max_rel_diff": agree}
+            "jax_ms": jax_ms, "xla_trig_ms": xla_ms, "noise_ms": noise_ms, "numpy_ms": numpy_ms,
+            "ratio": numpy_ms / jax_ms, "trig_ratio": xla_ms / jax_ms, "max_rel_diff": agree}
 
 
 def bench_shooting(repeats: int) -> dict:
@@ -162,9 +179,12 @@ def bench_trig(repeats: int, k: int = 4096) -> dict:
     f = jax.jit(lambda v: jnp.cos(v) + jnp.sin(v))
     xj = jnp.asarray(x)
     jax.block_until_ready(f(xj))
+    g = jax.jit(lambda v: sum(sincos(v)))
+    jax.block_until_ready(g(xj))
     jax_us = 1e3 * _median_ms(lambda: jax.block_until_ready(f(xj)), repeats * 10)
+    poly_us = 1e3 * _median_ms(lambda: jax.block_until_ready(g(xj)), repeats * 10)
     numpy_us = 1e3 * _median_ms(lambda: np.cos(x) + np.sin(x), repeats * 10)
-    return {"k": k, "jax_us": jax_us, "numpy_us": numpy_us}
+    return {"k": k, "jax_us": jax_us, "poly_us": poly_us, "numpy_us": numpy_us}
 
 
 def _cpu() -> str:
@@ -177,9 +197,8 @@ def _cpu() -> str:
     return platform.processor()
 
 
-def report(rows, shooting, trig, args) -> str:
+def report(rows, shooting, trig, args, loads) -> str:
     import importlib.metadata as md
-    import os
 
     versions = ", ".join(f"{p} {md.version(p)}" for p in ("jax", "numpy", "equinox"))
     lines = [
@@ -187,25 +206,32 @@ def report(rows, shooting, trig, args) -> str:
         "",
         f"Command: `python bench/mpc.py{' --quick' if args.quick else ''} --repeats {args.repeats}`; "
         f"{datetime.date.today().isoformat()}; CPU: {_cpu()}, {os.cpu_count()} cores (shared); "
-        f"JAX backend {jax.default_backend()}; {versions}; Python {platform.python_version()}.",
+        f"JAX backend {jax.default_backend()}; {versions}; Python {platform.python_version()}; "
+        f"load average (1 min) {loads[0]:.1f} before, {loads[1]:.1f} after.",
         "",
         "One control step = one MPPI update of a warm-started plan (samples x horizon rollouts, softmin "
-        "average) with the first action on the host; median of repeated calls after compilation. "
-        "`max rel diff`: the largest difference of the two plans given the same perturbations, "
+        "average) with the first action on the host; per column the median of three interleaved rounds "
+        "of medians of repeated calls after compilation. JAX: the default, rollouts with polynomial "
+        "sin/cos (`hjgym.baselines.polytrig`); JAX, XLA trig: `MPPIConfig(trig=\"xla\")`; noise: "
+        "drawing the perturbations alone (threefry, part of the JAX step). `max rel diff`: the largest "
+        "difference between the default JAX plan and the NumPy one given the same perturbations, "
         "relative to the control range.",
         "",
-        "| system | samples | horizon | integrator | JAX ms/step | NumPy ms/step | NumPy / JAX | max rel diff |",
-        "|---|---:|---:|---|---:|---:|---:|---:|",
+        "| system | samples | horizon | integrator | JAX ms/step | JAX, XLA trig | of which noise | NumPy ms/step "
+        "| NumPy / JAX | XLA trig / JAX | max rel diff |",
+        "|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(f"| {r['system']} | {r['samples']} | {r['horizon']} | {r['integrator']} | {r['jax_ms']:.2f} | "
-                     f"{r['numpy_ms']:.2f} | {r['ratio']:.1f}x | {r['max_rel_diff']:.1e} |")
+                     f"{r['xla_trig_ms']:.2f} | {r['noise_ms']:.2f} | {r['numpy_ms']:.2f} | {r['ratio']:.1f}x | "
+                     f"{r['trig_ratio']:.1f}x | {r['max_rel_diff']:.1e} |")
     lines += ["", f"Shooting MPC (Dubins preset: horizon {shooting['horizon']}, {shooting['iterations']} "
               f"gradient iterations, {shooting['candidates']} candidates): {shooting['ms']:.2f} ms per control step.",
               "",
               f"For scale: cos + sin of {trig['k']} float32 numbers take {trig['jax_us']:.1f} us in XLA (one jitted "
-              f"call, dispatch included) and {trig['numpy_us']:.1f} us in NumPy; each RK4 step of the blimp evaluates "
-              "them four times per sample.", ""]
+              f"call, dispatch included), {trig['poly_us']:.1f} us as `hjgym._math.sincos` and "
+              f"{trig['numpy_us']:.1f} us in NumPy; each RK4 step of the blimp evaluates them four times per sample.",
+              ""]
     return "\n".join(lines)
 
 
@@ -217,20 +243,25 @@ def main(argv=None) -> int:
     parser.add_argument("--write", metavar="FILE", default=None, help="write the markdown table to FILE")
     args = parser.parse_args(argv)
     sizes = SIZES[:1] if args.quick else SIZES
+    loads = [os.getloadavg()[0]]
     rows = []
     for name in args.systems:
         for samples, horizon in sizes:
             r = bench_case(name, samples, horizon, args.repeats)
             rows.append(r)
-            print(f"{name:7s} K={samples:5d} H={horizon:3d}: JAX {r['jax_ms']:8.2f} ms  NumPy {r['numpy_ms']:8.2f} ms"
-                  f"  ratio {r['ratio']:6.1f}x  (plans agree to {r['max_rel_diff']:.1e})", flush=True)
+            print(f"{name:7s} K={samples:5d} H={horizon:3d}: JAX {r['jax_ms']:8.2f} ms "
+                  f"(XLA trig {r['xla_trig_ms']:8.2f}, noise {r['noise_ms']:6.2f})  "
+                  f"NumPy {r['numpy_ms']:8.2f} ms  ratio {r['ratio']:6.1f}x  "
+                  f"(plans agree to {r['max_rel_diff']:.1e})", flush=True)
             if not r["max_rel_diff"] < 1e-3:
                 raise SystemExit(f"{name}: JAX and NumPy plans differ by {r['max_rel_diff']:.2e} of the range")
     shooting = bench_shooting(max(args.repeats, 50))
     print(f"shooting MPC (Dubins preset): {shooting['ms']:.2f} ms per control step")
     trig = bench_trig(args.repeats)
-    print(f"cos + sin of {trig['k']} float32: XLA {trig['jax_us']:.1f} us, NumPy {trig['numpy_us']:.1f} us")
-    text = report(rows, shooting, trig, args)
+    print(f"cos + sin of {trig['k']} float32: XLA {trig['jax_us']:.1f} us, polynomial {trig['poly_us']:.1f} us, "
+          f"NumPy {trig['numpy_us']:.1f} us")
+    loads.append(os.getloadavg()[0])
+    text = report(rows, shooting, trig, args, loads)
     print()
     print(text)
     if args.write:

@@ -21,6 +21,7 @@ from hjgym.baselines import (
     reset_controller,
 )
 from hjgym.baselines.mppi import MPPIConfig, mppi_update
+from hjgym.baselines.polytrig import PolynomialTrigDynamics, polynomial_trig
 from hjgym.baselines.rollout import make_integrator, rollout_cost, shift_plan
 from hjgym.baselines.shooting import ShootingConfig
 from hjgym.envs import ENVIRONMENTS
@@ -119,10 +120,84 @@ def test_configs_validate():
         MPPIConfig(temperature=0.0)
     with pytest.raises(ValueError, match="euler"):
         MPPIConfig(integrator="leapfrog")
+    with pytest.raises(ValueError, match="'fast'"):
+        MPPIConfig(trig="fast")
     with pytest.raises(ValueError, match="decay"):
         ShootingConfig(decay=1.5)
     with pytest.raises(ValueError, match="whole multiple"):
         MPPI(hjgym.dynamics.Blimp4D(), make_cost("blimp_goal"), MPPIConfig(dt=0.07), control_dt=0.05)
+
+
+# ---- polynomial sin/cos in the rollouts --------------------------------------------------------
+SYSTEMS = [hjgym.dynamics.Blimp4D(), hjgym.dynamics.Rocket6D(), hjgym.dynamics.Dubins3D()]
+
+
+@pytest.mark.parametrize("dyn", SYSTEMS, ids=lambda d: type(d).__name__)
+def test_polynomial_trig_is_the_same_model_without_xla_sin_cos(dyn):
+    import jax
+
+    rng = np.random.default_rng(0)
+    n, m = dyn.state_dim, dyn.control_dim
+    xs = rng.uniform(-60, 60, (256, n)).astype(np.float32)  # angles far outside [-pi, pi] too
+    us = np.asarray(dyn.control_set.project(jnp.asarray(rng.uniform(-300, 300, (256, m)), jnp.float32)))
+    fast = PolynomialTrigDynamics(dyn)
+    want = jax.vmap(dyn)(xs, us)
+    got = jax.jit(jax.vmap(fast))(xs, us)
+    scale = 1.0 + np.abs(np.asarray(want)) + np.max(np.abs(us))  # float32 round-off of the largest term
+    assert np.max(np.abs(np.asarray(got) - np.asarray(want)) / scale) < 1e-6
+    # the transformed call really has no sin/cos left, and the original has some
+    assert {"sin", "cos"} <= set(_primitives(jax.make_jaxpr(dyn)(xs[0], us[0]).jaxpr))
+    assert not {"sin", "cos"} & set(_primitives(jax.make_jaxpr(fast)(xs[0], us[0]).jaxpr))
+    # it differentiates like the model (the rollouts of the shooting MPC need gradients)
+    g_want = jax.grad(lambda x: jnp.sum(dyn(x, us[1]) ** 2))(jnp.asarray(xs[1]))
+    g_got = jax.grad(lambda x: jnp.sum(fast(x, us[1]) ** 2))(jnp.asarray(xs[1]))
+    np.testing.assert_allclose(np.asarray(g_got), np.asarray(g_want), rtol=1e-4, atol=1e-3)
+    assert fast.control_set is dyn.control_set
+
+
+def test_polynomial_trig_shares_one_reduction_and_inlines_jit():
+    import jax
+
+    f = polynomial_trig(lambda a, b: jax.jit(lambda t: jnp.sin(t) * jnp.cos(t))(a) + jnp.cos(b))
+    a, b = jnp.float32(0.3), jnp.linspace(-10, 10, 7, dtype=jnp.float32)
+    np.testing.assert_allclose(np.asarray(f(a, b)), np.sin(0.3) * np.cos(0.3) + np.cos(np.asarray(b)), atol=1e-6)
+    assert _primitives(jax.make_jaxpr(f)(a, b).jaxpr).count("round") == 2  # one range reduction per argument
+
+
+def _primitives(jaxpr) -> list[str]:
+    """The names of all primitives of ``jaxpr``, nested ones included."""
+    from jax.extend import core as jcore
+
+    names = []
+    for eqn in jaxpr.eqns:
+        names.append(eqn.primitive.name)
+        for value in eqn.params.values():
+            inner = getattr(value, "jaxpr", value)
+            if isinstance(inner, jcore.Jaxpr):
+                names += _primitives(inner)
+    return names
+
+
+@pytest.mark.parametrize("case", ["blimp", "dubins", "rocket"])
+def test_mppi_with_polynomial_trig_gives_the_same_plan(case):
+    import jax
+
+    dyn, cost, x0, dt = {
+        "blimp": (hjgym.dynamics.Blimp4D(), make_cost("blimp_goal"), [2.0, 2.0, 2.0, -2.0], 0.05),
+        "dubins": (hjgym.dynamics.Dubins3D(), make_cost("dubins_goal"), [1.0, 1.0, 1.6], 0.1),
+        "rocket": (hjgym.dynamics.Rocket6D(), make_cost("rocket_landing"), [-70.0, 80.0, 0.3, 0.0, 0.0, 0.0], 0.01),
+    }[case]
+    x0 = jnp.asarray(x0, jnp.float32)
+    # a temperature of the order of the sample costs' spread, so that many samples carry weight
+    config = MPPIConfig(samples=256, horizon=25, temperature=5.0, trig="xla")
+    plan = jnp.zeros((25, dyn.control_dim))
+    key = jax.random.key(3)
+    want, info_want = mppi_update(dyn, cost, config, dt, x0, plan, key)
+    got, info_got = mppi_update(dyn, cost, config.replace(trig="polynomial"), dt, x0, plan, key)
+    half = np.asarray(dyn.control_set.hi)
+    assert np.max(np.abs(np.asarray(got) - np.asarray(want)) / half) < 1e-4
+    assert float(info_got.cost_min) == pytest.approx(float(info_want.cost_min), rel=1e-5)
+    assert float(info_got.plan_cost) < float(rollout_cost(dyn, cost, make_integrator("rk4", dt), x0, plan)) + 1e-3
 
 
 # ---- MPPI ------------------------------------------------------------------------------------

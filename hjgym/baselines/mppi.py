@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hjgym.baselines.polytrig import PolynomialTrigDynamics
 from hjgym.baselines.rollout import (
     control_centre,
     control_half_range,
@@ -34,9 +35,10 @@ from hjgym.baselines.rollout import (
     shift_plan,
 )
 
-__all__ = ["MPPI", "MPPI_MODES", "MPPIConfig", "MPPIInfo", "mppi_step", "mppi_update", "sample_noise"]
+__all__ = ["MPPI", "MPPI_MODES", "TRIG_MODES", "MPPIConfig", "MPPIInfo", "mppi_step", "mppi_update", "sample_noise"]
 
 MPPI_MODES = ("mppi", "best")
+TRIG_MODES = ("polynomial", "xla")
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,9 @@ class MPPIConfig:
     of the control set's half range (a number, or one per control component). temperature: the
     MPPI lambda, in units of the cost. mode: ``"mppi"`` or ``"best"``. iterations: updates per
     control step. integrator: ``"euler"`` or ``"rk4"``, with ``substeps`` per planning step.
+    trig: how the rollouts evaluate the model's float32 sin/cos: ``"polynomial"``
+    (`hjgym.baselines.polytrig`, vectorised, within 2e-7; about 3x faster blimp updates on a CPU,
+    see bench/RESULTS.md) or ``"xla"`` (``jnp.sin``/``jnp.cos`` as the model wrote them).
     seed: of the noise stream.
     """
 
@@ -60,6 +65,7 @@ class MPPIConfig:
     iterations: int = 1
     integrator: str = "rk4"
     substeps: int = 1
+    trig: str = "polynomial"
     seed: int = 0
 
     def __post_init__(self):
@@ -79,6 +85,8 @@ class MPPIConfig:
         if not self.temperature > 0:
             raise ValueError(f"temperature must be > 0; got {self.temperature}")
         make_integrator(self.integrator, 1.0, self.substeps)  # validates the name
+        if self.trig not in TRIG_MODES:
+            raise ValueError(f"unknown trig {self.trig!r}; expected one of {TRIG_MODES}")
 
     def replace(self, **changes) -> MPPIConfig:
         return replace(self, **changes)
@@ -103,8 +111,9 @@ def mppi_step(dynamics, cost, config: MPPIConfig, dt: float, x0, plan, eps):
     """
     step = make_integrator(config.integrator, dt, config.substeps)
     cset = dynamics.control_set
+    model = PolynomialTrigDynamics(dynamics) if config.trig == "polynomial" else dynamics
     controls = cset.project(plan[None] + eps)
-    costs = rollout_costs(dynamics, cost, step, x0, controls)
+    costs = rollout_costs(model, cost, step, x0, controls)
     costs = jnp.where(jnp.isfinite(costs), costs, jnp.inf)
     if config.mode == "best":
         new = controls[jnp.argmin(costs)]
@@ -112,7 +121,7 @@ def mppi_step(dynamics, cost, config: MPPIConfig, dt: float, x0, plan, eps):
         weights = jax.nn.softmax(-(costs - jnp.min(costs)) / config.temperature)
         new = jnp.tensordot(weights, controls, axes=1)
     info = MPPIInfo(jnp.min(costs), jnp.mean(jnp.where(jnp.isfinite(costs), costs, 0.0)),
-                    rollout_cost(dynamics, cost, step, x0, new))
+                    rollout_cost(model, cost, step, x0, new))
     return new, info
 
 
