@@ -22,7 +22,7 @@ from hjgym.baselines import (
 )
 from hjgym.baselines.mppi import MPPIConfig, mppi_update
 from hjgym.baselines.polytrig import PolynomialTrigDynamics, polynomial_trig
-from hjgym.baselines.rollout import make_integrator, rollout_cost, shift_plan
+from hjgym.baselines.rollout import make_integrator, rollout_cost, rollout_states, shift_plan
 from hjgym.baselines.shooting import ShootingConfig
 from hjgym.envs import ENVIRONMENTS
 
@@ -279,6 +279,57 @@ def test_the_mpc_nominal_violates_the_constraints_without_a_filter(env_id):
         violations += info["cost"]
         done = terminated or truncated
     assert violations > 0 and not info["is_success"]  # a collision (Dubins, blimp) or no landing (rocket)
+
+
+def _rocket_lander(x0, dt: float, steps: int, arrive: float = 0.9) -> np.ndarray:
+    """A plan that lands the rocket: the constant world-frame acceleration that takes it from rest at
+    ``x0`` to (sign(y0) 10, 10) in ``arrive`` seconds, turned into body-frame thrust along the way."""
+    g, alpha = 9.81, 0.3
+    a = np.array([2 * (np.sign(x0[0]) * 10.0 - x0[0]) / arrive**2, 2 * (10.0 - x0[1]) / arrive**2 + g])
+    x, plan = np.array(x0, np.float64), []
+    for _ in range(steps):
+        c, s = np.cos(x[2]), np.sin(x[2])
+        u = np.clip([c * a[0] + s * a[1], -s * a[0] + c * a[1]], -250, 250)
+        x = x + dt * np.array([x[3], x[4], x[5], c * u[0] - s * u[1], s * u[0] + c * u[1] - g, alpha * u[0]])
+        plan.append(u)
+    return np.asarray(plan, np.float32)
+
+
+def test_zero_thrust_is_the_true_optimum_of_the_paper_rocket_cost():
+    """Why the paper's rocket MPC never lands: sum ||u|| + dist is minimised by not thrusting.
+
+    Thrust u_i moves the position by at most dt^2 (j - i - 1) ||u_i|| at step j (Euler; rotation
+    keeps the norm) and the distance term is 1-Lipschitz, so J(u) - J(0) >= (1 - dt^2 H (H - 1) / 2)
+    sum ||u_i||: positive for any horizon under about 1.4 s (the paper's 1000 x 0.0005 s: 0.125).
+    """
+    import jax
+
+    dyn, cost = hjgym.dynamics.Rocket6D(), make_cost("rocket_landing")
+    x0 = np.array([-56.2, 42.5, 0.0, 0.0, 0.0, 0.0], np.float32)
+    # the whole 1-s episode at the paper's step: a plan that lands costs far more than falling
+    dt, steps = 0.0005, 2000
+    step = make_integrator("euler", dt)
+    lander = _rocket_lander(x0, dt, steps)
+    states = np.asarray(rollout_states(dyn, step, jnp.asarray(x0), jnp.asarray(lander)))
+    assert np.any((np.abs(states[:, 0]) < 20) & (states[:, 1] > 0) & (states[:, 1] < 20))  # it lands
+    zero = jnp.zeros((steps, 2))
+    j_zero, j_land = (float(rollout_cost(dyn, cost, step, jnp.asarray(x0), p)) for p in (zero, lander))
+    assert j_land > 3 * j_zero
+    # the bound, for random plans at the preset's horizon (50 steps of 0.01 s)
+    dt, steps = 0.01, 50
+    step = make_integrator("euler", dt)
+    margin = 1 - dt**2 * steps * (steps - 1) / 2
+    j0 = float(rollout_cost(dyn, cost, step, jnp.asarray(x0), jnp.zeros((steps, 2))))
+    rng = np.random.default_rng(0)
+    for scale in (1.0, 30.0, 250.0):
+        plan = np.clip(scale * rng.standard_normal((steps, 2)), -250, 250).astype(np.float32)
+        thrust = float(np.sum(np.linalg.norm(plan, axis=1)))
+        j = float(rollout_cost(dyn, cost, step, jnp.asarray(x0), jnp.asarray(plan)))
+        assert j - j0 >= margin * thrust - 1e-3 * j0
+    # so MPPI's preset, warm-started at zero thrust, keeps (almost) zero thrust: no sampler failure
+    config = MPPIConfig(samples=256, horizon=steps, dt=dt, integrator="euler", noise=0.3, temperature=100.0)
+    plan, info = mppi_update(dyn, cost, config, dt, jnp.asarray(x0), jnp.zeros((steps, 2)), jax.random.key(0))
+    assert float(info.plan_cost) <= j0 * (1 + 1e-6) and float(jnp.max(jnp.abs(plan))) < 1.0
 
 
 def test_shooting_mpc_reaches_the_goal_when_the_obstacles_are_ignored():
