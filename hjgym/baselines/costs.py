@@ -6,7 +6,8 @@ The presets are the paper's nominal objectives. None of them knows about obstacl
 liveness deadline, on purpose: the nominal controller ignores them, so the filter has work to do.
 
 * ``rocket_landing`` -- the paper's MPC cost for the rocket (eq. ``mpc_cost_liveness``):
-  ||(u_y, u_z)|| + sqrt((|y| - 20)^2 + (|z| - 20)^2) per step.
+  ||(u_y, u_z)|| + sqrt((|y| - 20)^2 + (|z| - 20)^2) per step. Its optimum over the MPC's
+  horizon is zero thrust (see `RocketLandingCost`), so this nominal never lands by itself.
 * ``blimp_goal`` -- the distance from (x, y, z) to the blimp's goal (7, 7, 3) (section V).
 * ``dubins_goal`` -- the distance from (x, y) to the Turtlebot's goal (1, 5) (section VI), with a
   terminal weight and a small turn-rate penalty for a smooth plan.
@@ -39,7 +40,20 @@ class Cost(eqx.Module):
 
 class RocketLandingCost(Cost):
     """The paper's rocket MPC cost (eq. ``mpc_cost_liveness``), per step:
-    ``control_weight * ||u|| + distance_weight * sqrt((|y| - pad_y)^2 + (|z| - pad_z)^2)``."""
+    ``control_weight * ||u|| + distance_weight * sqrt((|y| - pad_y)^2 + (|z| - pad_z)^2)``.
+
+    With the paper's weights (1, 1) its minimum over any horizon shorter than about 1.4 s is the
+    zero-thrust plan, from every state: thrust u_i moves the position at a later step j by at most
+    dt^2 (j - i - 1) ||u_i|| (Euler; rotating the thrust keeps its norm) and the distance term is
+    1-Lipschitz, so ``J(u) - J(0) >= (1 - dt^2 H (H - 1) / 2) sum ||u_i||`` -- positive for the
+    paper's 1000 steps of 0.0005 s (0.125) and for the preset's 50 of 0.01 s (0.12). A plan that
+    lands from (-56.2, 42.5) at rest within the 1-s episode costs 3.8x the free fall over that
+    second (``tests/test_baselines.py``). So the MPC nominal commands (numerically) no thrust and
+    never lands: the paper's own observation that "such a nominal controller is insufficient to
+    assure the liveness of our system" -- the liveness filter has to do the landing. Lowering
+    ``control_weight`` (0.05, 0.01) makes MPPI thrust (|u| about 60-90) but still does not land
+    within 1 s from three sampled starts: the 0.5-s horizon and the pad-corner distance stay myopic.
+    """
 
     pad: jnp.ndarray = eqx.field(default=(20.0, 20.0), converter=_f32)
     control_weight: jnp.ndarray = eqx.field(default=1.0, converter=_f32)

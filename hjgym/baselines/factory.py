@@ -32,7 +32,8 @@ MPPI_PRESETS: dict[str, dict] = {
                                "temperature": 0.5},
     "hjgym/Blimp-v0": {"cost": "blimp_goal", "samples": 256, "horizon": 20, "noise": 0.3, "temperature": 0.5},
     # the paper's rocket MPC: Euler, its cost (eq. mpc_cost_liveness), 0.5 s ahead (paper: 1000 steps
-    # of 0.0005 s), re-planned every 0.01 s
+    # of 0.0005 s), re-planned every 0.01 s. It plans zero thrust, which is that cost's exact optimum
+    # (see RocketLandingCost), not a sampler failure: the rocket never lands without a filter.
     "hjgym/RocketLanding-v0": {"cost": "rocket_landing", "samples": 256, "horizon": 50, "dt": 0.01,
                                "integrator": "euler", "noise": 0.3, "temperature": 100.0},
 }
