@@ -123,7 +123,7 @@ def sample_inputs(grid, n: int, rng):
 def smooth_blending_qps(flt, xs, us):
     """(u_nom, a, c, V) of each smooth-blending projection, a . u <= c (safety, as _ValueFilter.project)."""
     def one(x, u):
-        value, _, alpha, beta = flt.linearise(x, jnp.zeros(()))
+        value, _, alpha, beta, _ = flt.linearise(x, jnp.zeros(()))
         return -beta, alpha + flt.gamma * (value - flt.epsilon), value
 
     a, c, v = jax.jit(jax.vmap(one))(xs, us)

@@ -11,6 +11,7 @@ Two kinds of objects live here, all immutable JAX pytrees (equinox modules):
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -70,6 +71,11 @@ class InputSet(eqx.Module):
     def contains(self, u, atol: float = 1e-6) -> jnp.ndarray:
         raise NotImplementedError
 
+    def extreme_points(self) -> jnp.ndarray:
+        """A fixed set of extreme actions, shape ``(k, dim)``: the candidates of a bang-bang
+        choice (the sampled-data reachability controller of `hjgym.filters` compares them)."""
+        raise NotImplementedError
+
     def project(self, u) -> jnp.ndarray:
         """The Euclidean projection of ``u`` onto the set."""
         raise NotImplementedError
@@ -116,6 +122,11 @@ class Box(InputSet):
     def project(self, u):
         return jnp.clip(u, self.lo, self.hi)
 
+    def extreme_points(self):
+        """The 2^dim vertices."""
+        corners = np.array(list(itertools.product((0.0, 1.0), repeat=self.dim)), np.float32)
+        return self.lo + corners * (self.hi - self.lo)
+
 
 class Ball(InputSet):
     """The Euclidean ball ``{u : ||u - center|| <= radius}``."""
@@ -157,6 +168,15 @@ class Ball(InputSet):
         norm = jnp.linalg.norm(offset, axis=-1, keepdims=True)
         scale = jnp.where(norm > self.radius, self.radius / jnp.where(norm > 0, norm, 1.0), 1.0)
         return self.center + offset * scale
+
+    def extreme_points(self):
+        """The 2 dim boundary points on the axes and, for dim <= 3, the 2^dim on the diagonals."""
+        eye = np.eye(self.dim, dtype=np.float32)
+        dirs = [eye, -eye]
+        if self.dim <= 3:
+            dirs.append(np.array(list(itertools.product((-1.0, 1.0), repeat=self.dim)), np.float32)
+                        / np.sqrt(self.dim))
+        return self.center + self.radius * np.concatenate(dirs)
 
 
 # --------------------------------------------------------------------------------------------

@@ -200,6 +200,11 @@ def test_smooth_blending_gamma_zero_keeps_value_nondecreasing(converged_disk):
 # ---- closed loop: safety -----------------------------------------------------------------------
 @pytest.mark.parametrize("nominal_kind", ["random", "obstacle_seeking"])
 def test_closed_loop_filters_never_enter_obstacles(dubins, nominal_kind):
+    """200 safe starts, 10 s at a 0.025 s zero-order hold. The sampled-data filters (step = the
+    hold, see `hjgym.filters.filters._ValueFilter`) never touch an obstacle: LR, SLR and SB with
+    the margin epsilon = 0.05, and SB even without it. The continuous-time SB without the margin
+    (the paper's filter applied at a finite step) does enter them: the held step's second-order
+    error settles it below the zero level (section VII-A)."""
     problem, vf = dubins
     rng = np.random.default_rng(4)
     x0 = _safe_starts(problem, vf, 200, rng)
@@ -212,27 +217,91 @@ def test_closed_loop_filters_never_enter_obstacles(dubins, nominal_kind):
     assert np.mean(_min_l(target, xs) <= 0) > 0.3, "the unfiltered policy should collide"
 
     filters = {
-        "lr": LeastRestrictive(dyn, vf, "safety", epsilon=EPS),
-        "slr": SmoothLeastRestrictive(dyn, vf, "safety", epsilon=EPS),
-        "sb0.5": SmoothBlending(dyn, vf, "safety", gamma=0.5, epsilon=EPS),
-        "sb2": SmoothBlending(dyn, vf, "safety", gamma=2.0, epsilon=EPS),
-        "sb10": SmoothBlending(dyn, vf, "safety", gamma=10.0, epsilon=EPS),
+        "lr": LeastRestrictive(dyn, vf, "safety", epsilon=EPS, step=dt),
+        "slr": SmoothLeastRestrictive(dyn, vf, "safety", epsilon=EPS, step=dt),
+        "sb0.5": SmoothBlending(dyn, vf, "safety", gamma=0.5, epsilon=EPS, step=dt),
+        "sb2": SmoothBlending(dyn, vf, "safety", gamma=2.0, epsilon=EPS, step=dt),
+        "sb10": SmoothBlending(dyn, vf, "safety", gamma=10.0, epsilon=EPS, step=dt),
+        "sb2 epsilon=0": SmoothBlending(dyn, vf, "safety", gamma=2.0, step=dt),
     }
     for name, flt in filters.items():
         xs, _ = _rollout(dyn, flt, nominal, x0, steps, dt, jax.random.PRNGKey(1))
         l_min = _min_l(target, xs)
-        # On this coarse grid (3.5 cm, 4 degrees) V near its zero level is not stationary (it keeps
-        # moving by ~3e-3 per 0.1 s, see hjgym.problems), so pi* cannot always hold V at the
-        # margin and an occasional trajectory slides along the BRT boundary and grazes an
-        # obstacle by a few millimetres. Allowed: 1 cm (under a third of a cell), 1% of runs.
-        assert np.all(l_min > -0.01), f"{name}: entered an obstacle by {-l_min.min():.4f} m"
-        assert np.mean(l_min <= 0) <= 0.01, f"{name}: {np.sum(l_min <= 0)} of 200 trajectories touched an obstacle"
+        assert np.all(l_min > 0), f"{name}: {np.sum(l_min <= 0)} of 200 runs entered an obstacle, by up to " \
+                                  f"{-l_min.min():.4f} m"
+    xs, _ = _rollout(dyn, SmoothBlending(dyn, vf, "safety", gamma=2.0), nominal, x0, steps, dt,
+                     jax.random.PRNGKey(1))
+    assert np.mean(_min_l(target, xs) <= 0) > 0.2, "the continuous-time SB without a margin should graze obstacles"
+
+
+def test_sampled_data_smooth_blending_holds_the_discrete_condition(dubins):
+    """With a step, SB's projection makes the held step's end state satisfy the discrete condition
+    V(x_1) - V(x_0) >= -delta gamma (V(x_0) - epsilon) up to the one correction's remainder, where
+    the continuous-time filter only makes the linear prediction satisfy it."""
+    problem, vf = dubins
+    dyn, dt, gamma = problem.dynamics, 0.025, 2.0
+    rng = np.random.default_rng(9)
+    x = _safe_starts(problem, vf, 4000, rng, margin=0.0)
+    x = x[np.asarray(vf.value(x)) < 0.1]  # near the boundary, where the constraint binds
+    u_nom = rng.uniform(-0.75, 0.75, (len(x), 1)).astype(np.float32)
+
+    def shortfall(flt):
+        u, info = eqx.filter_jit(flt)(x, u_nom)
+        ends = jax.vmap(lambda a, b: _rk4(dyn, a, b, dt))(jnp.asarray(x), u)
+        v0, v1 = np.asarray(vf.value(x)), np.asarray(vf.value(ends))
+        projected = np.asarray(info.branch) == 1
+        return (v1 - v0 + dt * gamma * v0)[projected]
+
+    sampled, continuous = shortfall(SmoothBlending(dyn, vf, "safety", gamma=gamma, step=dt)), \
+        shortfall(SmoothBlending(dyn, vf, "safety", gamma=gamma))
+    assert len(sampled) > 1000
+    # measured (61 x 161 x 91 grid, gamma 2): continuous 14% of the projected decisions miss the
+    # condition by more than 1e-5, by up to 2.9e-3; sampled-data 1%, by up to 2.4e-4 (what is
+    # left: the interpolant's slope changes between the first answer and the corrected one)
+    assert np.mean(continuous < -1e-5) > 0.08 and continuous.min() < -1e-3
+    assert np.mean(sampled < -1e-5) < 0.03, np.mean(sampled < -1e-5)
+    assert sampled.min() > continuous.min() / 5, (sampled.min(), continuous.min())
+
+
+def test_sampled_data_reachability_controller_is_the_best_held_step(dubins):
+    """pi* with a step picks, among the gradient's control and the box's vertices, the one whose
+    held step ends at the highest V; it never does worse than the gradient's pi* over the step."""
+    problem, vf = dubins
+    dyn, dt = problem.dynamics, 0.025
+    rng = np.random.default_rng(10)
+    x = _safe_starts(problem, vf, 3000, rng, margin=0.0)
+    x = x[np.asarray(vf.value(x)) < 0.1]
+    u0 = np.zeros((len(x), 1), np.float32)
+    end_value = {}
+    for key, step in (("gradient", None), ("sampled", dt)):
+        u, _ = ReachabilityController(dyn, vf, "safety", step=step)(x, u0)
+        ends = jax.vmap(lambda a, b: _rk4(dyn, a, b, dt))(jnp.asarray(x), u)
+        end_value[key] = np.asarray(vf.value(ends))
+        if step is not None:
+            assert set(np.round(np.unique(np.asarray(u)), 6)) <= {-0.75, 0.0, 0.75}
+    held = jax.vmap(lambda a, c: _rk4(dyn, a, c, dt), in_axes=(0, None))
+    candidates = [np.asarray(vf.value(held(jnp.asarray(x), jnp.array([c], jnp.float32)))) for c in (-0.75, 0.75)]
+    np.testing.assert_allclose(end_value["sampled"], np.maximum(np.maximum(*candidates), end_value["gradient"]),
+                               atol=1e-6)
+    assert np.all(end_value["sampled"] >= end_value["gradient"] - 1e-6)
+    assert np.sum(end_value["sampled"] > end_value["gradient"] + 1e-4) >= 3  # at kinks they differ (0.4% here)
+
+
+def test_step_is_validated(dubins):
+    problem, vf = dubins
+    for bad in (0.0, -0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="control step must be a positive"):
+            SmoothBlending(problem.dynamics, vf, "safety", gamma=1.0, step=bad)
+    assert make_filter("lr", problem.dynamics, vf, epsilon=EPS, step=0.1).step == 0.1
+    with pytest.raises(ValueError, match="takes parameters"):
+        make_filter("cbf", problem.dynamics, target=problem.target, gain=1.0, step=0.1)
 
 
 def test_margin_matters_at_the_boundary(converged_disk):
     """Section VII-A on one disk: with epsilon = 0, SLR switches too late and enters the obstacle
     (the paper's simulations), while SB's approach to the boundary only grazes it, within the
-    time step's second-order error; the filters above use epsilon = 0.05 and never touch it."""
+    time step's second-order error; with the margin it does not touch it (continuous-time
+    filters here; the sampled-data ones are tested above)."""
     dyn, vf = converged_disk
     target = Sphere((0.0, 0.0), 0.5, dims=(0, 1))
     rng = np.random.default_rng(6)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from hjgym.dynamics import Dubins3D
-from hjgym.filters import SmoothBlending
+from hjgym.filters import LeastRestrictive, SmoothBlending
 from hjgym.problems import get_problem
 from hjgym.wrappers import SafetyFilterWrapper, VectorSafetyFilterWrapper
 
@@ -198,3 +198,28 @@ def test_filtered_episode_stays_safe_where_the_nominal_collides(problem_vf):
 
     assert run(DubinsTestEnv(problem, vf)), "driving straight ahead should hit the obstacle"
     assert not run(SafetyFilterWrapper(DubinsTestEnv(problem, vf), "smooth_blending", gamma=2.0, epsilon=0.05))
+
+
+def test_sampled_data_step_from_the_environment(problem_vf):
+    """step="env" builds the sampled-data filter at the environment's control step (single and
+    vector); a bad step, or "env" on an environment without ``dt``, is a clear error."""
+    problem, vf = problem_vf
+    env = SafetyFilterWrapper(DubinsTestEnv(problem, vf, dt=0.05), "least_restrictive", epsilon=0.05, step="env")
+    assert env.filter.step == pytest.approx(0.05)
+    assert SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=2.0, step=0.01).filter.step == 0.01
+    assert SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=2.0).filter.step is None
+    vec = gym.vector.SyncVectorEnv([lambda: DubinsTestEnv(problem, vf, dt=0.02) for _ in range(2)])
+    assert VectorSafetyFilterWrapper(vec, "sb", gamma=2.0, step="env").filter.step == pytest.approx(0.02)
+    with pytest.raises(ValueError, match="step must be None, a number of seconds or 'env'; got 'auto'"):
+        SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=2.0, step="auto")
+    with pytest.raises(ValueError, match="control step must be a positive"):
+        SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=2.0, step=-0.05)
+    with pytest.raises(ValueError, match="needs an environment with a control step"):
+        SafetyFilterWrapper(PlainEnv(), "sb", gamma=1.0, dynamics=Dubins3D(), value_function=vf,
+                            state_fn=lambda e: e.unwrapped._x, step="env")
+    # the sampled-data decision is the filter's own (same action as calling it directly)
+    env.reset(options={"state": np.array([1.0, 0.6, 0.0], np.float32)})
+    _, _, _, _, info = env.step(np.array([0.3], np.float32))
+    u, _ = LeastRestrictive(problem.dynamics, vf, "safety", epsilon=0.05, step=0.05)(
+        np.array([1.0, 0.6, 0.0], np.float32), np.array([0.3], np.float32))
+    np.testing.assert_allclose(info["safety_filter"]["action"], np.asarray(u), atol=1e-7)

@@ -39,10 +39,10 @@ __all__ = [
 #: filter names for `make_filter` (and SafetyFilterWrapper), with the parameters each takes
 FILTERS = {
     "none": (NoFilter, ()),
-    "reach": (ReachabilityController, ()),
-    "least_restrictive": (LeastRestrictive, ("epsilon",)),
-    "smooth_least_restrictive": (SmoothLeastRestrictive, ("epsilon", "equality")),
-    "smooth_blending": (SmoothBlending, ("gamma", "epsilon")),
+    "reach": (ReachabilityController, ("step",)),
+    "least_restrictive": (LeastRestrictive, ("epsilon", "step")),
+    "smooth_least_restrictive": (SmoothLeastRestrictive, ("epsilon", "equality", "step")),
+    "smooth_blending": (SmoothBlending, ("gamma", "epsilon", "step")),
     "cbf": (ControlBarrierFunction, ("gain", "order")),
 }
 ALIASES = {"lr": "least_restrictive", "slr": "smooth_least_restrictive", "sb": "smooth_blending",
@@ -55,6 +55,7 @@ def make_filter(name: str, dynamics, value_function=None, *, mode: str = "safety
 
     Parameters a filter does not take raise a ValueError (so a typo is not silently ignored);
     ``None`` values are dropped, so callers may pass every knob and let each filter pick its own.
+    ``step`` (seconds) makes a value filter sampled-data: see `hjgym.filters.filters._ValueFilter`.
     """
     key = ALIASES.get(name, name)
     if key not in FILTERS:

@@ -117,12 +117,41 @@ class NoFilter(Filter):
         return u_nom, info
 
 
+def _zoh_step(dyn, x, u, d, h):
+    """One RK4 step of length h with u and d held (a zero-order hold)."""
+    k1 = dyn(x, u, d)
+    k2 = dyn(x + 0.5 * h * k1, u, d)
+    k3 = dyn(x + 0.5 * h * k2, u, d)
+    k4 = dyn(x + h * k3, u, d)
+    return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def _step_converter(v):
+    if v is None:
+        return None
+    v = float(v)
+    if not (v > 0 and v < float("inf")):
+        raise ValueError(f"the control step must be a positive number of seconds (or None); got {v}")
+    return v
+
+
 class _ValueFilter(Filter):
-    """Shared machinery: V, grad V, D_t V, d*, pi* and the linear constraint alpha + beta . u."""
+    """Shared machinery: V, grad V, D_t V, d*, pi* and the linear constraint alpha + beta . u.
+
+    ``step`` (seconds, default None) is the control step delta of a zero-order hold. With it, pi*
+    is the sampled-data reachability controller: among the gradient's optimal control and the
+    control set's extreme points (`InputSet.extreme_points`), the action whose held step (RK4,
+    with d* held too) ends at the best value, V(x(t + delta), t + delta) largest for safety and
+    smallest for liveness. Without it, pi* is the argmax of the Hamiltonian at grad V. Both are
+    the same control where V is smooth; they differ at V's kinks, where the gradient's pi* can
+    pick the wrong side of a dispersal surface (paper, section VII-B: a grid V has kinks where
+    two turns are equally good), and near the boundary, where one held step overshoots (VII-A).
+    """
 
     dynamics: ControlAffineDynamics
     value_function: ValueFunction
     mode: str = eqx.field(static=True, default="safety")
+    step: float | None = eqx.field(static=True, default=None, converter=_step_converter)
 
     def __check_init__(self):
         mode_sign(self.mode)
@@ -141,7 +170,49 @@ class _ValueFilter(Filter):
             alpha = alpha + grad @ (dyn.disturbance_matrix(x) @ d_star)
         beta = grad @ dyn.control_matrix(x)
         u_star = dyn.optimal_control(x, grad, self.mode)
-        return value, u_star, alpha, beta
+        if self.step is not None:
+            u_star = self.sampled_data_control(x, t, u_star, d_star)
+        return value, u_star, alpha, beta, d_star
+
+    def sampled_data_control(self, x, t, u_grad, d_star):
+        """The candidate (u_grad first, then the extreme points) with the best value after one
+        held step; candidates whose step leaves the value function's domain are not chosen."""
+        vf, dyn, h = self.value_function, self.dynamics, self.step
+        candidates = jnp.concatenate([u_grad[None], jnp.asarray(dyn.control_set.extreme_points(), u_grad.dtype)])
+        d = d_star if dyn.disturbance_set is not None else None
+        ends = jax.vmap(lambda u: _zoh_step(dyn, x, u, d, h))(candidates)
+        inside = jnp.asarray(vf.in_domain(ends))
+        ends = jnp.where(inside[:, None], ends, x)  # query only states in the domain
+        score = mode_sign(self.mode) * vf.value(ends, t + h)
+        score = jnp.where(inside, score, -jnp.inf)
+        # ties go to the first, the gradient's control; if every step leaves the domain, keep it
+        best = jnp.where(jnp.any(inside), jnp.argmax(score), 0)
+        return candidates[best]
+
+    def held_step_residual(self, x, t, value, u, alpha, beta, d_star):
+        """How much worse one held step does than the linear prediction: the part of
+        (V(x(t + delta)) - V(x)) / delta - (alpha + beta . u) that works against the filter
+        (<= 0 for safety, >= 0 for liveness; zero without a step)."""
+        if self.step is None:
+            return jnp.zeros((), jnp.float32)
+        dyn, h, s = self.dynamics, self.step, mode_sign(self.mode)
+        end = _zoh_step(dyn, x, u, d_star if dyn.disturbance_set is not None else None, h)
+        inside = self.value_function.in_domain(end)
+        rate = (self.value_function.value(jnp.where(inside, end, x), t + h) - value) / h
+        residual = jnp.where(inside, rate - (alpha + beta @ u), 0.0)
+        return s * jnp.minimum(s * residual, 0.0)
+
+    def project_held(self, x, t, value, u_nom, u_star, alpha, beta, d_star, bound, equality=False):
+        """`project`, then, with a step, once more with the constraint shifted by the held
+        step's residual at the first answer (one sequential correction: the condition then holds
+        for the step's end state, V(x_{k+1}) - V(x_k) >= delta * bound for safety, to the
+        residual's change between the two answers)."""
+        proj = self.project(u_nom, alpha, beta, bound, equality)
+        if self.step is None:
+            return proj
+        first = jnp.where(proj.feasible, proj.action, u_star)
+        residual = self.held_step_residual(x, t, value, first, alpha, beta, d_star)
+        return self.project(u_nom, alpha + residual, beta, bound, equality)
 
     def triggered(self, value, epsilon):
         """Safety: V <= epsilon; liveness: V >= epsilon (the paper's eq. for the epsilon margin)."""
@@ -158,7 +229,7 @@ class ReachabilityController(_ValueFilter):
     """pi*: the optimal control of the Hamiltonian (paper, default liveness and safety controllers)."""
 
     def decide(self, x, u_nom, t):
-        value, u_star, alpha, beta = self.linearise(x, t)
+        value, u_star, alpha, beta, _ = self.linearise(x, t)
         info = FilterInfo(value, _changed(u_star, u_nom), jnp.array(OPTIMAL), jnp.array(False),
                           alpha + beta @ u_star)
         return u_star, info
@@ -170,7 +241,7 @@ class LeastRestrictive(_ValueFilter):
     epsilon: jnp.ndarray = eqx.field(default=0.0, converter=lambda v: jnp.asarray(v, jnp.float32))
 
     def decide(self, x, u_nom, t):
-        value, u_star, alpha, beta = self.linearise(x, t)
+        value, u_star, alpha, beta, _ = self.linearise(x, t)
         trig = self.triggered(value, self.epsilon)
         u = jnp.where(trig, u_star, u_nom)
         info = FilterInfo(value, _changed(u, u_nom), jnp.where(trig, OPTIMAL, NOMINAL), jnp.array(False),
@@ -185,9 +256,9 @@ class SmoothLeastRestrictive(_ValueFilter):
     equality: bool = eqx.field(static=True, default=False)
 
     def decide(self, x, u_nom, t):
-        value, u_star, alpha, beta = self.linearise(x, t)
+        value, u_star, alpha, beta, d_star = self.linearise(x, t)
         trig = self.triggered(value, self.epsilon)
-        proj = self.project(u_nom, alpha, beta, 0.0, self.equality)
+        proj = self.project_held(x, t, value, u_nom, u_star, alpha, beta, d_star, 0.0, self.equality)
         filtered = jnp.where(proj.feasible, proj.action, u_star)
         u = jnp.where(trig, filtered, u_nom)
         fallback = trig & ~proj.feasible
@@ -211,8 +282,9 @@ class SmoothBlending(_ValueFilter):
             raise ValueError(f"smooth blending needs gamma >= 0; got {float(self.gamma)}")
 
     def decide(self, x, u_nom, t):
-        value, u_star, alpha, beta = self.linearise(x, t)
-        proj = self.project(u_nom, alpha, beta, -self.gamma * (value - self.epsilon))
+        value, u_star, alpha, beta, d_star = self.linearise(x, t)
+        proj = self.project_held(x, t, value, u_nom, u_star, alpha, beta, d_star,
+                                 -self.gamma * (value - self.epsilon))
         u = jnp.where(proj.feasible, proj.action, u_star)
         branch = jnp.where(proj.feasible, PROJECTION, FALLBACK)
         return u, FilterInfo(value, _changed(u, u_nom), branch, ~proj.feasible, alpha + beta @ u)

@@ -57,6 +57,18 @@ def _filter_from(spec, source, params) -> Filter:
                        **params)
 
 
+def _resolve_step(step, env):
+    """The filter's control step: None, a number of seconds, or "env" (the environment's ``dt``)."""
+    if step is None or isinstance(step, (int, float)) and not isinstance(step, bool):
+        return step
+    if step != "env":
+        raise ValueError(f"step must be None, a number of seconds or 'env'; got {step!r}")
+    dt = getattr(env.unwrapped, "dt", None)
+    if dt is None:
+        raise ValueError("step='env' needs an environment with a control step `dt` (seconds); pass step=<seconds>")
+    return float(dt)
+
+
 def _compiled(flt: Filter):
     """The filter's decision as one jitted function of (arrays, x, u, t).
 
@@ -84,6 +96,10 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         filter: a name (``"smooth_blending"``, ``"least_restrictive"``, ``"smooth_least_restrictive"``,
             ``"cbf"``, ``"reach"``, ``"none"``) or a `hjgym.filters.Filter`.
         gamma, epsilon, gain, order, equality: the named filter's parameters (see `make_filter`).
+        step: None (default: the paper's continuous-time filters), seconds, or ``"env"`` (the
+            environment's control step ``dt``): a sampled-data filter that accounts for the
+            zero-order hold over one step (see `hjgym.filters`; with it LR, SLR and SB with a
+            margin, and SB without one, keep the Dubins car out of the obstacles in the tests).
         value_function, dynamics, mode, target, state_fn, time_fn: override what the environment
             provides (see `hjgym.wrappers.protocol`).
         clip_actions: clip out-of-bounds nominal actions (reported as ``nominal_clipped``) instead
@@ -97,11 +113,11 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """
 
     def __init__(self, env: gym.Env, filter: str | Filter = "smooth_blending", *, gamma=None, epsilon=None,
-                 gain=None, order=None, equality=None, value_function=None, dynamics=None, mode=None, target=None,
-                 state_fn=None, time_fn=None, clip_actions: bool = False, action_tolerance: float = 1e-6,
+                 gain=None, order=None, equality=None, step=None, value_function=None, dynamics=None, mode=None,
+                 target=None, state_fn=None, time_fn=None, clip_actions: bool = False, action_tolerance: float = 1e-6,
                  report_time: bool = True):
         gym.utils.RecordConstructorArgs.__init__(
-            self, filter=filter, gamma=gamma, epsilon=epsilon, gain=gain, order=order, equality=equality,
+            self, filter=filter, gamma=gamma, epsilon=epsilon, gain=gain, order=order, equality=equality, step=step,
             value_function=value_function, dynamics=dynamics, mode=mode, target=target, state_fn=state_fn,
             time_fn=time_fn, clip_actions=clip_actions, action_tolerance=action_tolerance, report_time=report_time)
         gym.Wrapper.__init__(self, env)
@@ -112,7 +128,8 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.source = resolve_source(env, dynamics=dynamics, value_function=value_function, mode=mode,
                                      state_fn=state_fn, time_fn=time_fn, target=target,
                                      need_value_function=needs_vf)
-        params = dict(gamma=gamma, epsilon=epsilon, gain=gain, order=order, equality=equality)
+        params = dict(gamma=gamma, epsilon=epsilon, gain=gain, order=order, equality=equality,
+                      step=_resolve_step(step, env))
         self.filter = _filter_from(filter, self.source, params)
         if self.filter.dynamics.control_dim != int(np.prod(env.action_space.shape)):
             raise ValueError(f"the filter's dynamics have {self.filter.dynamics.control_dim} controls; the action "
@@ -157,11 +174,11 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstr
     """
 
     def __init__(self, env: gym.vector.VectorEnv, filter: str | Filter = "smooth_blending", *, gamma=None,
-                 epsilon=None, gain=None, order=None, equality=None, value_function=None, dynamics=None, mode=None,
-                 target=None, states_fn=None, times_fn=None, clip_actions: bool = False,
+                 epsilon=None, gain=None, order=None, equality=None, step=None, value_function=None, dynamics=None,
+                 mode=None, target=None, states_fn=None, times_fn=None, clip_actions: bool = False,
                  action_tolerance: float = 1e-6, report_time: bool = True):
         gym.utils.RecordConstructorArgs.__init__(
-            self, filter=filter, gamma=gamma, epsilon=epsilon, gain=gain, order=order, equality=equality,
+            self, filter=filter, gamma=gamma, epsilon=epsilon, gain=gain, order=order, equality=equality, step=step,
             value_function=value_function, dynamics=dynamics, mode=mode, target=target, states_fn=states_fn,
             times_fn=times_fn, clip_actions=clip_actions, action_tolerance=action_tolerance, report_time=report_time)
         gym.vector.VectorWrapper.__init__(self, env)
@@ -175,7 +192,7 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstr
                                      state_fn=lambda e: None, time_fn=lambda e: 0.0, target=target,
                                      need_value_function=needs_vf)
         self.filter = _filter_from(filter, self.source, dict(gamma=gamma, epsilon=epsilon, gain=gain, order=order,
-                                                              equality=equality))
+                                                              equality=equality, step=_resolve_step(step, probe)))
         self.states_fn = states_fn or _default_states
         self.times_fn = times_fn or _default_times
         self.clip_actions = clip_actions
