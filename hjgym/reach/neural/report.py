@@ -5,6 +5,7 @@ at several violation rates, the error analysis of its learned set, the paper's (
     python -m hjgym.reach.neural.report VF.npz --samples 100000 \\
         --command "hjgym train-value rocket ..." --machine "2-core Intel Xeon ..." \\
         --previous old_verification.json --ship          # writes the leaderboard files too
+    python -m hjgym.reach.neural.report VF.npz --record /tmp/verification.json ... --ship  # reuse a run
 
 ``VF.npz`` is a file saved by ``hjgym train-value rocket`` (`hjgym.reach.neural.io.save`). The
 scenarios are N states uniform in the domain at t = 0 (seed 0) rolled out with RK4 at dt = 0.002
@@ -253,6 +254,9 @@ def main(argv=None) -> int:
     ap.add_argument("--previous", default=None, help="the previous verification.json, for a comparison")
     ap.add_argument("--out-dir", default="leaderboards/rocket", help="where verification.{md,json} go")
     ap.add_argument("--ship", action="store_true", help="also write hjgym/reach/neural/weights/rocket.npz")
+    ap.add_argument("--record", default=None,
+                    help="a verification.json this command wrote for the same file: reuse its scenarios' results "
+                         "instead of rolling out again (to ship a report already looked at)")
     args = ap.parse_args(argv)
 
     vf = nio.load(args.value_function, rocket()).with_level(0.0)
@@ -261,7 +265,13 @@ def main(argv=None) -> int:
         raise ValueError(f"{args.value_function} is from an unfinished run (training {meta.get('training')})")
     record = {"problem": "rocket", "fingerprint": meta["fingerprint"], "training": meta["training"],
               "config": meta["config"], "command": args.command, "machine": args.machine}
-    record.update(rocket_report(vf, args.samples))
+    if args.record:
+        done = json.loads(Path(args.record).read_text())
+        if done.get("fingerprint") != meta["fingerprint"] or done.get("training") != meta["training"]:
+            raise ValueError(f"{args.record} reports another value function than {args.value_function}")
+        record.update({k: v for k, v in done.items() if k not in record and k != "previous"})
+    else:
+        record.update(rocket_report(vf, args.samples))
     previous = json.loads(Path(args.previous).read_text()) if args.previous else None
     if previous is not None:
         record["previous"] = {k: previous.get(k) for k in ("fingerprint", "training", "command", "verification")}
