@@ -8,6 +8,10 @@ fixture of the same name (test_neural.py's ``dubins_vf``, for one) uses its own.
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
+
 import pytest
 
 import hjgym
@@ -15,6 +19,35 @@ import hjgym
 #: grid shapes of the small value functions (coarse, but with the paper problems' obstacles)
 SMALL_DUBINS_GRID = (21, 51, 31)
 SMALL_BLIMP_GRID = (21, 21, 11, 9)
+
+
+_JAX_CACHE: list[str] = []
+
+
+def pytest_configure(config):
+    """A JAX compilation cache for the session (unless ``JAX_COMPILATION_CACHE_DIR`` names one, or
+    ``HJGYM_TESTS_JAX_CACHE=0`` switches it off).
+
+    Every hjgym environment compiles its integrator for itself, and the tests build many
+    environments of the same system: with the cache, a second build reuses the first one's XLA
+    executable (its tracing still runs), which takes 0.2-0.4 s instead of 0.8-2 s per
+    ``gym.make``. The cache lives in a temporary folder removed at the end of the session, so no
+    executable outlives the code that compiled it.
+    """
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.environ.get("HJGYM_TESTS_JAX_CACHE") == "0":
+        return
+    import jax
+
+    folder = tempfile.mkdtemp(prefix="hjgym-tests-jax-cache-")
+    _JAX_CACHE.append(folder)
+    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.05)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def pytest_unconfigure(config):
+    for folder in _JAX_CACHE:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
