@@ -28,7 +28,7 @@ def test_demo_quick_end_to_end(cache, tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--quick", "--out", str(out), "--quiet"]) == 0
     text = capsys.readouterr().out
-    assert "7 filters x 2 episodes" in text and "41x101x61 grid" in text and "value function solved and cached" in text
+    assert "8 filters x 2 episodes" in text and "41x101x61 grid" in text and "value function solved and cached" in text
     for label, _, _ in DEMO_FILTERS:
         assert label in text
     for column in ("success", "min l", "total cost", "control energy", "jerk energy", "nominal ms/step",
@@ -45,6 +45,8 @@ def test_demo_quick_end_to_end(cache, tmp_path, capsys):
     assert min(r.metrics.min_distance for r in by_filter["none"]) < 0
     for name in ("least_restrictive", "smooth_least_restrictive", "reach"):
         assert all(r.metrics.min_distance > 0 and r.metrics.violations == 0 for r in by_filter[name]), name
+    sampled = [r for r in rows.values() if r.config["filter"]["params"].get("step") == "env"]
+    assert len(sampled) == 2 and all(r.metrics.min_distance > 0 and r.metrics.violations == 0 for r in sampled)
     # warm: the value function comes from the cache (and --resume reuses the rows in --out)
     assert main(["demo", "--quick", "--resume", "--out", str(out), "--quiet", "--no-figures"]) == 0
     warm = capsys.readouterr().out

@@ -375,3 +375,11 @@ def test_make_filter_rejects_unknown_names_and_parameters(dubins):
         make_filter("smooth_blending", problem.dynamics, vf, gamma=-1.0)
     with pytest.raises(ValueError, match="mode"):
         make_filter("smooth_blending", problem.dynamics, vf, mode="avoid", gamma=1.0)
+
+
+def test_harness_filter_parameters_match_make_filter():
+    """hjgym.metrics.specs keeps its own copy (so a spec needs no jax import); it must not drift."""
+    from hjgym.filters import FILTERS
+    from hjgym.metrics.specs import FILTER_PARAMS
+
+    assert FILTER_PARAMS == {name: params for name, (_, params) in FILTERS.items()}

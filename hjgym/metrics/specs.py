@@ -27,10 +27,10 @@ BUILTIN_NOMINALS = ("zero",)
 #: the filter names of hjgym.filters.make_filter, their parameters, and the names people write
 FILTER_PARAMS = {
     "none": (),
-    "reach": (),
-    "least_restrictive": ("epsilon",),
-    "smooth_least_restrictive": ("epsilon", "equality"),
-    "smooth_blending": ("gamma", "epsilon"),
+    "reach": ("step",),
+    "least_restrictive": ("epsilon", "step"),
+    "smooth_least_restrictive": ("epsilon", "equality", "step"),
+    "smooth_blending": ("gamma", "epsilon", "step"),
     "cbf": ("gain", "order"),
 }
 FILTER_ALIASES = {"lr": "least_restrictive", "slr": "smooth_least_restrictive", "sb": "smooth_blending",
