@@ -4,6 +4,9 @@ The small grid value functions are session-scoped: each is solved once per test 
 folder of the session's temporary directory (never the user's cache), and the same object -- with
 its compiled functions -- serves every test file that asks for it. A test module that defines a
 fixture of the same name (test_neural.py's ``dubins_vf``, for one) uses its own.
+
+For every test session (not only the environment tests) it also turns on a JAX compilation cache
+in a temporary folder (`pytest_configure`).
 """
 
 from __future__ import annotations

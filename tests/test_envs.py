@@ -239,17 +239,16 @@ def test_dubins_render_draws_the_inflation_that_l_has():
     env.render()
     scene, target = env.unwrapped.core._scene, env.unwrapped.target_function
     assert len(scene.inflation) == len(lay.circles) + len(lay.boxes) + 1
-    outlines = []
-    for patch in scene.inflation:
-        outline = patch.get_path().transformed(patch.get_patch_transform())
-        pts = np.concatenate([curve(np.linspace(0.0, 1.0, 9)) for curve, _ in outline.iter_bezier()])
-        l_values = np.asarray(target(jnp.asarray(np.column_stack([pts, np.zeros(len(pts))]), jnp.float32)))
-        assert np.max(np.abs(l_values)) < 1e-4, "a drawn inflation point off the zero level of l"
-        outlines.append(outline)
+    outlines = [patch.get_path().transformed(patch.get_patch_transform()) for patch in scene.inflation]
+    boundary = np.concatenate([curve(np.linspace(0.0, 1.0, 9)) for outline in outlines
+                               for curve, _ in outline.iter_bezier()])
     box, r = outlines[len(lay.circles)], lay.robot_radius
     x1, y1 = lay.boxes[0][2:]
     corner_out, corner_in = (x1 + 0.8 * r, y1 + 0.8 * r), (x1 + 0.6 * r, y1 + 0.6 * r)  # 1.13 r and 0.85 r away
-    assert float(target(jnp.array([*corner_out, 0.0]))) > 0 > float(target(jnp.array([*corner_in, 0.0])))
+    pts = np.concatenate([boundary, [corner_out, corner_in]])
+    l_values = np.asarray(target(jnp.asarray(np.column_stack([pts, np.zeros(len(pts))]), jnp.float32)))  # one call
+    assert np.max(np.abs(l_values[:-2])) < 1e-4, "a drawn inflation point off the zero level of l"
+    assert l_values[-2] > 0 > l_values[-1]
     assert not box.contains_point(corner_out) and box.contains_point(corner_in), "square corners"
     assert box.contains_point((x1 + 0.99 * r, 0.5 * (lay.boxes[0][1] + y1)))  # the flat side is r out
     unit = Path(rounded_box((0, 0), (1, 2), 0.5, per_quarter=4))
