@@ -194,6 +194,14 @@ def _dims(dims) -> tuple[int, ...]:
     return tuple(int(d) for d in dims)
 
 
+def _norm(v):
+    """``||v||`` over the last axis with a finite gradient everywhere (0 at v = 0, where
+    ``jnp.linalg.norm``'s is NaN -- and a NaN gradient survives a ``jnp.where`` around it)."""
+    sq = jnp.sum(v * v, axis=-1)
+    positive = sq > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
 class Sphere(TargetFunction):
     """Signed distance to a sphere (a disk in 2D) in the state components ``dims``."""
 
@@ -208,7 +216,7 @@ class Sphere(TargetFunction):
 
     def __call__(self, x):
         p = jnp.asarray(x)[..., list(self.dims)]
-        return jnp.linalg.norm(p - self.center, axis=-1) - self.radius
+        return _norm(p - self.center) - self.radius
 
 
 class Rectangle(TargetFunction):
@@ -236,7 +244,7 @@ class Rectangle(TargetFunction):
         inside = jnp.max(q, axis=-1)
         if not self.exact:
             return inside
-        outside = jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1)
+        outside = _norm(jnp.maximum(q, 0.0))
         return jnp.where(inside > 0, outside, inside)
 
 

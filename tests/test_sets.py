@@ -214,3 +214,36 @@ def test_union_intersection_complement():
 def test_bad_inputs_raise_value_error(make):
     with pytest.raises(ValueError):
         make()
+
+
+def test_target_gradients_are_finite_and_match_finite_differences():
+    """jax.grad of every target is finite everywhere -- inside a box (where the exact distance's
+    outside part is the norm of a zero vector), at a sphere's centre, on faces -- and equals central
+    differences away from the kinks. (The CBF baseline differentiates l; a NaN gradient there
+    made it hold u = 0 and drive through the Dubins arena's walls.)"""
+    from hjgym.problems import DUBINS_LAYOUT
+    from hjgym.sets import Offset
+
+    targets = {
+        "dubins arena": DUBINS_LAYOUT.obstacle_function(),
+        "sphere": Sphere((0.5, 0.5), 0.3, dims=(0, 1)),
+        "rectangle": Rectangle((0.2, 0.2), (0.8, 0.6), dims=(0, 1)),
+        "rounded box": Offset(Rectangle((0.2, 0.2), (0.8, 0.6), dims=(0, 1)), 0.1),
+    }
+    rng = np.random.default_rng(0)
+    x = np.column_stack([rng.uniform(-0.5, 2.5, 3000), rng.uniform(-0.5, 6.0, 3000),
+                         rng.uniform(-3, 3, 3000)]).astype(np.float32)
+    special = np.array([[0.5, 0.5, 0.0], [0.5, 0.4, 0.0], [0.2, 0.4, 0.0], [1.0, 0.6, 0.0], [1.0, 4.1, 0.0]],
+                       np.float32)  # centre, box centre, a face, the demo start, inside the arena box
+    x = np.concatenate([x, special])
+    h = 1e-3
+    for name, target in targets.items():
+        grad = np.asarray(jax.vmap(jax.grad(target))(jnp.asarray(x)))
+        assert np.all(np.isfinite(grad)), f"{name}: non-finite gradient at {x[~np.isfinite(grad).all(1)][:3]}"
+        x64 = x.astype(np.float64)
+        fd = np.stack([(np.asarray(jax.vmap(target)(jnp.asarray(x64 + h * e)))
+                        - np.asarray(jax.vmap(target)(jnp.asarray(x64 - h * e)))) / (2 * h)
+                       for e in np.eye(3)], axis=1)
+        # away from kinks the one-sided slopes agree, and there the gradient is the derivative
+        smooth = np.all(np.abs(fd - grad) < 0.05, axis=1) | ~np.all(np.isfinite(fd), axis=1)
+        assert smooth.mean() > 0.97, f"{name}: gradient differs from differences at {(~smooth).sum()} points"
