@@ -383,3 +383,39 @@ def test_harness_filter_parameters_match_make_filter():
     from hjgym.metrics.specs import FILTER_PARAMS
 
     assert FILTER_PARAMS == {name: params for name, (_, params) in FILTERS.items()}
+
+
+# ---- the CBF baseline --------------------------------------------------------------------------
+def test_cbf_baseline_on_one_disk_and_its_singularity():
+    """The order-2 CBF on l (Dubins car, one disk, nominal: drive straight) steers around the disk
+    from every start off the disk's axis at gain 1, and goes through it head on, where the turn
+    rate has no effect on dpsi/dt (beta = 0: the high-order CBF's singularity), reporting the
+    fallback; at gain 4 it turns too late (the turn-rate bound), which it may: it is the baseline."""
+    dyn = Dubins3D()
+    disk = Sphere((0.0, 0.0), 0.5, dims=(0, 1))
+    starts = np.array([[dx, -1.5, 0.0] for dx in np.linspace(-0.4, 0.4, 17)], np.float32)
+    head_on = np.abs(starts[:, 0]) < 1e-6
+    straight = lambda x, k: jnp.zeros(1)  # noqa: E731
+    xs, _ = _rollout(dyn, None, straight, starts, 1000, 0.01, jax.random.PRNGKey(0))
+    assert np.all(_min_l(disk, xs) < 0)
+    cbf = make_filter("cbf", dyn, target=disk, gain=1.0, order=2)
+    xs, _ = _rollout(dyn, cbf, straight, starts, 1000, 0.01, jax.random.PRNGKey(0))
+    l_min = _min_l(disk, xs)
+    assert np.all(l_min[~head_on] > 0.05) and np.all(l_min[head_on] < -0.4)
+    _, info = cbf(jnp.asarray(xs[head_on][0]), jnp.zeros((xs.shape[1], 1)))
+    assert np.any(np.asarray(info.fallback))  # reported, not hidden
+    xs, _ = _rollout(dyn, make_filter("cbf", dyn, target=disk, gain=4.0, order=2), straight, starts, 1000, 0.01,
+                     jax.random.PRNGKey(0))
+    assert np.sum(_min_l(disk, xs) < 0) > 8
+
+
+def test_cbf_rejects_a_target_with_a_non_finite_gradient():
+    class Kinked(Sphere):
+        def __call__(self, x):
+            return jnp.sqrt(jnp.abs(x[0])) + x[1] - 1.0  # infinite slope at x[0] = 0
+
+    flt = make_filter("cbf", Dubins3D(), target=Kinked((0.0, 0.0), 1.0, dims=(0, 1)), gain=1.0, order=1)
+    with pytest.raises(Exception, match="CBF: the barrier"):
+        jax.block_until_ready(flt(jnp.array([0.0, 0.5, 0.0]), jnp.zeros(1)))
+    u, _ = flt(jnp.array([0.3, 0.5, 0.0]), jnp.zeros(1))  # finite elsewhere
+    assert np.all(np.isfinite(np.asarray(u)))

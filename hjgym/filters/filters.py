@@ -319,6 +319,11 @@ class ControlBarrierFunction(Filter):
     def decide(self, x, u_nom, t):
         dyn = self.dynamics
         h, grad = jax.value_and_grad(self.barrier)(x)
+        # a NaN barrier or gradient (a target function that is not differentiable where it is
+        # evaluated) would otherwise read as an infeasible constraint and apply the fallback
+        h = eqx.error_if(h, ~(jnp.isfinite(h) & jnp.all(jnp.isfinite(grad))),
+                         "CBF: the barrier built from the target function l(x), or its gradient, is not finite "
+                         "at this state; l must be differentiable (almost everywhere) with finite gradients")
         d_star = dyn.optimal_disturbance(x, grad, "safety")
         alpha = grad @ dyn.drift(x)
         if dyn.disturbance_set is not None:
