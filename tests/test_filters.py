@@ -419,3 +419,21 @@ def test_cbf_rejects_a_target_with_a_non_finite_gradient():
         jax.block_until_ready(flt(jnp.array([0.0, 0.5, 0.0]), jnp.zeros(1)))
     u, _ = flt(jnp.array([0.3, 0.5, 0.0]), jnp.zeros(1))  # finite elsewhere
     assert np.all(np.isfinite(np.asarray(u)))
+
+
+def test_sampled_data_least_restrictive_switches_one_step_early(dubins):
+    """With a step, LR keeps the nominal action exactly where V > epsilon and the nominal held
+    step ends at V > epsilon, and applies the sampled-data pi* everywhere else."""
+    problem, vf = dubins
+    dyn, dt = problem.dynamics, 0.1
+    rng = np.random.default_rng(11)
+    x = _safe_starts(problem, vf, 3000, rng, margin=-1.0)
+    u_nom = rng.uniform(-0.75, 0.75, (len(x), 1)).astype(np.float32)
+    u, _ = eqx.filter_jit(LeastRestrictive(dyn, vf, "safety", epsilon=EPS, step=dt))(x, u_nom)
+    ends = jax.vmap(lambda a, b: _rk4(dyn, a, b, dt))(jnp.asarray(x), jnp.asarray(u_nom))
+    keep = (np.asarray(vf.value(x)) > EPS) & (np.asarray(vf.value(ends)) > EPS)
+    early = (np.asarray(vf.value(x)) > EPS) & ~keep
+    assert keep.sum() > 300 and early.sum() > 30
+    np.testing.assert_array_equal(np.asarray(u)[keep], u_nom[keep])
+    u_star, _ = ReachabilityController(dyn, vf, "safety", step=dt)(x, u_nom)
+    np.testing.assert_array_equal(np.asarray(u)[~keep], np.asarray(u_star)[~keep])

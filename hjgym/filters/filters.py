@@ -20,6 +20,9 @@ unsafe), liveness keeps V <= 0 (the BRT is where the target can still be reached
   V, with a class-K gain, of order 1 or 2 (a high-order CBF). It may be infeasible or unsafe:
   it reports that, it does not hide it.
 
+``step=delta`` makes LR, SLR, SB and pi* sampled-data filters for a zero-order hold of delta
+seconds (see `_ValueFilter`); the default is the paper's continuous-time filters.
+
 A nominal action outside the control set is first projected onto it (``intervened`` says so).
 When a projection set is empty (possible off the boundary with a discretised V, and for the
 CBF), the filter falls back to pi* and sets ``fallback``. The action is always in the control set.
@@ -138,14 +141,21 @@ def _step_converter(v):
 class _ValueFilter(Filter):
     """Shared machinery: V, grad V, D_t V, d*, pi* and the linear constraint alpha + beta . u.
 
-    ``step`` (seconds, default None) is the control step delta of a zero-order hold. With it, pi*
-    is the sampled-data reachability controller: among the gradient's optimal control and the
-    control set's extreme points (`InputSet.extreme_points`), the action whose held step (RK4,
-    with d* held too) ends at the best value, V(x(t + delta), t + delta) largest for safety and
-    smallest for liveness. Without it, pi* is the argmax of the Hamiltonian at grad V. Both are
-    the same control where V is smooth; they differ at V's kinks, where the gradient's pi* can
-    pick the wrong side of a dispersal surface (paper, section VII-B: a grid V has kinks where
-    two turns are equally good), and near the boundary, where one held step overshoots (VII-A).
+    ``step`` (seconds, default None: the paper's continuous-time filters) is the control step
+    delta of a zero-order hold. With it each filter accounts for the held step, using one RK4 step
+    of the dynamics with u and d* held:
+
+    * pi* is the sampled-data reachability controller: among the gradient's optimal control and
+      the control set's extreme points (`InputSet.extreme_points`), the action whose held step
+      ends at the best value (V(x(t + delta), t + delta) largest for safety, smallest for
+      liveness). It is the gradient's pi* where V is smooth; at V's kinks, where the gradient's
+      pi* can turn the wrong way (paper, section VII-B: a grid V has kinks where two turns are
+      equally good), it is the one that does not lose value.
+    * LR and SLR also switch when the nominal action's held step would end past epsilon (the
+      continuous-time switch at V = epsilon comes up to one step late, section VII-A).
+    * SLR and SB project once more, with the constraint shifted by the held step's shortfall
+      against the linear prediction at the first answer, so that the step's end state, not only
+      its linearisation, satisfies the condition (V(x_1) - V(x_0) >= delta * bound for safety).
     """
 
     dynamics: ControlAffineDynamics
@@ -218,6 +228,19 @@ class _ValueFilter(Filter):
         """Safety: V <= epsilon; liveness: V >= epsilon (the paper's eq. for the epsilon margin)."""
         return value <= epsilon if self.mode == "safety" else value >= epsilon
 
+    def switches(self, x, t, value, u_nom, d_star, epsilon):
+        """Whether LR / SLR leave the nominal action: V(x) past epsilon or, with a step, the
+        nominal action's held step ending past it (the switch one step early that a zero-order
+        hold needs: at V = epsilon the continuous-time switch comes too late by up to a step)."""
+        trig = self.triggered(value, epsilon)
+        if self.step is None:
+            return trig
+        dyn = self.dynamics
+        end = _zoh_step(dyn, x, u_nom, d_star if dyn.disturbance_set is not None else None, self.step)
+        inside = self.value_function.in_domain(end)
+        end_value = self.value_function.value(jnp.where(inside, end, x), t + self.step)
+        return trig | (inside & self.triggered(end_value, epsilon))
+
     def project(self, u_nom, alpha, beta, bound, equality=False):
         """Closest action to u_nom with alpha + beta . u >= bound (safety) or <= bound (liveness)."""
         s = mode_sign(self.mode)
@@ -241,8 +264,8 @@ class LeastRestrictive(_ValueFilter):
     epsilon: jnp.ndarray = eqx.field(default=0.0, converter=lambda v: jnp.asarray(v, jnp.float32))
 
     def decide(self, x, u_nom, t):
-        value, u_star, alpha, beta, _ = self.linearise(x, t)
-        trig = self.triggered(value, self.epsilon)
+        value, u_star, alpha, beta, d_star = self.linearise(x, t)
+        trig = self.switches(x, t, value, u_nom, d_star, self.epsilon)
         u = jnp.where(trig, u_star, u_nom)
         info = FilterInfo(value, _changed(u, u_nom), jnp.where(trig, OPTIMAL, NOMINAL), jnp.array(False),
                           alpha + beta @ u)
@@ -257,7 +280,7 @@ class SmoothLeastRestrictive(_ValueFilter):
 
     def decide(self, x, u_nom, t):
         value, u_star, alpha, beta, d_star = self.linearise(x, t)
-        trig = self.triggered(value, self.epsilon)
+        trig = self.switches(x, t, value, u_nom, d_star, self.epsilon)
         proj = self.project_held(x, t, value, u_nom, u_star, alpha, beta, d_star, 0.0, self.equality)
         filtered = jnp.where(proj.feasible, proj.action, u_star)
         u = jnp.where(trig, filtered, u_nom)
