@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import equinox as eqx
 import gymnasium as gym
 import jax
 import numpy as np
@@ -223,3 +224,31 @@ def test_sampled_data_step_from_the_environment(problem_vf):
     u, _ = LeastRestrictive(problem.dynamics, vf, "safety", epsilon=0.05, step=0.05)(
         np.array([1.0, 0.6, 0.0], np.float32), np.array([0.3], np.float32))
     np.testing.assert_allclose(info["safety_filter"]["action"], np.asarray(u), atol=1e-7)
+
+
+def test_wrappers_share_one_compilation_and_keep_their_own_parameters(problem_vf):
+    """Wrappers whose filters differ only in arrays (gamma) share the jitted decision; each still
+    decides with its own gamma, and a different static part (the step) gets its own function."""
+    from hjgym.wrappers import safety_filter
+
+    problem, vf = problem_vf
+    rng = np.random.default_rng(0)
+    xs = np.column_stack([rng.uniform(0.2, 1.8, 2000), rng.uniform(0.2, 5.4, 2000),
+                          rng.uniform(-math.pi, math.pi, 2000)]).astype(np.float32)
+    nominal = np.array([0.75], np.float32)
+    u_lo, _ = SmoothBlending(problem.dynamics, vf, "safety", gamma=0.2)(xs, np.tile(nominal, (2000, 1)))
+    u_hi, _ = SmoothBlending(problem.dynamics, vf, "safety", gamma=50.0)(xs, np.tile(nominal, (2000, 1)))
+    state = xs[np.argmax(np.abs(np.asarray(u_lo) - np.asarray(u_hi))[:, 0])]  # where the gammas differ
+    wrappers = [SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=g) for g in (0.2, 50.0)]
+    statics = [eqx.partition(w.filter, eqx.is_array)[1] for w in wrappers]
+    assert statics[0] == statics[1] and safety_filter._DECISIONS.get(statics[0]) is not None
+    actions = []
+    for w, g in zip(wrappers, (0.2, 50.0), strict=True):
+        w.reset(options={"state": state})
+        _, _, _, _, info = w.step(nominal)
+        direct, _ = SmoothBlending(problem.dynamics, vf, "safety", gamma=g)(state, nominal)
+        np.testing.assert_allclose(info["safety_filter"]["action"], np.asarray(direct), atol=1e-7)
+        actions.append(info["safety_filter"]["action"])
+    assert abs(float(actions[0][0]) - float(actions[1][0])) > 1e-3  # the gammas did matter here
+    stepped = SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=0.2, step=0.05)
+    assert eqx.partition(stepped.filter, eqx.is_array)[1] != statics[0]
