@@ -2,7 +2,7 @@
 
 On a Dubins value function (a small grid, solved once into a cache folder), for the filters built
 with `hjgym.filters.make_filter` (smooth blending, smooth least-restrictive, least-restrictive and
-the reachability controller pi*):
+the reachability controller pi*, and smooth blending and LR as sampled-data filters, `step=0.05`):
 
 * latency: one state per call of a jitted ``flt(x, u)`` (value and gradient lookup, d*, pi*, the
   constraint and the exact projection included), after compilation, ``block_until_ready`` on
@@ -47,7 +47,11 @@ FILTER_NAMES = {
     "smooth_least_restrictive": "SmoothLeastRestrictive (eps=0)",
     "least_restrictive": "LeastRestrictive (eps=0)",
     "reach": "ReachabilityController (pi*)",
+    "smooth_blending@step": "SmoothBlending (gamma=1), sampled-data (step=0.05 s)",
+    "least_restrictive@step": "LeastRestrictive (eps=0), sampled-data (step=0.05 s)",
 }
+#: the sampled-data rows' control step (the Dubins environment's)
+SAMPLED_STEP = 0.05
 BATCHES = (1, 16, 256, 4096)
 TARGET_LATENCY_US = 50.0
 TARGET_THROUGHPUT = 1e6
@@ -180,7 +184,8 @@ def main(argv=None) -> int:
     for ood in ("error", "clamp"):
         v = vf.with_options(out_of_domain=ood)
         for name in FILTER_NAMES:
-            flt = make_filter(name, dyn, v)
+            base, _, sampled = name.partition("@")
+            flt = make_filter(base, dyn, v, step=SAMPLED_STEP if sampled else None)
             step = jax.jit(lambda x, u, flt=flt: flt(x, u))
             lat = median_latency_us(step, singles, n_latency)
             lat_np = median_latency_us(step, singles_np, n_latency // 2)
@@ -188,7 +193,7 @@ def main(argv=None) -> int:
             for b in BATCHES:
                 tp[b] = throughput(step, jnp.asarray(xs_np[:b]), jnp.asarray(us_np[:b]), min_time)
             rows[(name, ood)] = (lat, lat_np, tp)
-            print(f"[{ood:5s}] {FILTER_NAMES[name]:32s} latency {lat:6.1f} us (numpy inputs {lat_np:6.1f} us); "
+            print(f"[{ood:5s}] {FILTER_NAMES[name]:52s} latency {lat:6.1f} us (numpy inputs {lat_np:6.1f} us); "
                   + ", ".join(f"B={b}: {tp[b]:.3g}/s" for b in BATCHES), flush=True)
 
     # equinox.filter_jit instead of a closure: the per-call pytree handling costs extra
