@@ -335,7 +335,10 @@ def reach_problem():
     return dyn, target, vf
 
 
-def test_closed_loop_liveness_reaches_target(reach_problem):
+@pytest.mark.parametrize("sampled", [False, True])
+def test_closed_loop_liveness_reaches_target(reach_problem, sampled):
+    """Liveness on a time-varying V: every filter reaches the target from 200 starts inside the
+    BRT, as continuous-time filters and as sampled-data ones (step = the 0.01 s hold)."""
     dyn, target, vf = reach_problem
     assert not vf.is_time_invariant
     rng = np.random.default_rng(5)
@@ -352,12 +355,13 @@ def test_closed_loop_liveness_reaches_target(reach_problem):
     reached_nominal = _min_l(target, xs) <= 0
     assert reached_nominal.mean() < 0.5, "the random nominal policy alone should mostly fail"
 
+    step = dt if sampled else None
     filters = {
-        "lr": LeastRestrictive(dyn, vf, "liveness", epsilon=-0.05),
-        "slr": SmoothLeastRestrictive(dyn, vf, "liveness", epsilon=-0.05),
-        "sb1": SmoothBlending(dyn, vf, "liveness", gamma=1.0),
-        "sb10": SmoothBlending(dyn, vf, "liveness", gamma=10.0, epsilon=-0.05),
-        "pi*": ReachabilityController(dyn, vf, "liveness"),
+        "lr": LeastRestrictive(dyn, vf, "liveness", epsilon=-0.05, step=step),
+        "slr": SmoothLeastRestrictive(dyn, vf, "liveness", epsilon=-0.05, step=step),
+        "sb1": SmoothBlending(dyn, vf, "liveness", gamma=1.0, step=step),
+        "sb10": SmoothBlending(dyn, vf, "liveness", gamma=10.0, epsilon=-0.05, step=step),
+        "pi*": ReachabilityController(dyn, vf, "liveness", step=step),
     }
     for name, flt in filters.items():
         xs, _ = _rollout(dyn, flt, nominal, x0, steps, dt, jax.random.PRNGKey(2))
