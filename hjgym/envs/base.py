@@ -4,7 +4,9 @@ A `Core` simulates ``num_envs`` copies of one system on arrays of shape ``(num_e
 single environment (`hjgym.envs.single.HJEnv`) drives a core of one and a native vector environment
 (`hjgym.envs.vector.HJVectorEnv`) a core of N, so both step the same code. The integrator is a
 zero-order-hold RK4 of the core's Dynamics object -- the one that the solver, the value function
-and the filters use -- compiled once per core (`rk4_stepper`). Every core holds one random
+and the filters use (`rk4_stepper`). Its compilation is shared by every core of the same kind: the
+arrays of the Dynamics and of the summary are arguments, not constants (`hjgym.envs.compiled`), so
+a new environment of the same system, even with other parameter values, compiles nothing. Every core holds one random
 generator per environment, so environment ``i`` of a vector environment seeded with ``s`` draws
 exactly what a single environment seeded with ``s + i`` draws.
 """
@@ -14,6 +16,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from hjgym.envs.compiled import batched_summary, rk4_stepper
 
 __all__ = ["INFO_KEYS", "ActionCheck", "Core", "check_action", "rk4_stepper", "summary_vector", "wrap_angles"]
 
@@ -67,43 +71,8 @@ def check_action(action, low, high, batch: tuple[int, ...] = (), tolerance: floa
     return ActionCheck(low, high, batch, tolerance)(action)
 
 
-def rk4_stepper(dynamics, h: float, substeps: int, summary):
-    """A jitted, batched zero-order-hold RK4 of ``dynamics``: ``(x, u, d) -> [x', summary(x', u)]``.
-
-    ``x`` (N, n), ``u`` (N, m) and ``d`` (N, k) are held over ``substeps`` RK4 steps of ``h``
-    seconds; the angles of ``dynamics.angle_dims`` are wrapped into [-pi, pi) at the end, and
-    ``summary`` (see `Core.summary`) is evaluated there, in the same compiled call. The result is
-    one (N, n + 5) float32 array.
-    """
-    import jax
-    import jax.numpy as jnp
-    from jax import lax
-
-    dims = list(dynamics.angle_dims)
-    pi = np.float32(math.pi)
-
-    def one(x, u, d):
-        def f(y):
-            return dynamics(y, u, d)
-
-        def body(_, y):
-            k1 = f(y)
-            k2 = f(y + (0.5 * h) * k1)
-            k3 = f(y + (0.5 * h) * k2)
-            k4 = f(y + h * k3)
-            return y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-
-        y = lax.fori_loop(0, substeps, body, x)
-        if dims:
-            a = jnp.mod(y[jnp.array(dims)] + pi, 2 * pi) - pi
-            y = y.at[jnp.array(dims)].set(jnp.where(a >= pi, -pi, a))
-        return jnp.concatenate([y, summary(y, u)])
-
-    return jax.jit(jax.vmap(one))
-
-
 def summary_vector(l_value, success, collision, outside, reward_rate):
-    """The five numbers `Core.summary` returns, as one float32 JAX vector."""
+    """The five numbers a core's ``summary`` returns, as one float32 JAX vector."""
     import jax.numpy as jnp
 
     return jnp.stack([jnp.asarray(v, jnp.float32) for v in (l_value, success, collision, outside, reward_rate)])
@@ -112,20 +81,25 @@ def summary_vector(l_value, success, collision, outside, reward_rate):
 class Core:
     """Abstract batched simulator. Subclasses set the system and implement the marked hooks.
 
-    Attributes set by ``_setup``: ``dynamics``, ``target_function``, ``reach_mode``, ``dt`` (the
-    environment step), ``substeps``, ``horizon`` (seconds), ``obs_low``/``obs_high`` and
-    ``states`` (num_envs, n), the true states.
+    Attributes set by ``_setup``: ``dynamics``, ``target_function``, ``reach_mode``, ``summary``,
+    ``dt`` (the environment step), ``substeps``, ``horizon`` (seconds), ``obs_low``/``obs_high``
+    and ``states`` (num_envs, n), the true states.
+
+    ``summary`` is what the compiled step reports besides x': a pytree (an equinox Module) called
+    as ``summary(x, u)`` on one state after a step and the action, in JAX, returning the
+    `summary_vector` of l(x), success, collision, out-of-arena (as 0/1) and the reward rate (the
+    reward is ``dt`` times it). It is a pytree rather than a method of the core so that its arrays
+    (a target function's centres, say) are passed to the shared compiled function at each call
+    and its static rest (a layout) keys that function's cache; it must not hold the core.
     """
 
     problem_name: str = ""
     value_grid: tuple[int, ...] | None = None
     value_progress: bool = True
 
-    def _setup(self, num_envs: int, dynamics, target_function, reach_mode: str, dt: float, substeps: int,
+    def _setup(self, num_envs: int, dynamics, target_function, reach_mode: str, summary, dt: float, substeps: int,
                horizon: float | None, obs_low, obs_high, *, terminate_on_collision: bool = True,
                violation_penalty: float = 0.0, value_function=None, integrator: bool = True):
-        import jax
-
         if not (dt > 0 and math.isfinite(dt)):
             raise ValueError(f"dt must be a positive number of seconds; got {dt}")
         if int(substeps) != substeps or substeps < 1:
@@ -134,6 +108,7 @@ class Core:
             raise ValueError(f"horizon must be > 0 seconds or None; got {horizon}")
         self.num_envs = int(num_envs)
         self.dynamics, self.target_function, self.reach_mode = dynamics, target_function, reach_mode
+        self.summary = summary
         self.dt, self.substeps, self.horizon = float(dt), int(substeps), horizon
         self.horizon_steps = None if horizon is None else max(1, int(math.ceil(horizon / dt - 1e-9)))
         self.obs_low = np.asarray(obs_low, np.float32)
@@ -148,15 +123,10 @@ class Core:
         self.states = np.zeros((self.num_envs, n), np.float32)
         self._no_disturbance = np.zeros((self.num_envs, dynamics.disturbance_dim), np.float32)
         self._no_action = np.zeros((self.num_envs, dynamics.control_dim), np.float32)
-        self._step = rk4_stepper(dynamics, self.dt / self.substeps, self.substeps, self.summary) if integrator else None
-        self._summary_fn = jax.jit(jax.vmap(self.summary))
+        self._step = rk4_stepper(dynamics, self.dt / self.substeps, self.substeps, summary) if integrator else None
+        self._summary_fn = batched_summary(summary)
 
     # ---- hooks -------------------------------------------------------------------------------
-    def summary(self, x, u):
-        """JAX, one state after a step and the action: `summary_vector` of l(x), success,
-        collision, out-of-arena (as 0/1) and the reward rate (the reward is ``dt`` times it)."""
-        raise NotImplementedError
-
     def sample_start(self, rng: np.random.Generator) -> np.ndarray:
         """A start state (n,) drawn with ``rng``."""
         raise NotImplementedError

@@ -2,17 +2,62 @@
 
 from __future__ import annotations
 
+import functools
 import math
+from typing import TYPE_CHECKING
 
+import equinox as eqx
 import numpy as np
 
 from hjgym.envs.base import Core, summary_vector
+from hjgym.envs.compiled import join_arrays, rk4_jit, shared_jit, split_arrays
 from hjgym.envs.single import HJEnv
 from hjgym.envs.vector import HJVectorEnv
 
-__all__ = ["DISTURBANCES", "BlimpCore", "BlimpEnv", "BlimpVectorEnv"]
+if TYPE_CHECKING:
+    from hjgym.problems import BlimpLayout
+    from hjgym.sets import TargetFunction
+
+__all__ = ["DISTURBANCES", "BlimpCore", "BlimpEnv", "BlimpSummary", "BlimpVectorEnv"]
 
 DISTURBANCES = ("none", "random", "adversarial")
+
+
+class BlimpSummary(eqx.Module):
+    """The blimp core's summary (see `Core`): l(x) of the spheres, success (within the goal
+    sphere), collision (l <= 0), out-of-arena and the reward rate -||(x, y, z) - goal||."""
+
+    layout: BlimpLayout = eqx.field(static=True)
+    target: TargetFunction
+
+    def __call__(self, x, u):
+        import jax.numpy as jnp
+
+        lay = self.layout
+        dist = jnp.linalg.norm(x[:3] - jnp.asarray(lay.goal, jnp.float32))
+        p, size = x[:3], jnp.asarray(lay.size, jnp.float32)
+        outside = jnp.any((p < 0.0) | (p > size))
+        l_value = self.target(x)
+        return summary_vector(l_value, dist <= lay.goal_radius, l_value <= 0.0, outside, -dist)
+
+
+def adversarial_stepper(dynamics, h: float, substeps: int, summary):
+    """`hjgym.envs.compiled.rk4_stepper` fed d* = argmin_d grad V . f3 d (the safety problem's
+    d*) of a value function: ``(vf, x, u) -> [x', summary]``, shared like the stepper."""
+    import jax
+
+    arrays, spec = split_arrays((dynamics, summary))
+    step = rk4_jit(spec, h, substeps)
+
+    def build():
+        def adversarial(a, vf, x, u):
+            dyn = join_arrays(a, spec)[0]
+            d_star = jax.vmap(lambda y: dyn.optimal_disturbance(y, vf.gradient(y), "safety"))(x)
+            return step(a, x, u, d_star)
+
+        return jax.jit(adversarial)
+
+    return functools.partial(shared_jit(("blimp-adversarial", spec, float(h), int(substeps)), build), arrays)
 
 
 class BlimpCore(Core):
@@ -30,9 +75,10 @@ class BlimpCore(Core):
         problem = get_problem("blimp")
         lay = self.layout = BLIMP_LAYOUT
         sx, sy, sz = lay.size
-        self._setup(num_envs, problem.dynamics, problem.target, "safety", dt, substeps, horizon,
-                    (0.0, 0.0, 0.0, -math.pi), (sx, sy, sz, math.pi), terminate_on_collision=terminate_on_collision,
-                    violation_penalty=violation_penalty, value_function=value_function)
+        self._setup(num_envs, problem.dynamics, problem.target, "safety", BlimpSummary(lay, problem.target), dt,
+                    substeps, horizon, (0.0, 0.0, 0.0, -math.pi), (sx, sy, sz, math.pi),
+                    terminate_on_collision=terminate_on_collision, violation_penalty=violation_penalty,
+                    value_function=value_function)
         self.value_grid, self.value_progress = value_grid, value_progress
         self.disturbance = disturbance
         if not 0 <= heading_noise <= math.pi:
@@ -48,16 +94,6 @@ class BlimpCore(Core):
         towards = math.atan2(self.layout.goal[1] - p[1], self.layout.goal[0] - p[0])
         return np.array([*p, towards + rng.uniform(-self.heading_noise, self.heading_noise)])
 
-    def summary(self, x, u):
-        import jax.numpy as jnp
-
-        lay = self.layout
-        dist = jnp.linalg.norm(x[:3] - jnp.asarray(lay.goal, jnp.float32))
-        p, size = x[:3], jnp.asarray(lay.size, jnp.float32)
-        outside = jnp.any((p < 0.0) | (p > size))
-        l_value = self.target_function(x)
-        return summary_vector(l_value, dist <= lay.goal_radius, l_value <= 0.0, outside, -dist)
-
     def disturbances(self, rngs, active):
         if self.disturbance != "random":
             return self._no_disturbance
@@ -71,16 +107,8 @@ class BlimpCore(Core):
         if self.disturbance != "adversarial":
             return super().integrate(actions, d, active)
         if self._adversarial_step is None:
-            import jax
-
-            dyn = self.dynamics
-            step = self._step  # the same RK4, fed d* = argmin_d grad V . f3 d (the safety problem's d*)
-
-            def adversarial(vf, x, u):
-                d_star = jax.vmap(lambda y: dyn.optimal_disturbance(y, vf.gradient(y), "safety"))(x)
-                return step(x, u, d_star)
-
-            self._adversarial_step = jax.jit(adversarial)
+            self._adversarial_step = adversarial_stepper(self.dynamics, self.dt / self.substeps, self.substeps,
+                                                         self.summary)
         return np.asarray(self._adversarial_step(self.value_function(), self.states, actions))
 
     def render(self, state, path, time):

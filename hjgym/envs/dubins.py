@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
+import equinox as eqx
 import numpy as np
 
 from hjgym.envs.base import Core, summary_vector
@@ -11,7 +13,11 @@ from hjgym.envs.dubins_world import DubinsScene, DubinsWorld
 from hjgym.envs.single import HJEnv
 from hjgym.envs.vector import HJVectorEnv
 
-__all__ = ["DubinsClutterEnv", "DubinsClutterVectorEnv", "DubinsCore", "dubins_start", "start_noise_of"]
+if TYPE_CHECKING:
+    from hjgym.problems import DubinsLayout
+
+__all__ = ["DubinsClutterEnv", "DubinsClutterVectorEnv", "DubinsCore", "DubinsSummary", "dubins_start",
+           "start_noise_of"]
 
 
 def start_noise_of(noise) -> np.ndarray:
@@ -38,7 +44,7 @@ class DubinsCore(Core):
 
         problem = get_problem("dubins")
         lay = self.layout = DUBINS_LAYOUT
-        self._setup(num_envs, problem.dynamics, problem.target, "safety", dt, substeps, horizon,
+        self._setup(num_envs, problem.dynamics, problem.target, "safety", DubinsSummary(lay), dt, substeps, horizon,
                     (0.0, 0.0, -math.pi), (lay.width, lay.length, math.pi),
                     terminate_on_collision=terminate_on_collision, violation_penalty=violation_penalty,
                     value_function=value_function)
@@ -54,9 +60,6 @@ class DubinsCore(Core):
     def sample_start(self, rng):
         return dubins_start(self.layout, self.start_noise, rng)
 
-    def summary(self, x, u):
-        return dubins_summary(self.layout, x)
-
     def ground_truth(self, l_values, collision):
         clearance = self.world.clearances(self.space, self.states[:, :2])
         return clearance, clearance <= 0.0
@@ -67,14 +70,20 @@ class DubinsCore(Core):
         return self._scene.frame(state, path, time, self.cached_value_function)
 
 
-def dubins_summary(layout, x):
-    """Success (within the goal disk), out-of-arena and the reward rate -||(x, y) - goal||; l and
-    the collision flag come from pymunk (`Core.ground_truth`)."""
-    import jax.numpy as jnp
+class DubinsSummary(eqx.Module):
+    """The Dubins cores' summary (see `Core`): success (within the goal disk), out-of-arena and
+    the reward rate -||(x, y) - goal||; l and the collision flag come from pymunk
+    (`Core.ground_truth`). The layout is static: its numbers are constants of the compilation."""
 
-    dist = jnp.hypot(x[0] - layout.goal[0], x[1] - layout.goal[1])
-    outside = (x[0] < 0.0) | (x[0] > layout.width) | (x[1] < 0.0) | (x[1] > layout.length)
-    return summary_vector(0.0, dist <= layout.goal_radius, False, outside, -dist)
+    layout: DubinsLayout = eqx.field(static=True)
+
+    def __call__(self, x, u):
+        import jax.numpy as jnp
+
+        lay = self.layout
+        dist = jnp.hypot(x[0] - lay.goal[0], x[1] - lay.goal[1])
+        outside = (x[0] < 0.0) | (x[0] > lay.width) | (x[1] < 0.0) | (x[1] > lay.length)
+        return summary_vector(0.0, dist <= lay.goal_radius, False, outside, -dist)
 
 
 class DubinsClutterEnv(HJEnv):

@@ -8,7 +8,7 @@ import numpy as np
 import pymunk
 
 from hjgym.envs.base import Core
-from hjgym.envs.dubins import dubins_start, dubins_summary, start_noise_of
+from hjgym.envs.dubins import DubinsSummary, dubins_start, start_noise_of
 from hjgym.envs.dubins_world import OBSTACLE_CATEGORY, ROBOT_CATEGORY, DubinsScene, DubinsWorld
 from hjgym.envs.single import HJEnv
 from hjgym.envs.vector import HJVectorEnv
@@ -30,7 +30,7 @@ class DubinsPhysicsCore(Core):
 
         problem = get_problem("dubins")
         lay = self.layout = DUBINS_LAYOUT
-        self._setup(num_envs, problem.dynamics, problem.target, "safety", dt, substeps, horizon,
+        self._setup(num_envs, problem.dynamics, problem.target, "safety", DubinsSummary(lay), dt, substeps, horizon,
                     (0.0, 0.0, -math.pi), (lay.width, lay.length, math.pi),
                     terminate_on_collision=terminate_on_collision, violation_penalty=violation_penalty,
                     value_function=value_function, integrator=False)
@@ -72,9 +72,6 @@ class DubinsPhysicsCore(Core):
 
     def sample_start(self, rng):
         return dubins_start(self.layout, self.start_noise, rng)
-
-    def summary(self, x, u):
-        return dubins_summary(self.layout, x)
 
     def set_state(self, i, x):
         super().set_state(i, x)

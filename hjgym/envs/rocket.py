@@ -3,20 +3,43 @@
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
+import equinox as eqx
 import numpy as np
 
 from hjgym.envs.base import Core, summary_vector
 from hjgym.envs.single import HJEnv
 from hjgym.envs.vector import HJVectorEnv
 
-__all__ = ["PAD", "RocketCore", "RocketLandingEnv", "RocketLandingVectorEnv"]
+if TYPE_CHECKING:
+    from hjgym.sets import TargetFunction
+
+__all__ = ["PAD", "RocketCore", "RocketLandingEnv", "RocketLandingVectorEnv", "RocketSummary"]
 
 PAD = (20.0, 20.0)  # the landing pad L = {|y| < 20, 0 < z < 20}
 ARENA = ((-150.0, 0.0), (150.0, 150.0))  # (y, z) of the value-function domain, down to the ground
 VELOCITY_BOUND, SPIN_BOUND = 600.0, 100.0
 START = ((40.0, 40.0), (100.0, 100.0))  # |y| and z of the starting region
 VALUE_LEVELS = ("verified", "learned")  # which level of the shipped network value_function() gives
+
+
+class RocketSummary(eqx.Module):
+    """The rocket core's summary (see `Core`): l(x) of the pad, landed (l <= 0), crashed (on the
+    ground beside the pad), out-of-arena and minus the paper's MPC stage cost as the reward rate."""
+
+    target: TargetFunction
+
+    def __call__(self, x, u):
+        import jax.numpy as jnp
+
+        l_value = self.target(x)
+        landed = l_value <= 0.0
+        crashed = (x[1] <= 0.0) & ~landed  # hit the ground beside the pad
+        (ylo, _), (yhi, zhi) = ARENA
+        outside = (x[0] < ylo) | (x[0] > yhi) | (x[1] > zhi)
+        mpc_distance = jnp.sqrt((jnp.abs(x[0]) - PAD[0]) ** 2 + (jnp.abs(x[1]) - PAD[1]) ** 2)
+        return summary_vector(l_value, landed, crashed, outside, -(jnp.linalg.norm(u) + mpc_distance))
 
 
 class RocketCore(Core):
@@ -37,9 +60,10 @@ class RocketCore(Core):
         self.value_level = value_level
         (ylo, zlo), (yhi, zhi) = ARENA
         v, w = VELOCITY_BOUND, SPIN_BOUND
-        self._setup(num_envs, Rocket6D(), Rectangle((-PAD[0], 0.0), PAD, dims=(0, 1), exact=False), "liveness",
-                    sim_dt * action_repeat, int(action_repeat), horizon, (ylo, zlo, -math.pi, -v, -v, -w),
-                    (yhi, zhi, math.pi, v, v, w), violation_penalty=violation_penalty, value_function=value_function)
+        pad = Rectangle((-PAD[0], 0.0), PAD, dims=(0, 1), exact=False)
+        self._setup(num_envs, Rocket6D(), pad, "liveness", RocketSummary(pad), sim_dt * action_repeat,
+                    int(action_repeat), horizon, (ylo, zlo, -math.pi, -v, -v, -w), (yhi, zhi, math.pi, v, v, w),
+                    violation_penalty=violation_penalty, value_function=value_function)
         self._scene = None
 
     def value_function(self):
@@ -56,17 +80,6 @@ class RocketCore(Core):
         (alo, zlo), (ahi, zhi) = START
         side = 1.0 if rng.uniform() < 0.5 else -1.0
         return np.array([side * rng.uniform(alo, ahi), rng.uniform(zlo, zhi), 0.0, 0.0, 0.0, 0.0])
-
-    def summary(self, x, u):
-        import jax.numpy as jnp
-
-        l_value = self.target_function(x)
-        landed = l_value <= 0.0
-        crashed = (x[1] <= 0.0) & ~landed  # hit the ground beside the pad
-        (ylo, _), (yhi, zhi) = ARENA
-        outside = (x[0] < ylo) | (x[0] > yhi) | (x[1] > zhi)
-        mpc_distance = jnp.sqrt((jnp.abs(x[0]) - PAD[0]) ** 2 + (jnp.abs(x[1]) - PAD[1]) ** 2)
-        return summary_vector(l_value, landed, crashed, outside, -(jnp.linalg.norm(u) + mpc_distance))
 
     def cost(self, collision, success, terminated, truncated):
         """The liveness constraint: 1.0 on the step an episode ends without landing."""

@@ -1,0 +1,139 @@
+"""Jitted functions shared by the environment cores: one compilation per kind of computation.
+
+A core's compiled functions (its RK4 step, its batched summary) depend on two things: the static
+part of the pytrees they compute with -- the Dynamics' class and non-array fields, the summary's
+layout, the target function's structure, the step ``h`` and ``substeps`` -- and their arrays (the
+Dynamics' parameters such as a speed, the target's centres and radii). `split_arrays` separates
+the two once, at construction; the static part keys a bounded module-level cache (`shared_jit`)
+and the arrays are passed at every call, never closed over. So every ``gym.make`` of the same
+kind of environment reuses one compilation, and two cores that differ only in parameter values
+share it too while each computes with its own values. Nothing is hashed per call: a core looks
+the cache up once and keeps the jitted function bound to its arrays (`rk4_stepper`,
+`batched_summary` return ``functools.partial(jitted, arrays)``).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable, Hashable
+
+import numpy as np
+
+__all__ = ["batched_summary", "join_arrays", "rk4_jit", "rk4_stepper", "shared_jit", "split_arrays"]
+
+#: jitted functions by the static part of their computation (bounded: the oldest goes first)
+_COMPILED: dict = {}
+_MAX_COMPILED = 32
+
+
+def shared_jit(key: Hashable, build: Callable[[], Callable]) -> Callable:
+    """The function cached under ``key``, else ``build()`` (cached under it).
+
+    A key that cannot be hashed (a static part with an unhashable field) gets a function of its
+    own, uncached. Cores keep what this returns, so evicting an entry never affects one built.
+    """
+    try:
+        fn = _COMPILED.get(key)
+    except TypeError:
+        return build()
+    if fn is None:
+        fn = build()
+        if len(_COMPILED) >= _MAX_COMPILED:
+            _COMPILED.pop(next(iter(_COMPILED)))
+        _COMPILED[key] = fn
+    return fn
+
+
+def split_arrays(tree) -> tuple[tuple, Hashable]:
+    """``(arrays, spec)``: the array leaves of ``tree`` packed into a few flat JAX arrays (one per
+    dtype and weak type: each array passed to a jitted function costs ~0.3 us per call) and the
+    static rest with the packing, from which `join_arrays` rebuilds ``tree``."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    params, static = eqx.partition(tree, eqx.is_array)
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    leaves = [jnp.asarray(v) for v in leaves]
+    groups: dict[tuple, list] = {}
+    where = []
+    for v in leaves:
+        members = groups.setdefault((v.dtype, v.weak_type), [])
+        where.append((list(groups).index((v.dtype, v.weak_type)), sum(m.size for m in members), v.shape))
+        members.append(v)
+    packed = tuple(jnp.concatenate([m.ravel() for m in members]) for members in groups.values())
+    return packed, (treedef, static, tuple(where))
+
+
+def join_arrays(arrays, spec):
+    """The pytree that `split_arrays` gave ``(arrays, spec)`` for, with ``arrays`` (traced or not)."""
+    import equinox as eqx
+    import jax
+
+    treedef, static, where = spec
+    leaves = [arrays[g][start:start + math.prod(shape)].reshape(shape) for g, start, shape in where]
+    return eqx.combine(jax.tree_util.tree_unflatten(treedef, leaves), static)
+
+
+def rk4_jit(spec, h: float, substeps: int) -> Callable:
+    """The shared jitted, batched RK4 of `rk4_stepper` for ``spec`` (of ``(dynamics, summary)``):
+    ``(arrays, x, u, d) -> [x', summary(x', u)]``."""
+    h, substeps = float(h), int(substeps)
+    return shared_jit(("rk4", spec, h, substeps), lambda: _build_rk4(spec, h, substeps))
+
+
+def _build_rk4(spec, h: float, substeps: int):
+    import jax
+    import jax.numpy as jnp
+    from jax import lax
+
+    pi = np.float32(math.pi)
+
+    def one(arrays, x, u, d):
+        dynamics, summary = join_arrays(arrays, spec)
+        dims = list(dynamics.angle_dims)
+
+        def f(y):
+            return dynamics(y, u, d)
+
+        def body(_, y):
+            k1 = f(y)
+            k2 = f(y + (0.5 * h) * k1)
+            k3 = f(y + (0.5 * h) * k2)
+            k4 = f(y + h * k3)
+            return y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+        y = lax.fori_loop(0, substeps, body, x)
+        if dims:
+            a = jnp.mod(y[jnp.array(dims)] + pi, 2 * pi) - pi
+            y = y.at[jnp.array(dims)].set(jnp.where(a >= pi, -pi, a))
+        return jnp.concatenate([y, summary(y, u)])
+
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
+
+
+def rk4_stepper(dynamics, h: float, substeps: int, summary):
+    """A jitted, batched zero-order-hold RK4 of ``dynamics``: ``(x, u, d) -> [x', summary(x', u)]``.
+
+    ``x`` (N, n), ``u`` (N, m) and ``d`` (N, k) are held over ``substeps`` RK4 steps of ``h``
+    seconds; the angles of ``dynamics.angle_dims`` are wrapped into [-pi, pi) at the end, and
+    ``summary`` (a pytree callable as ``summary(x, u)``, see `hjgym.envs.base.Core`) is evaluated
+    there, in the same compiled call. The result is one (N, n + 5) float32 array. The compiled
+    function is shared with every stepper of equal static parts (`rk4_jit`); this one is bound
+    to the arrays of ``dynamics`` and ``summary``.
+    """
+    arrays, spec = split_arrays((dynamics, summary))
+    return functools.partial(rk4_jit(spec, h, substeps), arrays)
+
+
+def batched_summary(summary):
+    """``summary`` over a batch, jitted and shared like `rk4_stepper`: ``(x, u) -> (N, 5)``."""
+    import jax
+
+    arrays, spec = split_arrays(summary)
+
+    def build():
+        return jax.jit(jax.vmap(lambda a, x, u: join_arrays(a, spec)(x, u), in_axes=(None, 0, 0)))
+
+    return functools.partial(shared_jit(("summary", spec), build), arrays)
