@@ -20,8 +20,11 @@ SMALL_PPO = {"n_steps": 128, "batch_size": 64, "n_epochs": 2}
 
 
 @pytest.fixture(scope="module")
-def dubins_vf():
-    return hjgym.value_function("dubins", grid_shape=(41, 101, 61), progress=False, out_of_domain="clamp")
+def dubins_vf(envs_cache):
+    """The Dubins value function on a 41 x 101 x 61 grid, solved into the test session's temporary
+    cache folder (conftest's ``envs_cache``), never the user's."""
+    return hjgym.value_function("dubins", grid_shape=(41, 101, 61), progress=False, directory=envs_cache,
+                                out_of_domain="clamp")
 
 
 def test_config_validates():
