@@ -6,9 +6,9 @@ single environment (`hjgym.envs.single.HJEnv`) drives a core of one and a native
 zero-order-hold RK4 of the core's Dynamics object -- the one that the solver, the value function
 and the filters use (`rk4_stepper`). Its compilation is shared by every core of the same kind: the
 arrays of the Dynamics and of the summary are arguments, not constants (`hjgym.envs.compiled`), so
-a new environment of the same system, even with other parameter values, compiles nothing. Every core holds one random
-generator per environment, so environment ``i`` of a vector environment seeded with ``s`` draws
-exactly what a single environment seeded with ``s + i`` draws.
+a new environment of the same system, even with other parameter values, compiles nothing. Every
+core holds one random generator per environment, so environment ``i`` of a vector environment
+seeded with ``s`` draws exactly what a single environment seeded with ``s + i`` draws.
 """
 
 from __future__ import annotations
