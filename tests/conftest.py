@@ -31,11 +31,11 @@ def pytest_configure(config):
     """A JAX compilation cache for the session (unless ``JAX_COMPILATION_CACHE_DIR`` names one, or
     ``HJGYM_TESTS_JAX_CACHE=0`` switches it off).
 
-    Every hjgym environment compiles its integrator for itself, and the tests build many
-    environments of the same system: with the cache, a second build reuses the first one's XLA
-    executable (its tracing still runs), which takes 0.2-0.4 s instead of 0.8-2 s per
-    ``gym.make``. The cache lives in a temporary folder removed at the end of the session, so no
-    executable outlives the code that compiled it.
+    Environments of one kind share their compilation within a process (hjgym/envs/compiled.py),
+    but the tests also build many filters, solvers and networks of the same shapes in different
+    objects: with the cache, a repeated compilation reuses the first one's XLA executable (its
+    tracing still runs). The cache lives in a temporary folder removed at the end of the session,
+    so no executable outlives the code that compiled it.
     """
     if os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.environ.get("HJGYM_TESTS_JAX_CACHE") == "0":
         return
