@@ -229,7 +229,7 @@ def test_sampled_data_step_from_the_environment(problem_vf):
 def test_wrappers_share_one_compilation_and_keep_their_own_parameters(problem_vf):
     """Wrappers whose filters differ only in arrays (gamma) share the jitted decision; each still
     decides with its own gamma, and a different static part (the step) gets its own function."""
-    from hjgym.wrappers import safety_filter
+    from hjgym import _jit
 
     problem, vf = problem_vf
     rng = np.random.default_rng(0)
@@ -241,7 +241,7 @@ def test_wrappers_share_one_compilation_and_keep_their_own_parameters(problem_vf
     state = xs[np.argmax(np.abs(np.asarray(u_lo) - np.asarray(u_hi))[:, 0])]  # where the gammas differ
     wrappers = [SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=g) for g in (0.2, 50.0)]
     statics = [eqx.partition(w.filter, eqx.is_array)[1] for w in wrappers]
-    assert statics[0] == statics[1] and safety_filter._DECISIONS.get(statics[0]) is not None
+    assert statics[0] == statics[1] and _jit._COMPILED.get(("filter", statics[0])) is not None
     actions = []
     for w, g in zip(wrappers, (0.2, 50.0), strict=True):
         w.reset(options={"state": state})

@@ -20,30 +20,9 @@ from collections.abc import Callable, Hashable
 
 import numpy as np
 
+from hjgym._jit import shared_jit
+
 __all__ = ["batched_summary", "join_arrays", "rk4_jit", "rk4_stepper", "shared_jit", "split_arrays"]
-
-#: jitted functions by the static part of their computation (bounded: the oldest goes first)
-_COMPILED: dict = {}
-_MAX_COMPILED = 32
-
-
-def shared_jit(key: Hashable, build: Callable[[], Callable]) -> Callable:
-    """The function cached under ``key``, else ``build()`` (cached under it).
-
-    A key that cannot be hashed (a static part with an unhashable field) gets a function of its
-    own, uncached. Cores keep what this returns, so evicting an entry never affects one built.
-    """
-    try:
-        fn = _COMPILED.get(key)
-    except TypeError:
-        return build()
-    if fn is None:
-        fn = build()
-        if len(_COMPILED) >= _MAX_COMPILED:
-            _COMPILED.pop(next(iter(_COMPILED)))
-        _COMPILED[key] = fn
-    return fn
-
 
 def split_arrays(tree) -> tuple[tuple, Hashable]:
     """``(arrays, spec)``: the array leaves of ``tree`` packed into a few flat JAX arrays (one per

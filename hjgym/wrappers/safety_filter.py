@@ -10,6 +10,7 @@ import gymnasium as gym
 import jax
 import numpy as np
 
+from hjgym._jit import shared_jit
 from hjgym.filters import BRANCHES, Filter, make_filter
 from hjgym.wrappers.protocol import resolve_source
 
@@ -69,32 +70,17 @@ def _resolve_step(step, env):
     return float(dt)
 
 
-#: jitted decisions by the filter's static rest (bounded: the oldest goes first)
-_DECISIONS: dict = {}
-_MAX_DECISIONS = 32
-
-
 def _compiled(flt: Filter):
     """The filter's decision as one jitted function of (arrays, x, u, t).
 
     The filter is split once into its arrays and its static rest; passing the arrays keeps the
     call cheap (no re-flattening or hashing of the module on every step, ~25 us instead of ~70
-    us). The jitted function is shared by the wrappers whose filters have equal static rests (a
-    new wrapper over the same kind of environment reuses the compilation); a static rest that
-    cannot be hashed gets its own.
+    us). The jitted function is shared (`hjgym._jit.shared_jit`) by the wrappers whose filters
+    have equal static rests, so a new wrapper over the same kind of environment reuses the
+    compilation.
     """
     params, static = eqx.partition(flt, eqx.is_array)
-    try:
-        decide = _DECISIONS.get(static)
-        cacheable = True
-    except TypeError:
-        decide, cacheable = None, False
-    if decide is None:
-        decide = jax.jit(lambda p, x, u, t: eqx.combine(p, static)(x, u, t))
-        if cacheable:
-            if len(_DECISIONS) >= _MAX_DECISIONS:
-                _DECISIONS.pop(next(iter(_DECISIONS)))
-            _DECISIONS[static] = decide
+    decide = shared_jit(("filter", static), lambda: jax.jit(lambda p, x, u, t: eqx.combine(p, static)(x, u, t)))
     return lambda x, u, t: decide(params, x, u, t)
 
 
