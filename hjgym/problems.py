@@ -22,8 +22,8 @@ from hjgym.reach.grid.grid import Grid
 from hjgym.reach.grid.solver import Convergence, SolverSettings, evaluate_target, solve
 from hjgym.sets import Complement, Offset, Rectangle, Sphere, TargetFunction, Union
 
-__all__ = ["BLIMP_LAYOUT", "brt_slice", "DUBINS_LAYOUT", "PROBLEMS", "BlimpLayout", "DubinsLayout", "ReachProblem",
-           "cache_dir", "get_problem", "value_function"]
+__all__ = ["BLIMP_LAYOUT", "BLIMP_WALL_MARGIN", "brt_slice", "DUBINS_LAYOUT", "PROBLEMS", "BlimpLayout",
+           "DubinsLayout", "ReachProblem", "cache_dir", "get_problem", "value_function"]
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +77,13 @@ class BlimpLayout:
 
     def obstacle_function(self) -> TargetFunction:
         return Union(*[Sphere((x, y, z), r, dims=(0, 1, 2)) for x, y, z, r in self.spheres])
+
+    def walled_obstacle_function(self) -> TargetFunction:
+        """The spheres and the arena's walls, floor and ceiling (``hjgym/Blimp-v1``):
+        l(x) = min(min_i ||p - c_i|| - R_i, distance from p to the arena's boundary), negative
+        outside the arena (the blimp is a point here, as the spheres' l has it)."""
+        arena = Rectangle((0.0, 0.0, 0.0), self.size, dims=(0, 1, 2))
+        return Union(self.obstacle_function(), Complement(arena))
 
 
 DUBINS_LAYOUT = DubinsLayout()
@@ -149,7 +156,25 @@ def _blimp() -> ReachProblem:
                         convergence=Convergence(tol=2e-3, window=0.1, band=0.05))
 
 
-PROBLEMS = {"dubins": _dubins, "blimp": _blimp}
+#: the margin (m) by which the walled blimp problem's grid extends past the arena's walls, floor
+#: and ceiling: the walls' zero level then lies inside the grid, with the WENO stencils' three
+#: nodes on either side, instead of on its edge, where only extrapolated ghost values lie outside
+BLIMP_WALL_MARGIN = (0.5, 0.5, 0.25)
+
+
+def _blimp_walls() -> ReachProblem:
+    """The blimp with the arena's boundary as an obstacle (``hjgym/Blimp-v1``): the shape and the
+    convergence settings of ``"blimp"`` on a domain grown by `BLIMP_WALL_MARGIN` (spacing
+    0.1375 m in x, y and z instead of 0.125 m)."""
+    lay = BLIMP_LAYOUT
+    (sx, sy, sz), (mx, my, mz) = lay.size, BLIMP_WALL_MARGIN
+    grid = Grid((-mx, -my, -mz, -math.pi), (sx + mx, sy + my, sz + mz, math.pi), (81, 81, 41, 21),
+                periodic_dims=(3,))
+    return ReachProblem("blimp_walls", Blimp4D(), grid, lay.walled_obstacle_function(), horizon=4.0, mode="safety",
+                        convergence=Convergence(tol=2e-3, window=0.1, band=0.05))
+
+
+PROBLEMS = {"dubins": _dubins, "blimp": _blimp, "blimp_walls": _blimp_walls}
 
 
 def get_problem(name: str) -> ReachProblem:
