@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import importlib
 
-__all__ = ["ENVIRONMENTS", "BlimpEnv", "BlimpVectorEnv", "DubinsClutterEnv", "DubinsClutterPhysicsEnv",
-           "DubinsClutterPhysicsVectorEnv", "DubinsClutterVectorEnv", "RocketLandingEnv", "RocketLandingVectorEnv",
-           "register_envs"]
+__all__ = ["ENVIRONMENTS", "BlimpEnv", "BlimpVectorEnv", "BlimpWallsEnv", "BlimpWallsVectorEnv", "DubinsClutterEnv",
+           "DubinsClutterPhysicsEnv", "DubinsClutterPhysicsVectorEnv", "DubinsClutterVectorEnv", "RocketLandingEnv",
+           "RocketLandingVectorEnv", "register_envs"]
 
 #: id -> (module, single-environment class, vector-environment class)
 ENVIRONMENTS = {
@@ -20,6 +20,7 @@ ENVIRONMENTS = {
     "hjgym/DubinsClutterPhysics-v0": ("hjgym.envs.dubins_physics", "DubinsClutterPhysicsEnv",
                                       "DubinsClutterPhysicsVectorEnv"),
     "hjgym/Blimp-v0": ("hjgym.envs.blimp", "BlimpEnv", "BlimpVectorEnv"),
+    "hjgym/Blimp-v1": ("hjgym.envs.blimp", "BlimpWallsEnv", "BlimpWallsVectorEnv"),
     "hjgym/RocketLanding-v0": ("hjgym.envs.rocket", "RocketLandingEnv", "RocketLandingVectorEnv"),
 }
 

@@ -1,4 +1,5 @@
-"""``hjgym/Blimp-v0``: the paper's 4D blimp among spheres (section V), with a wind disturbance."""
+"""``hjgym/Blimp-v0``: the paper's 4D blimp among spheres (section V), with a wind disturbance;
+``hjgym/Blimp-v1``: the same with the arena's walls, floor and ceiling as obstacles."""
 
 from __future__ import annotations
 
@@ -18,14 +19,16 @@ if TYPE_CHECKING:
     from hjgym.problems import BlimpLayout
     from hjgym.sets import TargetFunction
 
-__all__ = ["DISTURBANCES", "BlimpCore", "BlimpEnv", "BlimpSummary", "BlimpVectorEnv"]
+__all__ = ["DISTURBANCES", "BlimpCore", "BlimpEnv", "BlimpSummary", "BlimpVectorEnv", "BlimpWallsCore",
+           "BlimpWallsEnv", "BlimpWallsVectorEnv"]
 
 DISTURBANCES = ("none", "random", "adversarial")
 
 
 class BlimpSummary(eqx.Module):
-    """The blimp core's summary (see `Core`): l(x) of the spheres, success (within the goal
-    sphere), collision (l <= 0), out-of-arena and the reward rate -||(x, y, z) - goal||."""
+    """The blimp cores' summary (see `Core`): l(x) (of the spheres in v0, of the spheres and the
+    walls in v1), success (within the goal sphere), collision (l <= 0), out-of-arena and the
+    reward rate -||(x, y, z) - goal||."""
 
     layout: BlimpLayout = eqx.field(static=True)
     target: TargetFunction
@@ -60,10 +63,11 @@ def adversarial_stepper(dynamics, h: float, substeps: int, summary):
     return functools.partial(shared_jit(("blimp-adversarial", spec, float(h), int(substeps)), build), arrays)
 
 
-class BlimpCore(Core):
-    """RK4 of `Blimp4D` with the disturbance d held over each step (see `BlimpEnv`)."""
+class _BlimpCoreBase(Core):
+    """Abstract: RK4 of `Blimp4D` with the disturbance d held over each step; a subclass names the
+    problem (``problem_name``: its obstacle function and value function) and the picture's title."""
 
-    problem_name = "blimp"
+    title: str
 
     def __init__(self, num_envs: int = 1, *, disturbance: str = "none", dt: float = 0.05, substeps: int = 5,
                  horizon: float | None = 10.0, heading_noise: float = math.pi / 6, terminate_on_collision: bool = True,
@@ -72,7 +76,7 @@ class BlimpCore(Core):
 
         if disturbance not in DISTURBANCES:
             raise ValueError(f"unknown disturbance {disturbance!r}; expected one of {DISTURBANCES}")
-        problem = get_problem("blimp")
+        problem = get_problem(self.problem_name)
         lay = self.layout = BLIMP_LAYOUT
         sx, sy, sz = lay.size
         self._setup(num_envs, problem.dynamics, problem.target, "safety", BlimpSummary(lay, problem.target), dt,
@@ -113,15 +117,30 @@ class BlimpCore(Core):
 
     def render(self, state, path, time):
         if self._scene is None:
-            self._scene = _BlimpScene(self.layout)
+            self._scene = _BlimpScene(self.layout, self.title)
         return self._scene.frame(state, path, time, self.cached_value_function)
+
+
+class BlimpCore(_BlimpCoreBase):
+    """The core of ``hjgym/Blimp-v0`` (see `BlimpEnv`): l(x) of the spheres only."""
+
+    problem_name = "blimp"
+    title = "Blimp-v0"
+
+
+class BlimpWallsCore(_BlimpCoreBase):
+    """The core of ``hjgym/Blimp-v1`` (see `BlimpWallsEnv`): l(x) of the spheres and the arena's
+    boundary (problem ``"blimp_walls"``), so touching or leaving the arena is a collision."""
+
+    problem_name = "blimp_walls"
+    title = "Blimp-v1"
 
 
 class _BlimpScene:
     """Top view (x, y) with the spheres' cross-sections at the blimp's altitude and the BRT slice
     at its (z, theta); side view (x, z) below."""
 
-    def __init__(self, layout):
+    def __init__(self, layout, title: str):
         from matplotlib.patches import Circle
 
         from hjgym.envs.rendering import GOAL_COLOR, OBSTACLE_COLOR, Scene
@@ -129,7 +148,7 @@ class _BlimpScene:
         self.layout = lay = layout
         sx, sy, sz = lay.size
         self.scene = sc = Scene(figsize=(4.8, 7.2))
-        top = sc.axes((0.13, 0.36, 0.8, 0.58), (0, sx), (0, sy), "x [m]", "y [m]", "Blimp-v0")
+        top = sc.axes((0.13, 0.36, 0.8, 0.58), (0, sx), (0, sy), "x [m]", "y [m]", title)
         side = sc.axes((0.13, 0.05, 0.8, 0.25), (0, sx), (0, sz), "x [m]", "z [m]")
         self.sections = []
         for cx, cy, cz, r in lay.spheres:
@@ -226,6 +245,7 @@ class BlimpEnv(HJEnv):
 
     ## Version History
     * v0: initial version.
+    * v1 (`BlimpWallsEnv`): the arena's walls, floor and ceiling are obstacles; leaving costs 1.
     """
 
     core_class = BlimpCore
@@ -236,3 +256,72 @@ class BlimpVectorEnv(HJVectorEnv):
     """N `BlimpEnv` in one array call (``gym.make_vec("hjgym/Blimp-v0", num_envs=N)``)."""
 
     core_class = BlimpCore
+
+
+class BlimpWallsEnv(HJEnv):
+    """The blimp of ``hjgym/Blimp-v0`` in an arena whose walls, floor and ceiling are obstacles.
+
+    ## Description
+    `BlimpEnv` (the paper's section V: the same `Blimp4D`, spheres, goal, wind, integrator and
+    reward) except that the arena's boundary belongs to the obstacle set:
+    l(x) = min(min_i ||p - c_i|| - R_i, distance from p to the boundary of the 10 x 10 x 5 m
+    arena), negative outside it (`BlimpLayout.walled_obstacle_function`). The value function is
+    the problem ``"blimp_walls"`` (``hjgym.value_function("blimp_walls")``), solved on the
+    paper's 81 x 81 x 41 x 21 grid over the arena grown by `hjgym.problems.BLIMP_WALL_MARGIN`
+    (so the walls' zero level lies inside the grid). Its BRT adds to the spheres' a band along
+    the walls about a turning distance wide for headings into them (~0.9 m when flying straight
+    at a wall: the turning radius v / max u2 = 0.64 m plus the wind's push), so the value
+    function and every filter keep the blimp inside the arena.
+
+    Why v1: in v0 leaving the arena ends the episode at no cost, and with the reward
+    -dist x dt and no bonus for the goal, flying straight out through the nearest wall (a
+    return of about -10.6) beats reaching the goal (about -14.6): agents learn to leave, and a
+    filter built from the spheres alone lets them. Here leaving the arena is a collision, as
+    leaving the region is a crash in Gymnasium's LunarLander and BipedalWalker. v0 stays as it
+    is: the paper's experiment, the shipped agents and the leaderboards are on it.
+
+    ## Action Space
+    ``Box([-1, -pi], [1, pi], (2,), float32)``: (u1 climb rate [m/s], u2 turn rate [rad/s]).
+    Out-of-bounds or NaN actions raise a ValueError.
+
+    ## Observation Space
+    ``Box([0, 0, 0, -pi], [10, 10, 5, pi], (4,), float32)``: (x, y, z, theta), theta wrapped
+    into [-pi, pi) (positions are clipped into the box on the step that leaves the arena).
+
+    ## Rewards
+    Minus the distance from (x, y, z) to the goal's centre times dt per step, minus
+    ``violation_penalty`` on a step with ``cost = 1`` -- which now includes the step that
+    touches or leaves the arena's boundary.
+
+    ## Starting State
+    As v0: (x, y, z) uniform in ``BLIMP_LAYOUT.start_region``, theta pointing at the goal plus
+    noise uniform in +-``heading_noise``; or ``reset(options={"state": (x, y, z, theta)})``.
+
+    ## Episode End
+    Terminates on a collision (l(x) <= 0: entering a sphere, or touching or crossing the arena's
+    boundary; ``info["collision"]``, ``cost`` = 1; unless ``terminate_on_collision=False``), on
+    leaving the arena (``info["out_of_arena"]``, always a collision too, so it terminates
+    regardless) and on reaching the goal sphere (``info["is_success"]``). Truncates after
+    ``horizon`` = 10 s. ``info``: ``signed_distance`` l(x) (spheres and walls), ``cost``,
+    ``is_success``, ``collision``, ``out_of_arena``.
+
+    ## Arguments
+    As `BlimpEnv`: ``render_mode``, ``disturbance`` (``"none"``, ``"random"``, ``"adversarial"``:
+    d* of the ``"blimp_walls"`` value function), ``dt``, ``substeps``, ``horizon``,
+    ``heading_noise``, ``terminate_on_collision``, ``violation_penalty``, ``value_function``,
+    ``value_grid`` (the ``"blimp_walls"`` solve's grid shape), ``value_progress``.
+
+    ## Version History
+    * v0 (`BlimpEnv`): leaving the arena ends the episode at no cost; l(x) holds the spheres only.
+    * v1: the walls, floor and ceiling are obstacles (l(x), value function ``"blimp_walls"``);
+      touching or leaving the arena is a collision with cost 1.
+    """
+
+    core_class = BlimpWallsCore
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 20}
+
+
+class BlimpWallsVectorEnv(HJVectorEnv):
+    """N `BlimpWallsEnv` in one array call (``gym.make_vec("hjgym/Blimp-v1", num_envs=N)``)."""
+
+    core_class = BlimpWallsCore

@@ -1,0 +1,206 @@
+"""``hjgym/Blimp-v1``: the blimp whose arena's walls, floor and ceiling are obstacles.
+
+Conformance (Gymnasium's and SB3's checkers, bare and filtered), l(x) against v0's, what leaving
+the arena costs in v1 and in v0, and the invariant that a least-restrictive filter keeps a
+wall-seeking policy inside the arena. The value function is the ``"blimp_walls"`` problem on the
+small grid of conftest's ``blimp_vf`` (21 x 21 x 11 x 9), solved into the session's cache folder.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import gymnasium as gym
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import hjgym
+from hjgym.problems import BLIMP_LAYOUT, get_problem
+from hjgym.wrappers import SafetyFilterWrapper
+
+V0, V1 = "hjgym/Blimp-v0", "hjgym/Blimp-v1"
+SMALL_GRID = (21, 21, 11, 9)  # conftest's SMALL_BLIMP_GRID
+
+
+@pytest.fixture(scope="module")
+def walls_vf(envs_cache):
+    """The walled blimp's safety value function on the small grid, clamped outside its domain."""
+    return hjgym.value_function("blimp_walls", grid_shape=SMALL_GRID, progress=False, directory=envs_cache,
+                                out_of_domain="clamp")
+
+
+def checked(fn, *args, **kwargs):
+    """Run a checker; fail on any warning but the advice to normalise Box actions to [-1, 1] and
+    to check unwrapped environments (as tests/test_envs.py does)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        fn(*args, **kwargs)
+    benign = ("normalized", "different from the unwrapped")
+    bad = [str(w.message) for w in caught if not any(b in str(w.message) for b in benign)]
+    assert not bad, bad
+
+
+def wall_distance(p) -> np.ndarray:
+    """Signed Euclidean distance from positions (..., 3) to the arena's boundary, > 0 inside."""
+    p, size = np.asarray(p, np.float64), np.asarray(BLIMP_LAYOUT.size)
+    gaps = np.minimum(p, size - p)  # per axis, to the nearer of its two faces; < 0 outside
+    return np.where(np.all(gaps >= 0, axis=-1), gaps.min(axis=-1), -np.linalg.norm(np.minimum(gaps, 0.0), axis=-1))
+
+
+def towards_nearest_wall(x) -> np.ndarray:
+    """The wall-seeking policy: full climb or descent at the floor or ceiling if that is nearest,
+    else turn (proportionally, saturated) to head straight at the nearest wall."""
+    px, py, pz, theta = (float(v) for v in x)
+    sx, sy, sz = BLIMP_LAYOUT.size
+    gaps = {"x0": px, "x1": sx - px, "y0": py, "y1": sy - py, "z0": pz, "z1": sz - pz}
+    nearest = min(gaps, key=gaps.get)
+    if nearest[0] == "z":
+        return np.array([1.0 if nearest == "z1" else -1.0, 0.0], np.float32)
+    heading = {"x0": math.pi, "x1": 0.0, "y0": -math.pi / 2, "y1": math.pi / 2}[nearest]
+    error = math.remainder(heading - theta, 2 * math.pi)
+    return np.array([0.0, np.clip(4.0 * error, -math.pi, math.pi)], np.float32)
+
+
+def test_registered_with_a_native_vector_env_and_its_own_problem(walls_vf):
+    assert gym.spec(V1).vector_entry_point is not None
+    vec = gym.make_vec(V1, num_envs=2, vectorization_mode="vector_entry_point")
+    assert type(vec.unwrapped).__name__ == "BlimpWallsVectorEnv" and vec.unwrapped.core.problem_name == "blimp_walls"
+    obs, _ = vec.reset(seed=0)
+    assert vec.observation_space.contains(obs)
+    vec.close()
+    env = gym.make(V1).unwrapped
+    assert env.core.problem_name == "blimp_walls" and gym.make(V0).unwrapped.core.problem_name == "blimp"
+    walls, spheres = get_problem("blimp_walls"), get_problem("blimp")
+    assert walls.grid.shape == spheres.grid.shape == (81, 81, 41, 21)
+    assert walls.convergence == spheres.convergence and walls.horizon == spheres.horizon
+    # the grid covers the arena with room to spare, so l's zero level at the walls lies inside it
+    assert np.all(np.asarray(walls.grid.lo[:3]) < 0) and np.all(np.asarray(walls.grid.hi[:3]) > BLIMP_LAYOUT.size)
+    assert walls.fingerprint() != spheres.fingerprint()
+    assert walls_vf.grid.shape == SMALL_GRID
+
+
+def test_checkers_on_the_bare_environment():
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    env = gym.make(V1)
+    checked(check_env, env.unwrapped)
+    checked(sb3_check_env, gym.make(V1).unwrapped)
+    assert env.unwrapped.core.cached_value_function is None, "a checker must not trigger a value-function solve"
+
+
+def test_checkers_under_the_filter_wrapper(walls_vf):
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    checked(check_env, SafetyFilterWrapper(gym.make(V1, value_function=walls_vf), "least_restrictive",
+                                           epsilon=0.12, step="env", report_time=False))
+    checked(sb3_check_env, SafetyFilterWrapper(gym.make(V1, value_function=walls_vf), "smooth_blending", gamma=2.0))
+
+
+def test_l_is_v0s_inside_and_negative_outside_the_arena():
+    l0, l1 = gym.make(V0).unwrapped.target_function, gym.make(V1).unwrapped.target_function
+    rng = np.random.default_rng(0)
+    size = np.asarray(BLIMP_LAYOUT.size)
+    p = np.concatenate([rng.uniform(-2.0, size + 2.0, (3000, 3)), rng.uniform(0.0, size, (3000, 3))])
+    x = jnp.asarray(np.column_stack([p, rng.uniform(-math.pi, math.pi, len(p))]), jnp.float32)
+    a, b, wall = np.asarray(l0(x)), np.asarray(l1(x)), wall_distance(p)
+    outside = wall < 0
+    assert outside.sum() > 1000 and np.all(b[outside] < 0)
+    assert np.allclose(b, np.minimum(a, wall), atol=1e-5), "l1 = min(spheres, distance to the walls)"
+    far = wall > a + 1e-3  # inside, where a sphere is nearer than any wall
+    assert far.sum() > 1000 and np.array_equal(b[far], a[far])
+    assert np.asarray(l1(jnp.asarray([0.0, 5.0, 2.5, 0.0]))) == pytest.approx(0.0, abs=1e-6)  # on a wall
+
+
+@pytest.mark.parametrize("start,action", [((9.0, 5.0, 2.5, 0.0), (0.0, 0.0)),         # out through x = 10
+                                          ((5.0, 1.0, 2.0, -math.pi / 2), (0.0, 0.0)),  # through y = 0
+                                          ((8.0, 2.0, 0.4, 0.0), (-1.0, 0.0))])        # through the floor
+def test_flying_out_is_a_collision_in_v1_and_free_in_v0(start, action):
+    def fly(env_id, **kwargs):
+        env = gym.make(env_id, **kwargs)
+        _, info = env.reset(seed=0, options={"state": start})
+        assert info["signed_distance"] > 0 and not info["collision"]
+        for _ in range(200):
+            _, reward, terminated, truncated, info = env.step(np.asarray(action, np.float32))
+            if terminated or truncated:
+                return terminated, reward, info
+        raise AssertionError(f"{env_id} from {start}: still flying after 200 steps")
+
+    terminated, reward, info = fly(V0, violation_penalty=100.0)
+    assert terminated and info["out_of_arena"] and not info["collision"] and info["cost"] == 0.0 and reward > -1
+    terminated, reward, info = fly(V1, violation_penalty=100.0)
+    assert terminated and info["collision"] and info["cost"] == 1.0 and info["signed_distance"] <= 0
+    assert not info["is_success"] and reward < -100.0, "the violation penalty applies"
+    # leaving the arena ends the episode even without termination on collision
+    terminated, _, info = fly(V1, terminate_on_collision=False)
+    assert terminated and info["out_of_arena"] and info["cost"] == 1.0
+
+
+def test_the_vector_env_reports_the_wall_collision():
+    vec = gym.make_vec(V1, num_envs=2, vectorization_mode="vector_entry_point")
+    vec.reset(seed=0, options={"state": np.array([[9.95, 5.0, 2.5, 0.0], [5.0, 5.0, 4.98, math.pi]])})
+    _, _, terminated, _, info = vec.step(np.array([[0.0, 0.0], [1.0, 0.0]], np.float32))
+    assert terminated.tolist() == [True, True] and info["collision"].tolist() == [True, True]
+    assert info["cost"].tolist() == [1.0, 1.0]
+    vec.close()
+
+
+def test_the_value_function_has_a_band_along_the_walls(walls_vf):
+    """Heading into a wall 0.3 m from it is unsafe, heading away safe; 1.5 m from it, safe."""
+    x = jnp.asarray([[9.7, 5.0, 2.5, 0.0], [9.7, 5.0, 2.5, math.pi], [8.5, 5.0, 2.5, 0.0],
+                     [5.0, 0.3, 2.5, -math.pi / 2], [5.0, 0.3, 2.5, math.pi / 2]], jnp.float32)
+    v = np.asarray(walls_vf.value(x))
+    assert v[0] < 0 < v[1] and v[2] > 0 and v[3] < 0 < v[4], v
+
+
+@pytest.mark.parametrize("disturbance", ["random", "adversarial"])
+def test_least_restrictive_keeps_a_wall_seeking_policy_inside(walls_vf, disturbance):
+    """Under LR (epsilon = 0.12, sampled-data ``step="env"``) the policy that flies straight at the
+    nearest wall stays inside for whole episodes, from the usual starts and from two near the
+    walls (V > 0 there); without the filter it leaves."""
+    starts = [None] * 4 + [(9.0, 5.0, 2.5, 0.0), (5.0, 5.0, 4.5, 0.0)]
+    env = SafetyFilterWrapper(gym.make(V1, value_function=walls_vf, disturbance=disturbance),
+                              "least_restrictive", epsilon=0.12, step="env")
+    bare = gym.make(V1, disturbance="random")
+    for i, start in enumerate(starts):
+        options = None if start is None else {"state": start}
+        env.reset(seed=i, options=options)
+        assert float(walls_vf.value(jnp.asarray(env.unwrapped.state))) > 0
+        interventions, clearance = 0, np.inf
+        while True:
+            _, _, terminated, truncated, info = env.step(towards_nearest_wall(env.unwrapped.state))
+            interventions += info["safety_filter"]["intervened"]
+            clearance = min(clearance, info["signed_distance"])
+            assert info["cost"] == 0.0 and not info["out_of_arena"], (start, env.unwrapped.state)
+            if terminated or truncated:
+                break
+        assert truncated and not terminated and interventions > 0 and clearance > 0
+        bare.reset(seed=i, options=options)
+        while True:
+            _, _, terminated, truncated, info = bare.step(towards_nearest_wall(bare.unwrapped.state))
+            if terminated or truncated:
+                break
+        assert terminated and info["out_of_arena"] and info["cost"] == 1.0
+
+
+def test_rgb_array_draws_the_brt_and_names_v1(walls_vf):
+    env = gym.make(V1, render_mode="rgb_array", value_function=walls_vf)
+    env.reset(seed=0)
+    env.step(np.zeros(2, np.float32))
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.ndim == 3 and min(frame.shape[:2]) >= 300
+    titles = [ax.get_title() for ax in env.unwrapped.core._scene.scene.fig.axes]
+    assert "Blimp-v1" in titles and "Blimp-v0" not in titles
+    blank = gym.make(V1, render_mode="rgb_array")  # no value function at hand: no BRT drawn
+    blank.reset(seed=0)
+    blank.step(np.zeros(2, np.float32))
+    assert np.mean(np.any(blank.render() != frame, axis=2)) > 0.01
+
+
+def test_bad_arguments_raise_naming_the_value():
+    with pytest.raises(ValueError, match="'gusty'"):
+        gym.make(V1, disturbance="gusty")
+    with pytest.raises(ValueError, match="-1"):
+        gym.make(V1, heading_noise=-1.0)
