@@ -277,8 +277,11 @@ class BlimpWallsEnv(HJEnv):
     -dist x dt and no bonus for the goal, flying straight out through the nearest wall (a
     return of about -10.6) beats reaching the goal (about -14.6): agents learn to leave, and a
     filter built from the spheres alone lets them. Here leaving the arena is a collision, as
-    leaving the region is a crash in Gymnasium's LunarLander and BipedalWalker. v0 stays as it
-    is: the paper's experiment, the shipped agents and the leaderboards are on it.
+    leaving the region is a crash in Gymnasium's LunarLander and BipedalWalker: it costs 1, so
+    ``violation_penalty`` applies to it (with the default penalty of 0 the reward alone still
+    prefers leaving, as it prefers a crash into a sphere: pass a penalty -- the shipped agents
+    were trained with 200 -- or treat ``cost`` as a constraint). v0 stays as it is: the paper's
+    experiment, the shipped agents and the leaderboards are on it.
 
     ## Action Space
     ``Box([-1, -pi], [1, pi], (2,), float32)``: (u1 climb rate [m/s], u2 turn rate [rad/s]).
