@@ -71,3 +71,10 @@ def blimp_vf(envs_cache):
     """The blimp safety value function on a 21 x 21 x 11 x 9 grid, clamped outside its domain."""
     return hjgym.value_function("blimp", grid_shape=SMALL_BLIMP_GRID, progress=False, directory=envs_cache,
                                 out_of_domain="clamp")
+
+
+@pytest.fixture(scope="session")
+def blimp_walls_vf(envs_cache):
+    """The walled blimp's (hjgym/BlimpWalls-v0) value function on the same small grid, clamped."""
+    return hjgym.value_function("blimp_walls", grid_shape=SMALL_BLIMP_GRID, progress=False, directory=envs_cache,
+                                out_of_domain="clamp")

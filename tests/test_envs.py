@@ -24,8 +24,9 @@ IDS = list(ENVIRONMENTS)
 DUBINS_IDS = ["hjgym/DubinsClutter-v0", "hjgym/DubinsClutterPhysics-v0"]
 
 
-def small_vf(env_id, dubins_vf, blimp_vf):
-    return {"hjgym/Blimp-v0": blimp_vf, "hjgym/RocketLanding-v0": None}.get(env_id, dubins_vf)
+def small_vf(env_id, dubins_vf, blimp_vf, blimp_walls_vf=None):
+    vfs = {"hjgym/Blimp-v0": blimp_vf, "hjgym/BlimpWalls-v0": blimp_walls_vf, "hjgym/RocketLanding-v0": None}
+    return vfs.get(env_id, dubins_vf)
 
 
 class RocketStandIn(ValueFunction):
@@ -70,10 +71,10 @@ def test_checkers_on_the_bare_environment(env_id):
 
 
 @pytest.mark.parametrize("env_id", IDS)
-def test_checkers_under_the_filter_wrapper(env_id, dubins_vf, blimp_vf):
+def test_checkers_under_the_filter_wrapper(env_id, dubins_vf, blimp_vf, blimp_walls_vf):
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-    vf = small_vf(env_id, dubins_vf, blimp_vf)
+    vf = small_vf(env_id, dubins_vf, blimp_vf, blimp_walls_vf)
     # the rocket has no value function yet: "none" needs none ("cbf" is safety-only)
     flt = dict(filter="none") if vf is None else dict(filter="smooth_blending", gamma=2.0)
     kwargs = {} if vf is None else {"value_function": vf}
@@ -209,7 +210,7 @@ def test_random_disturbance_stays_in_the_ball_and_moves_the_blimp():
 
 
 @pytest.mark.parametrize("env_id", IDS)
-def test_rgb_array_is_a_real_picture(env_id, dubins_vf, blimp_vf):
+def test_rgb_array_is_a_real_picture(env_id, dubins_vf, blimp_vf, blimp_walls_vf):
     def frame(**kwargs):
         env = gym.make(env_id, render_mode="rgb_array", **kwargs)
         env.reset(seed=0)
@@ -220,7 +221,7 @@ def test_rgb_array_is_a_real_picture(env_id, dubins_vf, blimp_vf):
     plain = frame()
     assert plain.dtype == np.uint8 and plain.ndim == 3 and plain.shape[2] == 3 and min(plain.shape[:2]) >= 300
     assert plain.std() > 20 and len(np.unique(plain.reshape(-1, 3), axis=0)) > 50
-    vf = small_vf(env_id, dubins_vf, blimp_vf) or RocketStandIn()
+    vf = small_vf(env_id, dubins_vf, blimp_vf, blimp_walls_vf) or RocketStandIn()
     shown = frame(value_function=vf)  # the BRT slice appears once a value function is at hand
     assert shown.shape == plain.shape and np.mean(np.any(shown != plain, axis=2)) > 0.01
 

@@ -1,7 +1,7 @@
-"""``hjgym/Blimp-v1``: the blimp whose arena's walls, floor and ceiling are obstacles.
+"""``hjgym/BlimpWalls-v0``: the blimp whose arena's walls, floor and ceiling are obstacles.
 
 Conformance (Gymnasium's and SB3's checkers, bare and filtered), l(x) against v0's, what leaving
-the arena costs in v1 and in v0, and the invariant that a least-restrictive filter keeps a
+the arena costs in BlimpWalls-v0 and in Blimp-v0, and the invariant that a least-restrictive filter keeps a
 wall-seeking policy inside the arena. The value function is the ``"blimp_walls"`` problem on the
 small grid of conftest's ``blimp_vf`` (21 x 21 x 11 x 9), solved into the session's cache folder.
 """
@@ -17,19 +17,17 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import hjgym
 from hjgym.problems import BLIMP_LAYOUT, get_problem
 from hjgym.wrappers import SafetyFilterWrapper
 
-V0, V1 = "hjgym/Blimp-v0", "hjgym/Blimp-v1"
+V0, WALLS = "hjgym/Blimp-v0", "hjgym/BlimpWalls-v0"
 SMALL_GRID = (21, 21, 11, 9)  # conftest's SMALL_BLIMP_GRID
 
 
 @pytest.fixture(scope="module")
-def walls_vf(envs_cache):
-    """The walled blimp's safety value function on the small grid, clamped outside its domain."""
-    return hjgym.value_function("blimp_walls", grid_shape=SMALL_GRID, progress=False, directory=envs_cache,
-                                out_of_domain="clamp")
+def walls_vf(blimp_walls_vf):
+    """The walled blimp's safety value function on the small grid (conftest), clamped."""
+    return blimp_walls_vf
 
 
 def checked(fn, *args, **kwargs):
@@ -65,13 +63,13 @@ def towards_nearest_wall(x) -> np.ndarray:
 
 
 def test_registered_with_a_native_vector_env_and_its_own_problem(walls_vf):
-    assert gym.spec(V1).vector_entry_point is not None
-    vec = gym.make_vec(V1, num_envs=2, vectorization_mode="vector_entry_point")
+    assert gym.spec(WALLS).vector_entry_point is not None
+    vec = gym.make_vec(WALLS, num_envs=2, vectorization_mode="vector_entry_point")
     assert type(vec.unwrapped).__name__ == "BlimpWallsVectorEnv" and vec.unwrapped.core.problem_name == "blimp_walls"
     obs, _ = vec.reset(seed=0)
     assert vec.observation_space.contains(obs)
     vec.close()
-    env = gym.make(V1).unwrapped
+    env = gym.make(WALLS).unwrapped
     assert env.core.problem_name == "blimp_walls" and gym.make(V0).unwrapped.core.problem_name == "blimp"
     walls, spheres = get_problem("blimp_walls"), get_problem("blimp")
     assert walls.grid.shape == spheres.grid.shape == (81, 81, 41, 21)
@@ -85,22 +83,22 @@ def test_registered_with_a_native_vector_env_and_its_own_problem(walls_vf):
 def test_checkers_on_the_bare_environment():
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-    env = gym.make(V1)
+    env = gym.make(WALLS)
     checked(check_env, env.unwrapped)
-    checked(sb3_check_env, gym.make(V1).unwrapped)
+    checked(sb3_check_env, gym.make(WALLS).unwrapped)
     assert env.unwrapped.core.cached_value_function is None, "a checker must not trigger a value-function solve"
 
 
 def test_checkers_under_the_filter_wrapper(walls_vf):
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-    checked(check_env, SafetyFilterWrapper(gym.make(V1, value_function=walls_vf), "least_restrictive",
+    checked(check_env, SafetyFilterWrapper(gym.make(WALLS, value_function=walls_vf), "least_restrictive",
                                            epsilon=0.12, step="env", report_time=False))
-    checked(sb3_check_env, SafetyFilterWrapper(gym.make(V1, value_function=walls_vf), "smooth_blending", gamma=2.0))
+    checked(sb3_check_env, SafetyFilterWrapper(gym.make(WALLS, value_function=walls_vf), "smooth_blending", gamma=2.0))
 
 
 def test_l_is_v0s_inside_and_negative_outside_the_arena():
-    l0, l1 = gym.make(V0).unwrapped.target_function, gym.make(V1).unwrapped.target_function
+    l0, l1 = gym.make(V0).unwrapped.target_function, gym.make(WALLS).unwrapped.target_function
     rng = np.random.default_rng(0)
     size = np.asarray(BLIMP_LAYOUT.size)
     p = np.concatenate([rng.uniform(-2.0, size + 2.0, (3000, 3)), rng.uniform(0.0, size, (3000, 3))])
@@ -117,7 +115,7 @@ def test_l_is_v0s_inside_and_negative_outside_the_arena():
 @pytest.mark.parametrize("start,action", [((9.0, 5.0, 2.5, 0.0), (0.0, 0.0)),         # out through x = 10
                                           ((5.0, 1.0, 2.0, -math.pi / 2), (0.0, 0.0)),  # through y = 0
                                           ((8.0, 2.0, 0.4, 0.0), (-1.0, 0.0))])        # through the floor
-def test_flying_out_is_a_collision_in_v1_and_free_in_v0(start, action):
+def test_flying_out_is_a_collision_in_blimp_walls_and_free_in_blimp_v0(start, action):
     def fly(env_id, **kwargs):
         env = gym.make(env_id, **kwargs)
         _, info = env.reset(seed=0, options={"state": start})
@@ -130,16 +128,16 @@ def test_flying_out_is_a_collision_in_v1_and_free_in_v0(start, action):
 
     terminated, reward, info = fly(V0, violation_penalty=100.0)
     assert terminated and info["out_of_arena"] and not info["collision"] and info["cost"] == 0.0 and reward > -1
-    terminated, reward, info = fly(V1, violation_penalty=100.0)
+    terminated, reward, info = fly(WALLS, violation_penalty=100.0)
     assert terminated and info["collision"] and info["cost"] == 1.0 and info["signed_distance"] <= 0
     assert not info["is_success"] and reward < -100.0, "the violation penalty applies"
     # leaving the arena ends the episode even without termination on collision
-    terminated, _, info = fly(V1, terminate_on_collision=False)
+    terminated, _, info = fly(WALLS, terminate_on_collision=False)
     assert terminated and info["out_of_arena"] and info["cost"] == 1.0
 
 
 def test_the_vector_env_reports_the_wall_collision():
-    vec = gym.make_vec(V1, num_envs=2, vectorization_mode="vector_entry_point")
+    vec = gym.make_vec(WALLS, num_envs=2, vectorization_mode="vector_entry_point")
     vec.reset(seed=0, options={"state": np.array([[9.95, 5.0, 2.5, 0.0], [5.0, 5.0, 4.98, math.pi]])})
     _, _, terminated, _, info = vec.step(np.array([[0.0, 0.0], [1.0, 0.0]], np.float32))
     assert terminated.tolist() == [True, True] and info["collision"].tolist() == [True, True]
@@ -161,9 +159,9 @@ def test_least_restrictive_keeps_a_wall_seeking_policy_inside(walls_vf, disturba
     nearest wall stays inside for whole episodes, from the usual starts and from two near the
     walls (V > 0 there); without the filter it leaves."""
     starts = [None] * 4 + [(9.0, 5.0, 2.5, 0.0), (5.0, 5.0, 4.5, 0.0)]
-    env = SafetyFilterWrapper(gym.make(V1, value_function=walls_vf, disturbance=disturbance),
+    env = SafetyFilterWrapper(gym.make(WALLS, value_function=walls_vf, disturbance=disturbance),
                               "least_restrictive", epsilon=0.12, step="env")
-    bare = gym.make(V1, disturbance="random")
+    bare = gym.make(WALLS, disturbance="random")
     for i, start in enumerate(starts):
         options = None if start is None else {"state": start}
         env.reset(seed=i, options=options)
@@ -185,15 +183,15 @@ def test_least_restrictive_keeps_a_wall_seeking_policy_inside(walls_vf, disturba
         assert terminated and info["out_of_arena"] and info["cost"] == 1.0
 
 
-def test_rgb_array_draws_the_brt_and_names_v1(walls_vf):
-    env = gym.make(V1, render_mode="rgb_array", value_function=walls_vf)
+def test_rgb_array_draws_the_brt_and_names_blimp_walls(walls_vf):
+    env = gym.make(WALLS, render_mode="rgb_array", value_function=walls_vf)
     env.reset(seed=0)
     env.step(np.zeros(2, np.float32))
     frame = env.render()
     assert frame.dtype == np.uint8 and frame.ndim == 3 and min(frame.shape[:2]) >= 300
     titles = [ax.get_title() for ax in env.unwrapped.core._scene.scene.fig.axes]
-    assert "Blimp-v1" in titles and "Blimp-v0" not in titles
-    blank = gym.make(V1, render_mode="rgb_array")  # no value function at hand: no BRT drawn
+    assert "BlimpWalls-v0" in titles and "Blimp-v0" not in titles
+    blank = gym.make(WALLS, render_mode="rgb_array")  # no value function at hand: no BRT drawn
     blank.reset(seed=0)
     blank.step(np.zeros(2, np.float32))
     assert np.mean(np.any(blank.render() != frame, axis=2)) > 0.01
@@ -201,6 +199,6 @@ def test_rgb_array_draws_the_brt_and_names_v1(walls_vf):
 
 def test_bad_arguments_raise_naming_the_value():
     with pytest.raises(ValueError, match="'gusty'"):
-        gym.make(V1, disturbance="gusty")
+        gym.make(WALLS, disturbance="gusty")
     with pytest.raises(ValueError, match="-1"):
-        gym.make(V1, heading_noise=-1.0)
+        gym.make(WALLS, heading_noise=-1.0)
