@@ -15,9 +15,8 @@ _SUBMODULES = {"dynamics", "envs", "problems", "reach", "sets"}
 
 
 def value_function(name, **kwargs):
-    """The value function of a named problem (``"dubins"``, ``"blimp"`` solved and cached; ``"rocket"``
-    the shipped DeepReach network); see
-    `hjgym.problems.value_function`."""
+    """The value function of a named problem (``"dubins"``, ``"blimp"``, ``"blimp_walls"`` solved
+    and cached; ``"rocket"`` the shipped DeepReach network); see `hjgym.problems.value_function`."""
     from hjgym.problems import value_function as _value_function
 
     return _value_function(name, **kwargs)

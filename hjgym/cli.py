@@ -57,7 +57,7 @@ def _plot_slice(vf, problem, path, brt_slice) -> None:
 
     grid = vf.grid
     fixed = {i: 0.0 for i in range(2, grid.ndim)}
-    if problem.name == "blimp":
+    if problem.name in ("blimp", "blimp_walls"):
         fixed = {2: 3.0, 3: 0.0}
     v = brt_slice(vf, fixed)
     from hjgym.reach.grid.solver import evaluate_target
@@ -86,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hjgym", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("solve", help="compute (or load) and cache a named value function")
-    p.add_argument("problem", choices=["dubins", "blimp"])
+    p.add_argument("problem", choices=["dubins", "blimp", "blimp_walls"])
     p.add_argument("--grid", type=_grid_shape, default=None, help="grid shape, e.g. 101,281,181")
     p.add_argument("--accuracy", choices=["low", "medium", "high", "very_high"], default=None)
     p.add_argument("--plot", metavar="FILE", default=None, help="save a figure of a BRT slice")

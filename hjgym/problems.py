@@ -79,7 +79,7 @@ class BlimpLayout:
         return Union(*[Sphere((x, y, z), r, dims=(0, 1, 2)) for x, y, z, r in self.spheres])
 
     def walled_obstacle_function(self) -> TargetFunction:
-        """The spheres and the arena's walls, floor and ceiling (``hjgym/Blimp-v1``):
+        """The spheres and the arena's walls, floor and ceiling (``hjgym/BlimpWalls-v0``):
         l(x) = min(min_i ||p - c_i|| - R_i, distance from p to the arena's boundary), negative
         outside the arena (the blimp is a point here, as the spheres' l has it)."""
         arena = Rectangle((0.0, 0.0, 0.0), self.size, dims=(0, 1, 2))
@@ -163,7 +163,7 @@ BLIMP_WALL_MARGIN = (0.5, 0.5, 0.25)
 
 
 def _blimp_walls() -> ReachProblem:
-    """The blimp with the arena's boundary as an obstacle (``hjgym/Blimp-v1``): the shape and the
+    """The blimp with the arena's boundary as an obstacle (``hjgym/BlimpWalls-v0``): the shape and the
     convergence settings of ``"blimp"`` on a domain grown by `BLIMP_WALL_MARGIN` (spacing
     0.1375 m in x, y and z instead of 0.125 m)."""
     lay = BLIMP_LAYOUT

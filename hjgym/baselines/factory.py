@@ -38,6 +38,7 @@ MPPI_PRESETS: dict[str, dict] = {
                                "integrator": "euler", "noise": 0.3, "temperature": 100.0},
 }
 MPPI_PRESETS["hjgym/DubinsClutterPhysics-v0"] = MPPI_PRESETS["hjgym/DubinsClutter-v0"]
+MPPI_PRESETS["hjgym/BlimpWalls-v0"] = MPPI_PRESETS["hjgym/Blimp-v0"]  # the same blimp, arena walls as obstacles
 
 #: env id -> the shooting MPC's settings there (``make_controller("shooting", env)``)
 SHOOTING_PRESETS: dict[str, dict] = {
@@ -51,6 +52,7 @@ NOMINALS: dict[str, str] = {
     "hjgym/DubinsClutter-v0": "shooting",
     "hjgym/DubinsClutterPhysics-v0": "shooting",
     "hjgym/Blimp-v0": "mppi",
+    "hjgym/BlimpWalls-v0": "mppi",
     "hjgym/RocketLanding-v0": "mppi",
 }
 

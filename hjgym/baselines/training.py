@@ -46,6 +46,7 @@ ENV_ALIASES = {
     "dubins": "hjgym/DubinsClutter-v0",
     "dubins_physics": "hjgym/DubinsClutterPhysics-v0",
     "blimp": "hjgym/Blimp-v0",
+    "blimp_walls": "hjgym/BlimpWalls-v0",
     "rocket": "hjgym/RocketLanding-v0",
 }
 
@@ -124,7 +125,7 @@ def training_value_function(config: TrainConfig, progress: bool = True):
     probe = gym.make(config.env_id, **config.env_kwargs)
     try:
         problem = getattr(probe.unwrapped.core, "problem_name", "")
-        if problem in ("dubins", "blimp"):  # a grid value function, on the requested grid
+        if problem in ("dubins", "blimp", "blimp_walls"):  # a grid value function, on the requested grid
             import hjgym
 
             return hjgym.value_function(problem, grid_shape=config.value_grid, out_of_domain="clamp",

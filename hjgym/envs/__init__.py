@@ -20,7 +20,7 @@ ENVIRONMENTS = {
     "hjgym/DubinsClutterPhysics-v0": ("hjgym.envs.dubins_physics", "DubinsClutterPhysicsEnv",
                                       "DubinsClutterPhysicsVectorEnv"),
     "hjgym/Blimp-v0": ("hjgym.envs.blimp", "BlimpEnv", "BlimpVectorEnv"),
-    "hjgym/Blimp-v1": ("hjgym.envs.blimp", "BlimpWallsEnv", "BlimpWallsVectorEnv"),
+    "hjgym/BlimpWalls-v0": ("hjgym.envs.blimp", "BlimpWallsEnv", "BlimpWallsVectorEnv"),
     "hjgym/RocketLanding-v0": ("hjgym.envs.rocket", "RocketLandingEnv", "RocketLandingVectorEnv"),
 }
 

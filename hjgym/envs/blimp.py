@@ -1,5 +1,5 @@
 """``hjgym/Blimp-v0``: the paper's 4D blimp among spheres (section V), with a wind disturbance;
-``hjgym/Blimp-v1``: the same with the arena's walls, floor and ceiling as obstacles."""
+``hjgym/BlimpWalls-v0``: the same with the arena's walls, floor and ceiling as obstacles."""
 
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ DISTURBANCES = ("none", "random", "adversarial")
 
 class BlimpSummary(eqx.Module):
     """The blimp cores' summary (see `Core`): l(x) (of the spheres in v0, of the spheres and the
-    walls in v1), success (within the goal sphere), collision (l <= 0), out-of-arena and the
+    walls in BlimpWalls-v0), success (within the goal sphere), collision (l <= 0), out-of-arena and the
     reward rate -||(x, y, z) - goal||."""
 
     layout: BlimpLayout = eqx.field(static=True)
@@ -129,11 +129,11 @@ class BlimpCore(_BlimpCoreBase):
 
 
 class BlimpWallsCore(_BlimpCoreBase):
-    """The core of ``hjgym/Blimp-v1`` (see `BlimpWallsEnv`): l(x) of the spheres and the arena's
+    """The core of ``hjgym/BlimpWalls-v0`` (see `BlimpWallsEnv`): l(x) of the spheres and the arena's
     boundary (problem ``"blimp_walls"``), so touching or leaving the arena is a collision."""
 
     problem_name = "blimp_walls"
-    title = "Blimp-v1"
+    title = "BlimpWalls-v0"
 
 
 class _BlimpScene:
@@ -244,8 +244,9 @@ class BlimpEnv(HJEnv):
     cached grid value function on first use only; rendering draws the BRT slice once one is at hand.
 
     ## Version History
-    * v0: initial version.
-    * v1 (`BlimpWallsEnv`): the arena's walls, floor and ceiling are obstacles; leaving costs 1.
+    * v0: initial version. See also ``hjgym/BlimpWalls-v0`` (`BlimpWallsEnv`): the arena's walls,
+      floor and ceiling are obstacles and leaving costs 1 (a separate id, not a v1: this task,
+      the paper's, stays as it is).
     """
 
     core_class = BlimpCore
@@ -273,7 +274,7 @@ class BlimpWallsEnv(HJEnv):
     at a wall: the turning radius v / max u2 = 0.64 m plus the wind's push), so the value
     function and every filter keep the blimp inside the arena.
 
-    Why v1: in v0 leaving the arena ends the episode at no cost, and with the reward
+    Why: in ``hjgym/Blimp-v0`` leaving the arena ends the episode at no cost, and with the reward
     -dist x dt and no bonus for the goal, flying straight out through the nearest wall (a
     return of about -10.6) beats reaching the goal (about -14.6): agents learn to leave, and a
     filter built from the spheres alone lets them. Here leaving the arena is a collision, as
@@ -281,7 +282,8 @@ class BlimpWallsEnv(HJEnv):
     ``violation_penalty`` applies to it (with the default penalty of 0 the reward alone still
     prefers leaving, as it prefers a crash into a sphere: pass a penalty -- the shipped agents
     were trained with 200 -- or treat ``cost`` as a constraint). v0 stays as it is: the paper's
-    experiment, the shipped agents and the leaderboards are on it.
+    experiment, the shipped agents and the leaderboards are on it (and a ``Blimp-v1`` id would make
+    Gymnasium warn every ``Blimp-v0`` user to upgrade to a different task).
 
     ## Action Space
     ``Box([-1, -pi], [1, pi], (2,), float32)``: (u1 climb rate [m/s], u2 turn rate [rad/s]).
@@ -315,9 +317,8 @@ class BlimpWallsEnv(HJEnv):
     ``value_grid`` (the ``"blimp_walls"`` solve's grid shape), ``value_progress``.
 
     ## Version History
-    * v0 (`BlimpEnv`): leaving the arena ends the episode at no cost; l(x) holds the spheres only.
-    * v1: the walls, floor and ceiling are obstacles (l(x), value function ``"blimp_walls"``);
-      touching or leaving the arena is a collision with cost 1.
+    * v0: initial version (derived from ``hjgym/Blimp-v0``, where leaving the arena ends the
+      episode at no cost and l(x) holds the spheres only).
     """
 
     core_class = BlimpWallsCore
@@ -325,6 +326,6 @@ class BlimpWallsEnv(HJEnv):
 
 
 class BlimpWallsVectorEnv(HJVectorEnv):
-    """N `BlimpWallsEnv` in one array call (``gym.make_vec("hjgym/Blimp-v1", num_envs=N)``)."""
+    """N `BlimpWallsEnv` in one array call (``gym.make_vec("hjgym/BlimpWalls-v0", num_envs=N)``)."""
 
     core_class = BlimpWallsCore

@@ -11,7 +11,8 @@ from hjgym._options import MergeOptions
 __all__ = ["add_metrics_parsers"]
 
 _BOARD_ENVS = {"dubins": "hjgym/DubinsClutter-v0", "dubins_physics": "hjgym/DubinsClutterPhysics-v0",
-               "blimp": "hjgym/Blimp-v0", "rocket": "hjgym/RocketLanding-v0"}
+               "blimp": "hjgym/Blimp-v0", "blimp_walls": "hjgym/BlimpWalls-v0",
+               "rocket": "hjgym/RocketLanding-v0"}
 
 
 def _grid(text: str) -> tuple[int, ...]:

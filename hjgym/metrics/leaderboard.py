@@ -43,7 +43,8 @@ __all__ = ["ENV_ALIASES", "FIGURES", "Board", "Entry", "Group", "board_names", "
            "manifest_path", "run_board", "write_index"]
 
 ENV_ALIASES = {"dubins": "hjgym/DubinsClutter-v0", "dubins_physics": "hjgym/DubinsClutterPhysics-v0",
-               "blimp": "hjgym/Blimp-v0", "rocket": "hjgym/RocketLanding-v0"}
+               "blimp": "hjgym/Blimp-v0", "blimp_walls": "hjgym/BlimpWalls-v0",
+               "rocket": "hjgym/RocketLanding-v0"}
 FIGURES = ("trajectories", "controls", "metrics", "gamma_sweep", "timestep")
 _ENTRY_KEYS = {"label", "filter", "params", "nominal", "nominal_kwargs", "env_kwargs", "episodes", "seed", "blocked",
                "max_steps", "note"}
