@@ -252,3 +252,17 @@ def test_wrappers_share_one_compilation_and_keep_their_own_parameters(problem_vf
     assert abs(float(actions[0][0]) - float(actions[1][0])) > 1e-3  # the gammas did matter here
     stepped = SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=0.2, step=0.05)
     assert eqx.partition(stepped.filter, eqx.is_array)[1] != statics[0]
+
+
+def test_sampled_data_filter_on_the_rocket_network():
+    """The sampled-data filter through the wrapper on a neural value function (the shipped rocket
+    network, whose domain bounds are arrays of the jitted pytree): it runs and agrees with the
+    filter called directly."""
+    env = SafetyFilterWrapper(gym.make("hjgym/RocketLanding-v0", action_repeat=200), "least_restrictive", step="env")
+    assert env.filter.step == pytest.approx(0.1)
+    env.reset(seed=0)
+    x = np.asarray(env.unwrapped.state, np.float32)
+    _, _, _, _, info = env.step(np.zeros(2, np.float32))
+    u, _ = env.filter(x, np.zeros(2, np.float32), 0.0)
+    np.testing.assert_allclose(info["safety_filter"]["action"], np.asarray(u), atol=1e-5)
+    assert np.all(np.abs(info["safety_filter"]["action"]) <= 250.0)

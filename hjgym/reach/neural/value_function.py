@@ -84,7 +84,7 @@ class NeuralValueFunction(ValueFunction):
     def in_domain(self, x) -> jnp.ndarray:
         """True where every non-angle component lies in [lo, hi] (batched over leading dims)."""
         x = jnp.asarray(x)
-        lo, hi = np.asarray(self.lo), np.asarray(self.hi)
+        lo, hi = jnp.asarray(self.lo), jnp.asarray(self.hi)  # arrays of the pytree: traced under jit
         tol = 1e-6 * (hi - lo)
         inside = (x >= lo - tol) & (x <= hi + tol)
         periodic = np.zeros(self.state_dim, bool)
