@@ -12,6 +12,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from hjgym.dynamics.base import rk4_step
+
 __all__ = ["INTEGRATORS", "control_centre", "control_half_range", "make_integrator", "rollout_cost", "rollout_costs",
            "rollout_states",
            "shift_plan"]
@@ -23,12 +25,8 @@ def euler(dynamics, x, u, h):
 
 
 def rk4(dynamics, x, u, h):
-    """One classical Runge-Kutta step of ``h`` seconds (u held)."""
-    k1 = dynamics(x, u)
-    k2 = dynamics(x + (0.5 * h) * k1, u)
-    k3 = dynamics(x + (0.5 * h) * k2, u)
-    k4 = dynamics(x + h * k3, u)
-    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    """One classical Runge-Kutta step of ``h`` seconds (u held; `hjgym.dynamics.rk4_step`)."""
+    return rk4_step(lambda y: dynamics(y, u), x, h)
 
 
 INTEGRATORS = {"euler": euler, "rk4": rk4}

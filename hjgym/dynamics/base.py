@@ -23,9 +23,20 @@ import jax.numpy as jnp
 
 from hjgym.sets import InputSet
 
-__all__ = ["MODES", "ControlAffineDynamics", "mode_sign", "param"]
+__all__ = ["MODES", "ControlAffineDynamics", "mode_sign", "param", "rk4_step"]
 
 MODES = ("safety", "liveness")
+
+
+def rk4_step(f, x, h):
+    """One classical Runge-Kutta step of ``h`` seconds for x' = f(x), the inputs held (a zero-order
+    hold): ``f`` closes over u (and d). The one RK4 of the project -- the environments, the
+    sampled-data filters, the MPC rollouts and the scenario verification all step with it."""
+    k1 = f(x)
+    k2 = f(x + (0.5 * h) * k1)
+    k3 = f(x + (0.5 * h) * k2)
+    k4 = f(x + h * k3)
+    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
 def param(default=None):

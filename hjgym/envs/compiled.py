@@ -67,21 +67,16 @@ def _build_rk4(spec, h: float, substeps: int):
     import jax.numpy as jnp
     from jax import lax
 
+    from hjgym.dynamics.base import rk4_step
+
     pi = np.float32(math.pi)
 
     def one(arrays, x, u, d):
         dynamics, summary = join_arrays(arrays, spec)
         dims = list(dynamics.angle_dims)
 
-        def f(y):
-            return dynamics(y, u, d)
-
         def body(_, y):
-            k1 = f(y)
-            k2 = f(y + (0.5 * h) * k1)
-            k3 = f(y + (0.5 * h) * k2)
-            k4 = f(y + h * k3)
-            return y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            return rk4_step(lambda z: dynamics(z, u, d), y, h)
 
         y = lax.fori_loop(0, substeps, body, x)
         if dims:

@@ -36,7 +36,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from hjgym.dynamics.base import ControlAffineDynamics, mode_sign
+from hjgym.dynamics.base import ControlAffineDynamics, mode_sign, rk4_step
 from hjgym.filters.projection import solve_projection
 from hjgym.reach.value_function import ValueFunction
 
@@ -120,15 +120,6 @@ class NoFilter(Filter):
         return u_nom, info
 
 
-def _zoh_step(dyn, x, u, d, h):
-    """One RK4 step of length h with u and d held (a zero-order hold)."""
-    k1 = dyn(x, u, d)
-    k2 = dyn(x + 0.5 * h * k1, u, d)
-    k3 = dyn(x + 0.5 * h * k2, u, d)
-    k4 = dyn(x + h * k3, u, d)
-    return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-
-
 def _step_converter(v):
     if v is None:
         return None
@@ -184,17 +175,22 @@ class _ValueFilter(Filter):
             u_star = self.sampled_data_control(x, t, u_star, d_star)
         return value, u_star, alpha, beta, d_star
 
+    def held_value(self, x, t, u, d_star):
+        """V at the end of one held step from (x, t) under u and d* (RK4), and whether that end
+        lies in V's domain (where it does not, V(x, t + delta) stands in: no out-of-domain query)."""
+        vf, dyn, h = self.value_function, self.dynamics, self.step
+        d = d_star if dyn.disturbance_set is not None else None
+        end = rk4_step(lambda y: dyn(y, u, d), x, h)
+        inside = vf.in_domain(end)
+        return vf.value(jnp.where(inside, end, x), t + h), inside
+
     def sampled_data_control(self, x, t, u_grad, d_star):
         """The candidate (u_grad first, then the extreme points) with the best value after one
         held step; candidates whose step leaves the value function's domain are not chosen."""
-        vf, dyn, h = self.value_function, self.dynamics, self.step
-        candidates = jnp.concatenate([u_grad[None], jnp.asarray(dyn.control_set.extreme_points(), u_grad.dtype)])
-        d = d_star if dyn.disturbance_set is not None else None
-        ends = jax.vmap(lambda u: _zoh_step(dyn, x, u, d, h))(candidates)
-        inside = jnp.asarray(vf.in_domain(ends))
-        ends = jnp.where(inside[:, None], ends, x)  # query only states in the domain
-        score = mode_sign(self.mode) * vf.value(ends, t + h)
-        score = jnp.where(inside, score, -jnp.inf)
+        candidates = jnp.concatenate([u_grad[None], jnp.asarray(self.dynamics.control_set.extreme_points(),
+                                                                u_grad.dtype)])
+        values, inside = jax.vmap(lambda u: self.held_value(x, t, u, d_star))(candidates)
+        score = jnp.where(inside, mode_sign(self.mode) * values, -jnp.inf)
         # ties go to the first, the gradient's control; if every step leaves the domain, keep it
         best = jnp.where(jnp.any(inside), jnp.argmax(score), 0)
         return candidates[best]
@@ -205,11 +201,9 @@ class _ValueFilter(Filter):
         (<= 0 for safety, >= 0 for liveness; zero without a step)."""
         if self.step is None:
             return jnp.zeros((), jnp.float32)
-        dyn, h, s = self.dynamics, self.step, mode_sign(self.mode)
-        end = _zoh_step(dyn, x, u, d_star if dyn.disturbance_set is not None else None, h)
-        inside = self.value_function.in_domain(end)
-        rate = (self.value_function.value(jnp.where(inside, end, x), t + h) - value) / h
-        residual = jnp.where(inside, rate - (alpha + beta @ u), 0.0)
+        s = mode_sign(self.mode)
+        end_value, inside = self.held_value(x, t, u, d_star)
+        residual = jnp.where(inside, (end_value - value) / self.step - (alpha + beta @ u), 0.0)
         return s * jnp.minimum(s * residual, 0.0)
 
     def project_held(self, x, t, value, u_nom, u_star, alpha, beta, d_star, bound, equality=False):
@@ -235,10 +229,7 @@ class _ValueFilter(Filter):
         trig = self.triggered(value, epsilon)
         if self.step is None:
             return trig
-        dyn = self.dynamics
-        end = _zoh_step(dyn, x, u_nom, d_star if dyn.disturbance_set is not None else None, self.step)
-        inside = self.value_function.in_domain(end)
-        end_value = self.value_function.value(jnp.where(inside, end, x), t + self.step)
+        end_value, inside = self.held_value(x, t, u_nom, d_star)
         return trig | (inside & self.triggered(end_value, epsilon))
 
     def project(self, u_nom, alpha, beta, bound, equality=False):

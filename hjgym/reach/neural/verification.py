@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hjgym.dynamics.base import ControlAffineDynamics
+from hjgym.dynamics.base import ControlAffineDynamics, rk4_step
 from hjgym.reach.neural.value_function import NeuralValueFunction
 
 __all__ = ["Scenarios", "VerificationReport", "certify", "max_violations", "rollout_costs", "sample_scenarios",
@@ -109,11 +109,7 @@ def _rollout_batch(vf: NeuralValueFunction, dynamics: ControlAffineDynamics, x0,
         x, cost = carry
         t = t0 + k * dt
         u, d = inputs(x, t)
-        k1 = f(x, u, d)
-        k2 = f(x + 0.5 * dt * k1, u, d)
-        k3 = f(x + 0.5 * dt * k2, u, d)
-        k4 = f(x + dt * k3, u, d)
-        x = x + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        x = rk4_step(lambda y: f(y, u, d), x, dt)
         return (x, jnp.minimum(cost, jax.vmap(vf.target)(x))), None
 
     cost0 = jax.vmap(vf.target)(x0)
