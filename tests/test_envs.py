@@ -6,13 +6,13 @@ from __future__ import annotations
 import math
 import subprocess
 import sys
-import warnings
 
 import gymnasium as gym
 import jax.numpy as jnp
 import matplotlib
 import numpy as np
 import pytest
+from _env_checks import checked, rk4_reference
 from gymnasium.utils.env_checker import check_env
 
 from hjgym.envs import ENVIRONMENTS
@@ -40,15 +40,7 @@ class RocketStandIn(ValueFunction):
         return 6
 
 
-def checked(fn, *args, **kwargs):
-    """Run a checker; fail on any warning except the advice to normalise Box actions to [-1, 1]
-    (the actions are physical units, as the paper states them) and to check unwrapped envs."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        fn(*args, **kwargs)
-    benign = ("normalized", "different from the unwrapped")
-    bad = [str(w.message) for w in caught if not any(b in str(w.message) for b in benign)]
-    assert not bad, bad
+
 
 
 def test_import_registers_ids_without_loading_jax_or_pymunk():
@@ -137,20 +129,7 @@ def test_determinism_under_a_seed(env_id, kwargs):
     assert repr(a) != repr(c)
 
 
-def rk4_reference(dynamics, x, u, d, h, steps):
-    """RK4 of dynamics(x, u, d) in float64, computed independently of the environment."""
-    def f(y):
-        return np.asarray(dynamics(jnp.asarray(y, jnp.float32), jnp.asarray(u), None if d is None else jnp.asarray(d)),
-                          np.float64)
 
-    y = np.asarray(x, np.float64)
-    for _ in range(steps):
-        k1 = f(y)
-        k2 = f(y + h / 2 * k1)
-        k3 = f(y + h / 2 * k2)
-        k4 = f(y + h * k3)
-        y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return y
 
 
 def wrapped(x, dims):

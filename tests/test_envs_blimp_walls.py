@@ -9,12 +9,12 @@ small grid of conftest's ``blimp_vf`` (21 x 21 x 11 x 9), solved into the sessio
 from __future__ import annotations
 
 import math
-import warnings
 
 import gymnasium as gym
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _env_checks import checked
 from gymnasium.utils.env_checker import check_env
 
 from hjgym.problems import BLIMP_LAYOUT, get_problem
@@ -30,15 +30,7 @@ def walls_vf(blimp_walls_vf):
     return blimp_walls_vf
 
 
-def checked(fn, *args, **kwargs):
-    """Run a checker; fail on any warning but the advice to normalise Box actions to [-1, 1] and
-    to check unwrapped environments (as tests/test_envs.py does)."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        fn(*args, **kwargs)
-    benign = ("normalized", "different from the unwrapped")
-    bad = [str(w.message) for w in caught if not any(b in str(w.message) for b in benign)]
-    assert not bad, bad
+
 
 
 def wall_distance(p) -> np.ndarray:

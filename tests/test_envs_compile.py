@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _env_checks import rk4_reference
 from jax import lax
 
 import hjgym.problems
@@ -49,19 +50,7 @@ def closure_stepper(dynamics, h, substeps, summary):
     return jax.jit(jax.vmap(one))
 
 
-def rk4_float64(dynamics, x, u, h, steps):
-    """RK4 of dynamics(x, u) in float64 (no disturbance), independent of the environment."""
-    def f(y):
-        return np.asarray(dynamics(jnp.asarray(y, jnp.float32), jnp.asarray(u, jnp.float32)), np.float64)
 
-    y = np.asarray(x, np.float64)
-    for _ in range(steps):
-        k1 = f(y)
-        k2 = f(y + h / 2 * k1)
-        k3 = f(y + h / 2 * k2)
-        k4 = f(y + h * k3)
-        y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return y
 
 
 def random_batch(core, rng, n=64):
@@ -133,7 +122,7 @@ def test_dubins_cores_of_different_speeds_share_a_step_but_keep_their_speeds(mon
         env.reset(options={"state": x0})
         env.step(u)
         core = env.core
-        expected = rk4_float64(env.dynamics, x0, u, core.dt / core.substeps, core.substeps)
+        expected = rk4_reference(env.dynamics, x0, u, None, core.dt / core.substeps, core.substeps)
         np.testing.assert_allclose(env.state, expected, rtol=2e-6, atol=2e-5)
         assert np.linalg.norm(env.state[:2] - x0[:2]) == pytest.approx(speed * core.dt, rel=1e-3)
         reference = closure_stepper(env.dynamics, core.dt / core.substeps, core.substeps, core.summary)
