@@ -11,10 +11,15 @@ import numpy as np
 from hjgym.reach.neural.network import PRECISIONS
 from hjgym.reach.neural.value_function import FORMS
 
-__all__ = ["TrainConfig", "auto_value_scale"]
+__all__ = ["CPU_CHUNK", "CPU_STREAMS", "TrainConfig", "auto_value_scale"]
+
+#: the default chunk size and number of concurrent chunks on a CPU (bench/RESULTS.md: measured
+#: on a 2-core AVX-512/AMX machine, 3 x 128 network, batch 16,384)
+CPU_CHUNK = 2048
+CPU_STREAMS = 2
 
 #: fields that change how fast a run goes or how it is recorded, not what it computes
-_NOT_FINGERPRINTED = ("steps", "chunk_size", "checkpoint_every", "log_every")
+_NOT_FINGERPRINTED = ("steps", "chunk_size", "streams", "checkpoint_every", "log_every")
 #: fields added after weights were shipped: fingerprinted only away from their default, so
 #: existing files and checkpoints keep their fingerprints
 _LATER_FIELDS = {"backward_precision": "float32"}
@@ -40,9 +45,10 @@ class TrainConfig:
     in all (pretraining included); ``seed`` fixes the initialisation and every batch (batch i
     uses the key fold_in(seed's data key, i), so a resumed run sees the same batches).
 
-    ``chunk_size`` (None: 1024 on a CPU, the whole batch elsewhere), ``checkpoint_every`` and
-    ``log_every`` only change speed and records; they and ``steps`` are left out of the
-    fingerprint, so a run can be resumed with more steps or another chunk size.
+    ``chunk_size`` (None: CPU_CHUNK on a CPU, the whole batch elsewhere), ``streams`` (chunks
+    computed side by side, None: CPU_STREAMS on a CPU), ``checkpoint_every`` and ``log_every``
+    only change speed and records; they and ``steps`` are left out of the fingerprint, so a run
+    can be resumed with more steps or another chunk size.
     """
 
     width: int = 128
@@ -61,6 +67,7 @@ class TrainConfig:
     dirichlet_weight: float = 1.0
     seed: int = 0
     chunk_size: int | None = None
+    streams: int | None = None
     checkpoint_every: int = 500
     log_every: int = 50
 
@@ -69,6 +76,8 @@ class TrainConfig:
             raise ValueError(f"unknown form {self.form!r}; expected one of {FORMS}")
         if self.backward_precision not in PRECISIONS:
             raise ValueError(f"unknown backward precision {self.backward_precision!r}; expected one of {PRECISIONS}")
+        if self.streams is not None and self.streams < 1:
+            raise ValueError(f"TrainConfig.streams must be >= 1 or None; got {self.streams}")
         for name in ("width", "depth", "batch_size", "steps", "checkpoint_every", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1; got {getattr(self, name)}")
@@ -100,14 +109,26 @@ class TrainConfig:
         """The chunk size that divides the batch (the largest divisor <= the requested one)."""
         want = self.chunk_size
         if want is None:
-            want = 1024 if jax.default_backend() == "cpu" else self.batch_size
-        want = max(1, min(int(want), self.batch_size))
-        while self.batch_size % want:
-            want -= 1
-        return want
+            want = CPU_CHUNK if jax.default_backend() == "cpu" else self.batch_size
+        return _largest_divisor(self.batch_size, want)
+
+    def resolved_streams(self) -> int:
+        """How many chunks run side by side (the largest divisor of the chunk count <= the
+        requested one)."""
+        want = self.streams
+        if want is None:
+            want = CPU_STREAMS if jax.default_backend() == "cpu" else 1
+        return _largest_divisor(self.batch_size // self.resolved_chunk(), want)
 
     def n_boundary(self) -> int:
         return int(round(self.boundary_fraction * self.batch_size))
+
+
+def _largest_divisor(n: int, want) -> int:
+    want = max(1, min(int(want), n))
+    while n % want:
+        want -= 1
+    return want
 
 
 def auto_value_scale(problem, n: int = 4096, seed: int = 12345) -> float:

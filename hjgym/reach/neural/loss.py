@@ -5,8 +5,11 @@
 The loss is mean |r| over the sampled (x, t); with the additive form, plus
 ``dirichlet_weight * mean |V(x, T) - l(x)|`` over the samples at t = T (the exact form meets
 the boundary condition by construction). On a CPU the batch is processed in chunks inside one
-``lax.scan`` so that each chunk's activations stay in cache: the parameter gradient is the sum
-of the chunks' gradients, the same number up to float rounding.
+``lax.scan`` so that each chunk's activations stay in cache, ``streams`` chunks per iteration as
+independent computations (XLA:CPU's runtime runs independent operations concurrently, so two
+streams keep both cores of a small machine busy where one chunk's chain of small matmuls and
+elementwise kernels leaves one idle): the parameter gradient is the sum of the chunks'
+gradients, the same number up to float rounding.
 """
 
 from __future__ import annotations
@@ -40,27 +43,35 @@ def _chunk_loss(network, vf, dynamics, x, t, boundary, n_total, n_boundary, diri
 
 
 def loss_and_grad(vf: NeuralValueFunction, dynamics: ControlAffineDynamics, x, t, boundary, *, chunk: int,
-                  n_boundary: int, dirichlet_weight: float = 1.0, backward_precision: str = "float32"):
+                  n_boundary: int, dirichlet_weight: float = 1.0, backward_precision: str = "float32",
+                  streams: int = 1):
     """(loss, d loss / d network) over a batch x (B, n), t (B,), boundary mask (B,).
 
-    ``chunk`` must divide B; ``chunk == B`` is one pass (what a GPU wants).
+    ``chunk`` must divide B; ``chunk == B`` is one pass (what a GPU wants). ``streams`` chunks
+    are processed per scan iteration, side by side; it must divide B / chunk.
     """
     b = x.shape[0]
     if b % chunk:
         raise ValueError(f"chunk {chunk} does not divide the batch {b}")
-    grad_fn = jax.value_and_grad(_chunk_loss)
-    args = (dynamics,)
-    if chunk == b:
-        return grad_fn(vf.network, vf, *args, x, t, boundary, b, n_boundary, dirichlet_weight, backward_precision)
     n = b // chunk
+    if streams < 1 or n % streams:
+        raise ValueError(f"streams {streams} does not divide the number of chunks {n} (batch {b}, chunk {chunk})")
+    grad_fn = jax.value_and_grad(_chunk_loss)
+
+    def chunk_grad(xc, tc, bc):
+        return grad_fn(vf.network, vf, dynamics, xc, tc, bc, b, n_boundary, dirichlet_weight, backward_precision)
+
+    if n == 1:
+        return chunk_grad(x, t, boundary)
 
     def body(acc, inputs):
-        xc, tc, bc = inputs
-        loss, grads = grad_fn(vf.network, vf, *args, xc, tc, bc, b, n_boundary, dirichlet_weight,
-                              backward_precision)
-        return jax.tree.map(jnp.add, acc, (loss, grads)), None
+        for xc, tc, bc in zip(*inputs, strict=True):  # independent chunks: XLA may run them concurrently
+            acc = jax.tree.map(jnp.add, acc, chunk_grad(xc, tc, bc))
+        return acc, None
 
+    m = n // streams
     zero = (jnp.zeros((), jnp.float32), jax.tree.map(jnp.zeros_like, vf.network))
     (loss, grads), _ = jax.lax.scan(
-        body, zero, (x.reshape(n, chunk, -1), t.reshape(n, chunk), boundary.reshape(n, chunk)))
+        body, zero, (x.reshape(m, streams, chunk, -1), t.reshape(m, streams, chunk),
+                     boundary.reshape(m, streams, chunk)))
     return loss, grads

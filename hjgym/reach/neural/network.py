@@ -112,9 +112,16 @@ def _mm(a, b, precision: str = "float32"):
     return a @ b
 
 
+def _cast(a, precision: str):
+    return a.astype(jnp.bfloat16) if precision == "bfloat16" else a
+
+
 def _row_sums(a):
-    # a matvec with ones: on XLA:CPU a reduction whose producer fuses into it runs scalar code
-    return a @ jnp.ones((a.shape[1],), a.dtype)
+    """Row sums in float32 (of a float32 or bfloat16 array).
+
+    A matvec with ones: on XLA:CPU a reduction whose producer fuses into it runs scalar code."""
+    return lax.dot_general(a, jnp.ones((a.shape[1],), a.dtype), (((1,), (0,)), ((), ())),
+                           preferred_element_type=jnp.float32)
 
 
 def _sincos_stacked(a):
@@ -147,7 +154,9 @@ def _forward(w0, weights, biases, z):
     for k in range(n_hidden - 1, -1, -1):
         ds[k] = gs[k + 1] * (w0 * cs[k])  # d o / d(pre-activation of layer k), w0 outside
         gs[k] = weights_t[k] @ ds[k]
-    return o, gs[0].T, (hs, cs, gs, ds, weights_t)
+    # the barrier keeps the transpose out of the matmul: folded into it, XLA:CPU runs the
+    # (B, n_in) product as a batch-contracting "A^T B" in a slow generic kernel
+    return o, lax.optimization_barrier(gs[0]).T, (hs, cs, gs, ds, weights_t)
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(0, 1))
@@ -174,21 +183,26 @@ def _fused_bwd(w0, precision, saved, cotangents):
     g_bar = g_bar.T
     n_hidden = len(weights) - 1
     w_out = weights[-1][0]
+    # the input layer's products (one side n_in wide) stay float32: XLA:CPU has no bfloat16
+    # kernel for them and would round-trip the operands through float32 copies
+    prec = ["float32"] + [precision] * (n_hidden - 1)
     dw_chain, a_bar_chain = [None] * n_hidden, [None] * n_hidden
     for k in range(n_hidden):
-        dw_chain[k] = _nt(ds[k], g_bar, precision)
-        d_bar = _mm(weights[k], g_bar, precision)
+        dw_chain[k] = _nt(ds[k], g_bar, prec[k])
+        d_bar = _mm(weights[k], g_bar, prec[k])
         a_bar_chain[k] = (-(w0 * w0)) * d_bar * gs[k + 1] * hs[k + 1]
-        g_bar = (w0 * d_bar) * cs[k]  # the cotangent of g_{k+1}
+        g_bar = _cast((w0 * d_bar) * cs[k], prec[min(k + 1, n_hidden - 1)])  # the cotangent of g_{k+1}
     dw_out = hs[-1] @ o_bar + _row_sums(g_bar)
     db_out = jnp.sum(o_bar)[None]
     h_bar = w_out[:, None] * o_bar[None, :]
     dws, dbs = [None] * n_hidden, [None] * n_hidden
     for k in range(n_hidden - 1, -1, -1):
-        a_bar = h_bar * (w0 * cs[k]) + a_bar_chain[k]
-        dws[k] = dw_chain[k] + _nt(a_bar, hs[k], precision)
+        # a_bar only feeds matmuls (the bias sum is one too), so in bfloat16 it is stored once,
+        # rounded in the kernel that computes it
+        a_bar = _cast(h_bar * (w0 * cs[k]) + a_bar_chain[k], prec[k])
+        dws[k] = dw_chain[k] + _nt(a_bar, hs[k], prec[k])
         dbs[k] = _row_sums(a_bar)
-        h_bar = _mm(weights_t[k], a_bar, precision) if k > 0 else weights[0].T @ a_bar  # k = 0: z's cotangent
+        h_bar = _mm(weights_t[k], a_bar, prec[k]) if k > 0 else weights[0].T @ a_bar  # k = 0: z's cotangent
     return tuple(dws) + (dw_out[None, :],), tuple(dbs) + (db_out,), h_bar.T
 
 

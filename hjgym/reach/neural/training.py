@@ -119,7 +119,8 @@ def _make_steps(problem: NeuralProblem, config: TrainConfig, n_steps: int):
             x, t, boundary = sample_batch(data_key, i, problem, config)
             loss, grads = loss_and_grad(vf.with_network(network), dynamics, x, t, boundary, chunk=chunk,
                                         n_boundary=config.n_boundary(), dirichlet_weight=config.dirichlet_weight,
-                                        backward_precision=config.backward_precision)
+                                        backward_precision=config.backward_precision,
+                                        streams=config.resolved_streams())
             updates, opt_state = optimizer.update(grads, opt_state, network)
             return (eqx.apply_updates(network, updates), opt_state), loss
 
