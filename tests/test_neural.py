@@ -50,6 +50,33 @@ def test_fused_pass_matches_autodiff():
         np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-5 * float(jnp.max(jnp.abs(b))))
 
 
+def test_bfloat16_backward_is_close_to_float32():
+    """The bfloat16 backward's gradient against autodiff in float32: the width x width products'
+    operands rounded to 8 bits, so about 0.3% per leaf, the direction nearly exact; the input
+    layer's products and the values themselves stay float32 (exact to float32 rounding)."""
+    net = SineNetwork.init(jax.random.PRNGKey(0), 8, 64, 3)
+    z = jax.random.uniform(jax.random.PRNGKey(1), (512, 8), minval=-1, maxval=1)
+
+    def loss(n, fused, precision):
+        o, g = n.value_and_input_grad(z, fused, precision)
+        return jnp.sum(jnp.abs(g[:, 0] + 0.3 * g[:, 1:].sum(axis=1) - o))
+
+    grad = jax.jit(jax.grad(loss), static_argnums=(1, 2))
+    reference, low = grad(net, False, "float32"), grad(net, True, "bfloat16")
+    ref_leaves, low_leaves = jax.tree.leaves(reference), jax.tree.leaves(low)
+    flat = [np.concatenate([np.ravel(a) for a in leaves]) for leaves in (ref_leaves, low_leaves)]
+    cosine = float(flat[0] @ flat[1] / np.linalg.norm(flat[0]) / np.linalg.norm(flat[1]))
+    assert cosine > 0.9999
+    for a, b in zip(low_leaves, ref_leaves, strict=True):
+        assert float(jnp.linalg.norm(a - b) / jnp.linalg.norm(b)) < 0.01  # measured 0.1-0.4%
+    # the input layer's product is float32, but its cotangent comes through the bfloat16 layers
+    assert not np.array_equal(np.asarray(low_leaves[0]), np.asarray(ref_leaves[0]))
+    o32, g32 = net.value_and_input_grad(z)
+    o16, g16 = net.value_and_input_grad(z, True, "bfloat16")
+    np.testing.assert_array_equal(o16, o32)
+    np.testing.assert_array_equal(g16, g32)
+
+
 def test_siren_initialisation_bounds():
     net = SineNetwork.init(jax.random.PRNGKey(3), 7, 64, 3, w0=30.0)
     assert float(jnp.max(jnp.abs(net.weights[0]))) <= 1 / 7
@@ -116,13 +143,17 @@ def test_chunked_loss_equals_one_pass(dubins_vf):
     problem, vf = dubins_vf
     cfg = TINY.replace(batch_size=512)
     x, t, bd = tr.sample_batch(jax.random.PRNGKey(4), 5, problem, cfg)
-    run = jax.jit(lambda vf, chunk: loss_and_grad(vf, problem.dynamics, x, t, bd, chunk=chunk,
-                                                  n_boundary=cfg.n_boundary()), static_argnums=1)
-    l1, g1 = run(vf, 512)
-    l2, g2 = run(vf, 128)
-    np.testing.assert_allclose(l1, l2, rtol=1e-5)
-    for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5 * float(jnp.max(jnp.abs(b))))
+    run = jax.jit(lambda vf, chunk, streams: loss_and_grad(vf, problem.dynamics, x, t, bd, chunk=chunk,
+                                                           n_boundary=cfg.n_boundary(), streams=streams),
+                  static_argnums=(1, 2))
+    l1, g1 = run(vf, 512, 1)
+    for chunk, streams in [(128, 1), (128, 2), (64, 4)]:  # 4, 2 x 2 and 2 x 4 chunks
+        l2, g2 = run(vf, chunk, streams)
+        np.testing.assert_allclose(l1, l2, rtol=1e-5)
+        for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5 * float(jnp.max(jnp.abs(b))))
+    with pytest.raises(ValueError, match="streams 3 does not divide"):
+        run(vf, 128, 3)
 
 
 def test_curriculum_widens_from_the_horizon():
@@ -139,7 +170,9 @@ def test_curriculum_widens_from_the_horizon():
 def test_fingerprint_ignores_speed_settings_only():
     p = dubins_disk()
     f = tr.fingerprint(p, TINY)
-    assert tr.fingerprint(p, TINY.replace(steps=99, chunk_size=64, checkpoint_every=7)) == f
+    assert tr.fingerprint(p, TINY.replace(steps=99, chunk_size=64, streams=4, checkpoint_every=7)) == f
+    assert TINY.replace(batch_size=1024, chunk_size=256, streams=3).resolved_streams() == 2  # a divisor of 4
+    assert tr.fingerprint(p, TINY.replace(backward_precision="bfloat16")) != f
     assert tr.fingerprint(p, TINY.replace(seed=1)) != f
     assert tr.fingerprint(p, TINY.replace(width=32)) != f
     assert tr.fingerprint(dubins_disk(radius=0.3), TINY) != f

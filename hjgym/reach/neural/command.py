@@ -20,7 +20,8 @@ def _config(args):
     changes = {k: v for k, v in {"width": args.width, "depth": args.depth, "batch_size": args.batch,
                                  "steps": args.steps, "pretrain_steps": args.pretrain_steps,
                                  "curriculum_steps": args.curriculum_steps, "learning_rate": args.lr,
-                                 "seed": args.seed, "chunk_size": args.chunk}.items() if v is not None}
+                                 "seed": args.seed, "chunk_size": args.chunk, "streams": args.streams,
+                                 "backward_precision": args.backward_precision}.items() if v is not None}
     return base.replace(**changes)
 
 
