@@ -17,6 +17,7 @@ rounds of each round's time ratio against PyTorch.
     python bench/neural.py --quick               # small sizes, a few seconds
     python bench/neural.py --variants hjgym,torch --save /tmp/neural_results.md  # then merge into bench/RESULTS.md
     python bench/neural.py --grid                # DeepReach vs the grid solver, Dubins, 101^3
+    python bench/neural.py --grid --backward-precision bfloat16   # the same trained with bfloat16
 
 JAX variants: ``hjgym`` (the package's step: fused value/input-gradient pass with a
 hand-written backward, polynomial sine, batch in cache-sized chunks), ``hjgym-bf16`` (the same
@@ -214,12 +215,14 @@ def grid_comparison(args) -> str:
     solve_s = time.perf_counter() - t0
     config = TrainConfig(width=args.width, depth=args.depth, batch_size=args.batch, steps=args.grid_steps,
                          pretrain_steps=args.grid_steps // 20, curriculum_steps=args.grid_steps * 6 // 10,
-                         learning_rate=args.lr, log_every=250, checkpoint_every=10 ** 9)
+                         learning_rate=args.lr, log_every=250, checkpoint_every=10 ** 9,
+                         backward_precision=args.backward_precision)
     result = train(problem, config, progress=True)
     m = compare_with_grid(result.value_function, gvf)
     text = (f"Dubins avoid (speed 0.6, turn rate 1.1, disk radius 0.25, T = 1 s), grid {n}^3 WENO5/RK3 "
             f"({solve_s:.0f} s) vs {args.depth} x {args.width} sine network, batch {args.batch}, "
-            f"{args.grid_steps} steps, lr {args.lr} ({result.wall_time_s:.0f} s):\n\n"
+            f"{args.grid_steps} steps, lr {args.lr}, {args.backward_precision} backward "
+            f"({result.wall_time_s:.0f} s):\n\n"
             f"| BRT IoU | mean abs V err | RMS | max | mean err within {m['band']:.3f} of the boundary "
             f"| BRT fraction neural / grid |\n|---|---|---|---|---|---|\n"
             f"| {m['iou']:.4f} | {m['mae']:.4f} | {m['rmse']:.4f} | {m['max_abs']:.3f} | {m['band_mae']:.4f} "
@@ -243,6 +246,8 @@ def main(argv=None) -> int:
     ap.add_argument("--grid-nodes", type=int, default=101)
     ap.add_argument("--grid-steps", type=int, default=4000)
     ap.add_argument("--lr", type=float, default=2e-4)
+    ap.add_argument("--backward-precision", default="float32", choices=["float32", "bfloat16"],
+                    help="--grid: the training's backward precision")
     args = ap.parse_args(argv)
     if args.grid:
         if args.width == 128 and args.batch == 16384:

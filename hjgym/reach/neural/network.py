@@ -85,10 +85,11 @@ class SineNetwork(eqx.Module):
         With ``fused_backward`` the parameter gradient through both results uses the
         hand-written backward pass (reverse mode only: no jvp through it); without, the same
         forward code differentiated by JAX (any order, any mode). ``backward_precision=
-        "bfloat16"`` runs that backward pass's matmuls on bfloat16 operands with float32
-        accumulation (the forward pass, the loss and everything elementwise stay float32):
-        about 4x the matmul throughput where the CPU has AMX or the GPU tensor cores, at a
-        relative gradient error of about 1e-2.
+        "bfloat16"`` runs that backward pass's width x width matmuls on bfloat16 operands with
+        float32 accumulation (the forward pass, the input layer's products, the loss and
+        everything elementwise stay float32): about 4x the matmul throughput where the CPU has
+        AMX or the GPU tensor cores, at a relative gradient error of about 3e-3 per parameter
+        array (tests/test_neural.py).
         """
         if backward_precision not in PRECISIONS:
             raise ValueError(f"unknown backward precision {backward_precision!r}; expected one of {PRECISIONS}")
