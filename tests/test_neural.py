@@ -366,3 +366,26 @@ def test_shipped_rocket_value_function():
     from hjgym.reach.neural.shipped import WEIGHTS_DIR
 
     assert tr.checkpoint_path(WEIGHTS_DIR / "checkpoints", rocket(), ROCKET_CONFIG).exists()
+
+
+def test_train_value_cli_passes_speed_and_precision_settings(tmp_path):
+    """`hjgym train-value` with --chunk/--streams/--backward-precision: the run uses them, the
+    precision is part of the fingerprint, the speed settings are not, and the saved file loads."""
+    import json
+
+    from hjgym.cli import main
+    from hjgym.reach.neural import io as nio
+
+    common = ["train-value", "dubins_disk", "--width", "16", "--batch", "256", "--steps", "4", "--pretrain-steps", "1",
+              "--curriculum-steps", "2", "--chunk", "64", "--quiet", "--checkpoint-dir", str(tmp_path / "ck")]
+    runs = {}
+    for name, extra in [("bf16", ["--streams", "2", "--backward-precision", "bfloat16"]), ("f32", ["--streams", "4"]),
+                        ("f32-1", ["--streams", "1", "--no-resume"])]:
+        out, report = tmp_path / f"{name}.npz", tmp_path / f"{name}.json"
+        assert main(common + extra + ["--out", str(out), "--report", str(report)]) == 0
+        runs[name] = json.loads(report.read_text())
+        loaded = nio.load(out, dubins_disk(), expected_fingerprint=runs[name]["fingerprint"])
+        assert loaded.network.width == 16
+    assert runs["bf16"]["config"]["backward_precision"] == "bfloat16" and runs["bf16"]["config"]["streams"] == 2
+    assert runs["bf16"]["fingerprint"] != runs["f32"]["fingerprint"] == runs["f32-1"]["fingerprint"]
+    assert runs["f32"]["config"]["chunk_size"] == 64 and runs["f32"]["finished"]
