@@ -45,6 +45,8 @@ def _safe_starts(problem, vf, n, rng, margin=0.15):
 
 
 def _rk4(dyn, x, u, dt):
+    # written out here, not hjgym.dynamics.rk4_step: the held-step tests compare the filters'
+    # (library) RK4 predictions against this independent one
     k1 = dyn(x, u)
     k2 = dyn(x + 0.5 * dt * k1, u)
     k3 = dyn(x + 0.5 * dt * k2, u)

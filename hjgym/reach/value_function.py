@@ -19,10 +19,19 @@ from jax import lax
 
 from hjgym.reach.grid.grid import Grid
 
-__all__ = ["GRADIENT_SCHEMES", "OUT_OF_DOMAIN", "GridValueFunction", "ValueFunction", "node_gradients"]
+__all__ = ["GRADIENT_SCHEMES", "OUT_OF_DOMAIN", "GridValueFunction", "ValueFunction", "in_box", "node_gradients"]
 
 GRADIENT_SCHEMES = ("central", "left", "right")
 OUT_OF_DOMAIN = ("error", "clamp")
+
+
+def in_box(x, lo, hi, unbounded) -> jnp.ndarray:
+    """True where every coordinate of ``x`` (..., n) not flagged in ``unbounded`` (periodic or
+    angle dimensions) lies in [lo, hi], up to 1e-6 of the range; the value functions' domain test.
+    ``lo`` and ``hi`` may be traced (a value function's arrays under jit)."""
+    x, lo, hi = jnp.asarray(x), jnp.asarray(lo), jnp.asarray(hi)
+    tol = 1e-6 * (hi - lo)
+    return jnp.all(((x >= lo - tol) & (x <= hi + tol)) | np.asarray(unbounded, bool), axis=-1)
 
 
 class ValueFunction(eqx.Module):
@@ -47,6 +56,7 @@ class ValueFunction(eqx.Module):
 
     def in_domain(self, x) -> jnp.ndarray:
         raise NotImplementedError
+
 
     def _batched(self, fn, x, t, out_tail: tuple[int, ...]):
         x = jnp.asarray(x, dtype=jnp.float32)
@@ -185,12 +195,7 @@ class GridValueFunction(ValueFunction):
 
     def in_domain(self, x) -> jnp.ndarray:
         """True where every non-periodic coordinate lies in [lo, hi] (batched over leading dims)."""
-        x = jnp.asarray(x)
-        lo, hi = np.asarray(self.grid.lo), np.asarray(self.grid.hi)
-        tol = 1e-6 * (hi - lo)
-        inside = (x >= lo - tol) & (x <= hi + tol)
-        inside = inside | np.asarray(self.grid.is_periodic)
-        return jnp.all(inside, axis=-1)
+        return in_box(x, np.asarray(self.grid.lo), np.asarray(self.grid.hi), self.grid.is_periodic)
 
     def check_domain(self, x) -> None:
         """Raise a ValueError naming the state if ``x`` (one state or a batch) leaves the domain."""

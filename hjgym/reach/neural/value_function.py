@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hjgym.reach.neural.network import SineNetwork
-from hjgym.reach.value_function import ValueFunction
+from hjgym.reach.value_function import ValueFunction, in_box
 from hjgym.sets import TargetFunction
 
 __all__ = ["FORMS", "NeuralValueFunction"]
@@ -83,13 +83,9 @@ class NeuralValueFunction(ValueFunction):
 
     def in_domain(self, x) -> jnp.ndarray:
         """True where every non-angle component lies in [lo, hi] (batched over leading dims)."""
-        x = jnp.asarray(x)
-        lo, hi = jnp.asarray(self.lo), jnp.asarray(self.hi)  # arrays of the pytree: traced under jit
-        tol = 1e-6 * (hi - lo)
-        inside = (x >= lo - tol) & (x <= hi + tol)
-        periodic = np.zeros(self.state_dim, bool)
-        periodic[list(self.angle_dims)] = True
-        return jnp.all(inside | periodic, axis=-1)
+        angles = np.zeros(self.state_dim, bool)
+        angles[list(self.angle_dims)] = True
+        return in_box(x, self.lo, self.hi, angles)  # lo, hi: arrays of the pytree, traced under jit
 
     def _value(self, x, t):
         return self.value_batch(x[None], t[None])[0]
