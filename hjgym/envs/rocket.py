@@ -149,7 +149,7 @@ class RocketLandingEnv(HJEnv):
     is the paper's 0.0005 s (RK4 of the Dynamics object); an environment step applies one action
     for ``action_repeat`` simulation steps. The ground is z = 0.
     The value function is learned (DeepReach): ``value_function()`` gives the one passed in
-    (``value_function=...``), else the shipped 3 x 128 network at its scenario-verified level
+    (``value_function=...``), else the shipped 3 x 256 network at its scenario-verified level
     (``leaderboards/rocket/verification.md`` says how good it is: far smaller than the paper's).
 
     ## Action Space

@@ -231,7 +231,8 @@ def markdown(record: dict, previous: dict | None = None) -> str:
         "The same command with a larger network and more steps, e.g.\n"
         "`hjgym train-value rocket --width 512 --batch 65536 --steps 20000 --pretrain-steps 2000\n"
         "--curriculum-steps 15000 --lr 2e-5` (DeepReach's settings; a new fingerprint, so a fresh run).\n"
-        "On this CPU one such step would take about 6 s: about 33 h, in resumable sessions. On one GPU\n"
+        "On this CPU one such step takes about 1.3 s with `--backward-precision bfloat16` (4 x the 0.31 s\n"
+        "measured at batch 16,384): about 7 h, in resumable sessions. On one GPU\n"
         "of the size the paper used it is about 2 h; on an H100-class GPU, less. Verification at the\n"
         "DeepReach verification paper's scale (N = 3 million, epsilon = 1e-3, beta = 1e-16) costs about\n"
         "N x 500 network evaluations with gradients: about an hour on this CPU, minutes on a GPU.",
