@@ -47,7 +47,7 @@ from hjgym.reach.neural import TrainConfig, initial_value_function  # noqa: E402
 from hjgym.reach.neural import training as tr  # noqa: E402
 from hjgym.reach.neural.presets import rocket  # noqa: E402
 
-VARIANTS = ("hjgym", "hjgym-bf16", "fused-unchunked", "autodiff-fastsin", "autodiff", "torch", "torch-1t")
+VARIANTS = ("hjgym", "hjgym-bf16", "fused-unchunked", "autodiff-fastsin", "autodiff", "torch", "torch-1t", "torch-bf16")
 
 
 # ---- JAX variants ------------------------------------------------------------------------------
@@ -121,10 +121,10 @@ class TorchVariant:
     """The PyTorch loop; ``threads`` intra-op threads (set on every call: one process runs the
     2-thread and the 1-thread variants in turn)."""
 
-    def __init__(self, problem, config, threads: int, name: str = "torch"):
+    def __init__(self, problem, config, threads: int, name: str = "torch", autocast: bool = False):
         import torch
 
-        self.name, self.threads = name, threads
+        self.name, self.threads, self.autocast = name, threads, autocast
         torch.set_num_threads(threads)
         self.torch = torch
         vf = initial_value_function(problem, config)
@@ -177,10 +177,16 @@ class TorchVariant:
         return x, t
 
     def steps(self, n):
+        import contextlib
+
         self.torch.set_num_threads(self.threads)
         for _ in range(n):
             x, t = self.sample()
-            loss = self.loss(x, t)
+            # torch-bf16: PyTorch's own mixed precision (every matmul, forward and backward, on
+            # bfloat16 operands: oneDNN's AMX kernels on this CPU)
+            with (self.torch.autocast("cpu", dtype=self.torch.bfloat16) if self.autocast
+                  else contextlib.nullcontext()):
+                loss = self.loss(x, t)
             self.opt.zero_grad()
             loss.backward()
             self.opt.step()
@@ -271,8 +277,9 @@ def main(argv=None) -> int:
           f"jax {jax.__version__} ({jax.default_backend()}), chunk {config.resolved_chunk()}")
     variants = []
     for name in names:
-        if name in ("torch", "torch-1t"):
-            tv = TorchVariant(problem, config, args.threads if name == "torch" else 1, name)
+        if name.startswith("torch"):
+            tv = TorchVariant(problem, config, 1 if name == "torch-1t" else args.threads, name,
+                              autocast=name == "torch-bf16")
             jl, tl = check_same_loss(problem, config, tv)
             print(f"initial loss on one batch: jax {jl:.6g}, torch {tl:.6g} (rel. diff {abs(jl - tl) / abs(tl):.1e})")
             if abs(jl - tl) > 1e-3 * abs(tl):
@@ -290,18 +297,24 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             v.steps(args.steps_per_round)
             times[v.name].append((time.perf_counter() - t0) / args.steps_per_round)
-    # the reference per round: the faster PyTorch configuration (on a loaded machine 1 thread
-    # can beat 2, whose OpenMP workers then wait for each other)
-    torch_names = [n for n in times if n.startswith("torch")]
-    best_torch = [min(ts) for ts in zip(*(times[n] for n in torch_names), strict=True)] if torch_names else None
-    lines = ["| variant | ms / step (median) | steps / s | speed-up vs the faster torch, median over rounds |",
-             "|---|---|---|---|"]
+    # the reference per round: the faster float32 PyTorch configuration (on a loaded machine 1
+    # thread can beat 2, whose OpenMP workers then wait for each other); torch-bf16, PyTorch's
+    # own mixed precision, gets a column of its own
+    def ratios(ref_names, name):
+        if not ref_names or name.startswith("torch"):
+            return ""
+        ref = [min(ts) for ts in zip(*(times[n] for n in ref_names), strict=True)]
+        return f"{statistics.median([a / b for a, b in zip(ref, times[name], strict=True)]):.2f}x"
+
+    f32_torch = [n for n in times if n in ("torch", "torch-1t")]
+    bf16_torch = [n for n in times if n == "torch-bf16"]
+    columns = "| variant | ms / step (median) | steps / s | speed-up vs the faster float32 torch, median over rounds |"
+    extra = bool(bf16_torch)
+    lines = [columns + (" vs torch-bf16 |" if extra else ""), "|---|---|---|---|" + ("---|" if extra else "")]
     for v in variants:
         ms = statistics.median(times[v.name]) * 1e3
-        ratio = ""
-        if best_torch is not None and not v.name.startswith("torch"):
-            ratio = f"{statistics.median([a / b for a, b in zip(best_torch, times[v.name], strict=True)]):.2f}x"
-        lines.append(f"| {v.name} | {ms:.1f} | {1e3 / ms:.2f} | {ratio} |")
+        row = f"| {v.name} | {ms:.1f} | {1e3 / ms:.2f} | {ratios(f32_torch, v.name)} |"
+        lines.append(row + (f" {ratios(bf16_torch, v.name)} |" if extra else ""))
     table = "\n".join(lines)
     print(table)
     if args.save:
