@@ -56,7 +56,7 @@ def _autodiff_runner(problem, config, use_jnp_sin: bool):
     import equinox as eqx
     import optax
 
-    from hjgym.reach.neural.sine import sincos
+    from hjgym._math import sincos
 
     opt = optax.adam(config.learning_rate)
     data_key = tr._keys(config.seed)[1]

@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 from _systems import SimpleMotion
 
+from hjgym._math import sincos
 from hjgym.reach.io import ValueFunctionFileError
 from hjgym.reach.neural import NeuralProblem, SineNetwork, TrainConfig, initial_value_function, train
 from hjgym.reach.neural import io as nio
 from hjgym.reach.neural import training as tr
 from hjgym.reach.neural.loss import hji_residual, loss_and_grad
 from hjgym.reach.neural.presets import dubins_disk, rocket
-from hjgym.reach.neural.sine import sincos
 from hjgym.reach.neural.verification import max_violations, verify
 from hjgym.sets import Sphere
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from hjgym.envs.compiled import batched_summary, rk4_stepper
 
-__all__ = ["INFO_KEYS", "ActionCheck", "Core", "check_action", "rk4_stepper", "summary_vector", "wrap_angles"]
+__all__ = ["INFO_KEYS", "ActionCheck", "Core", "check_action", "summary_vector", "wrap_angles"]
 
 INFO_KEYS = ("signed_distance", "cost", "is_success", "collision", "out_of_arena")
 

@@ -10,8 +10,9 @@ from typing import TYPE_CHECKING
 import equinox as eqx
 import numpy as np
 
+from hjgym._jit import shared_jit
 from hjgym.envs.base import Core, summary_vector
-from hjgym.envs.compiled import join_arrays, rk4_jit, shared_jit, split_arrays
+from hjgym.envs.compiled import join_arrays, rk4_jit, split_arrays
 from hjgym.envs.single import HJEnv
 from hjgym.envs.vector import HJVectorEnv
 

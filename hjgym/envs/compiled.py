@@ -22,7 +22,8 @@ import numpy as np
 
 from hjgym._jit import shared_jit
 
-__all__ = ["batched_summary", "join_arrays", "rk4_jit", "rk4_stepper", "shared_jit", "split_arrays"]
+__all__ = ["batched_summary", "join_arrays", "rk4_jit", "rk4_stepper", "split_arrays"]
+
 
 def split_arrays(tree) -> tuple[tuple, Hashable]:
     """``(arrays, spec)``: the array leaves of ``tree`` packed into a few flat JAX arrays (one per

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from hjgym.reach.neural.sine import sincos
+from hjgym._math import sincos
 
 __all__ = ["PRECISIONS", "SineNetwork"]
 
