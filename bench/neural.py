@@ -10,7 +10,10 @@ one batch and must agree.
 
 The machine is shared, so the variants run interleaved in rounds (a few steps of each per
 round); the table reports the median milliseconds per step over rounds and the median over
-rounds of each round's time ratio against PyTorch.
+rounds of each round's time ratio against PyTorch. Each library runs its steps as its training
+loop does: PyTorch one eager step at a time (DeepReach's loop), the package's JAX steps a
+round's steps in one compiled call (`hjgym.reach.neural.train` runs 50 per call; one step per
+call measured 4-6% slower, the cost of dispatching it from Python).
 
     python bench/neural.py                       # 3 x 128, batch 16384, all variants
     python bench/neural.py --width 256 --rounds 5
@@ -87,32 +90,42 @@ def _autodiff_runner(problem, config, use_jnp_sin: bool):
 
 
 class JaxVariant:
-    def __init__(self, name, problem, config):
+    """A JAX variant. The package's steps (hjgym, hjgym-bf16, fused-unchunked) run ``block``
+    steps per call of one compiled function, as `hjgym.reach.neural.train` runs them (it runs
+    ``min(log_every, checkpoint_every)`` = 50 steps per call); the autodiff variants one step per
+    call (at 0.5 s a step, the call overhead is noise)."""
+
+    def __init__(self, name, problem, config, block: int = 1):
         self.name = name
         self.problem = problem
         cfg = config.replace(chunk_size=config.batch_size) if name == "fused-unchunked" else config
         if name == "hjgym-bf16":
             cfg = config.replace(backward_precision="bfloat16")
         if name in ("hjgym", "hjgym-bf16", "fused-unchunked"):
-            self.run = tr._make_steps(problem, cfg, 1)
+            self.block = block
+            self.run = tr._make_steps(problem, cfg, block)
             opt = tr._optimizer(cfg)
         else:
+            self.block = 1
             self.run, opt = _autodiff_runner(problem, cfg, use_jnp_sin=(name == "autodiff"))
         self.vf = initial_value_function(problem, cfg)
         self.opt_state = opt.init(self.vf.network)
         self.i = 0
-        self.step()  # compile
+        self.call()  # compile
         jax.block_until_ready(self.vf.network.weights[0])
 
-    def step(self):
+    def call(self):
+        """``self.block`` steps in one call."""
         net, self.opt_state, loss = self.run(self.vf, self.problem.dynamics, self.opt_state, jnp.int32(self.i))
         self.vf = self.vf.with_network(net)
-        self.i += 1
+        self.i += self.block
         return loss
 
     def steps(self, n):
-        for _ in range(n):
-            loss = self.step()
+        if n % self.block:
+            raise ValueError(f"{self.name}: {n} steps are not a whole number of calls of {self.block} steps")
+        for _ in range(n // self.block):
+            loss = self.call()
         jax.block_until_ready(loss)
 
 
@@ -243,7 +256,8 @@ def main(argv=None) -> int:
     ap.add_argument("--depth", type=int, default=3)
     ap.add_argument("--batch", type=int, default=16384)
     ap.add_argument("--rounds", type=int, default=7)
-    ap.add_argument("--steps-per-round", type=int, default=3)
+    ap.add_argument("--steps-per-round", type=int, default=6,
+                    help="steps per variant per round (the package's JAX steps run them in one compiled call)")
     ap.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--quick", action="store_true", help="width 64, batch 4096, 3 rounds")
@@ -288,7 +302,7 @@ def main(argv=None) -> int:
             variants.append(tv)
         else:
             t0 = time.perf_counter()
-            variants.append(JaxVariant(name, problem, config))
+            variants.append(JaxVariant(name, problem, config, block=args.steps_per_round))
             print(f"compiled {name} in {time.perf_counter() - t0:.1f} s")
     times = {v.name: [] for v in variants}
     load_before = os.getloadavg()[0]
