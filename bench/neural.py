@@ -23,9 +23,11 @@ call measured 4-6% slower, the cost of dispatching it from Python).
     python bench/neural.py --grid --backward-precision bfloat16   # the same trained with bfloat16
 
 JAX variants: ``hjgym`` (the package's step: fused value/input-gradient pass with a
-hand-written backward, polynomial sine, batch in cache-sized chunks), ``hjgym-bf16`` (the same
+hand-written backward, polynomial sine, batch in cache-sized chunks, split across the process's
+CPU devices, one per core by default: ``--cpu-devices``), ``hjgym-bf16`` (the same
 with ``backward_precision="bfloat16"``: the backward pass's matmuls on bfloat16 operands with
-float32 accumulation; loss and forward pass float32), ``fused-unchunked``
+float32 accumulation; loss and forward pass float32), ``hjgym-1device`` (float32 on one device,
+two chunks side by side: the step before the device split), ``fused-unchunked``
 (the same without chunks), ``autodiff-fastsin`` (vmap(value_and_grad) of the network with the
 polynomial sine), ``autodiff`` (vmap(value_and_grad) with jnp.sin: the straightforward JAX
 formulation).
@@ -43,6 +45,23 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import jax  # noqa: E402
+
+
+def _early_option(name: str, default: int) -> int:
+    """An integer option read before argparse runs (it must act before hjgym's imports)."""
+    for i, arg in enumerate(sys.argv):
+        if arg == name and i + 1 < len(sys.argv):
+            return int(sys.argv[i + 1])
+        if arg.startswith(name + "="):
+            return int(arg.split("=", 1)[1])
+    return default
+
+
+# one CPU device per core, before hjgym's imports start JAX: the package's step splits each batch
+# across them (TrainConfig.devices), as `hjgym train-value` does
+CPU_DEVICES = _early_option("--cpu-devices", len(os.sched_getaffinity(0)))
+jax.config.update("jax_num_cpu_devices", CPU_DEVICES)
+
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -50,7 +69,8 @@ from hjgym.reach.neural import TrainConfig, initial_value_function  # noqa: E402
 from hjgym.reach.neural import training as tr  # noqa: E402
 from hjgym.reach.neural.presets import rocket  # noqa: E402
 
-VARIANTS = ("hjgym", "hjgym-bf16", "fused-unchunked", "autodiff-fastsin", "autodiff", "torch", "torch-1t", "torch-bf16")
+VARIANTS = ("hjgym", "hjgym-bf16", "hjgym-1device", "fused-unchunked", "autodiff-fastsin", "autodiff", "torch",
+            "torch-1t", "torch-bf16")
 
 
 # ---- JAX variants ------------------------------------------------------------------------------
@@ -101,7 +121,9 @@ class JaxVariant:
         cfg = config.replace(chunk_size=config.batch_size) if name == "fused-unchunked" else config
         if name == "hjgym-bf16":
             cfg = config.replace(backward_precision="bfloat16")
-        if name in ("hjgym", "hjgym-bf16", "fused-unchunked"):
+        if name == "hjgym-1device":
+            cfg = config.replace(devices=1)
+        if name in ("hjgym", "hjgym-bf16", "hjgym-1device", "fused-unchunked"):
             self.block = block
             self.run = tr._make_steps(problem, cfg, block)
             opt = tr._optimizer(cfg)
@@ -259,6 +281,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps-per-round", type=int, default=6,
                     help="steps per variant per round (the package's JAX steps run them in one compiled call)")
     ap.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))
+    ap.add_argument("--cpu-devices", type=int, default=CPU_DEVICES,
+                    help="CPU devices for JAX (default: one per core); read before JAX starts")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--quick", action="store_true", help="width 64, batch 4096, 3 rounds")
     ap.add_argument("--save", default=None, help="append a markdown table to this file")
@@ -288,7 +312,8 @@ def main(argv=None) -> int:
                          curriculum_steps=1)
     config = tr.resolve_config(problem, config)
     print(f"rocket 6D, {args.depth} x {args.width} sine MLP, batch {args.batch}, {args.threads} threads, "
-          f"jax {jax.__version__} ({jax.default_backend()}), chunk {config.resolved_chunk()}")
+          f"jax {jax.__version__} ({jax.default_backend()}), batch split across {config.resolved_devices()} "
+          f"device(s), chunk {config.resolved_chunk()} x {config.resolved_streams()} stream(s)")
     variants = []
     for name in names:
         if name.startswith("torch"):

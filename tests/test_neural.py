@@ -170,8 +170,12 @@ def test_curriculum_widens_from_the_horizon():
 def test_fingerprint_ignores_speed_settings_only():
     p = dubins_disk()
     f = tr.fingerprint(p, TINY)
-    assert tr.fingerprint(p, TINY.replace(steps=99, chunk_size=64, streams=4, checkpoint_every=7)) == f
+    assert tr.fingerprint(p, TINY.replace(steps=99, chunk_size=64, streams=4, devices=1, checkpoint_every=7)) == f
     assert TINY.replace(batch_size=1024, chunk_size=256, streams=3).resolved_streams() == 2  # a divisor of 4
+    with pytest.raises(ValueError, match=r"devices = 3, but jax has 1 local cpu device"):
+        TINY.replace(devices=3).resolved_devices()
+    with pytest.raises(ValueError, match="devices must be >= 1"):
+        TINY.replace(devices=0)
     assert tr.fingerprint(p, TINY.replace(backward_precision="bfloat16")) != f
     assert tr.fingerprint(p, TINY.replace(seed=1)) != f
     assert tr.fingerprint(p, TINY.replace(width=32)) != f
@@ -377,7 +381,8 @@ def test_train_value_cli_passes_speed_and_precision_settings(tmp_path):
     from hjgym.reach.neural import io as nio
 
     common = ["train-value", "dubins_disk", "--width", "16", "--batch", "256", "--steps", "4", "--pretrain-steps", "1",
-              "--curriculum-steps", "2", "--chunk", "64", "--quiet", "--checkpoint-dir", str(tmp_path / "ck")]
+              "--curriculum-steps", "2", "--chunk", "64", "--quiet", "--checkpoint-dir", str(tmp_path / "ck"),
+              "--cpu-devices", "1"]  # this process's JAX: one CPU device, whichever test starts it
     runs = {}
     for name, extra in [("bf16", ["--streams", "2", "--backward-precision", "bfloat16"]), ("f32", ["--streams", "4"]),
                         ("f32-1", ["--streams", "1", "--no-resume"])]:
@@ -389,3 +394,58 @@ def test_train_value_cli_passes_speed_and_precision_settings(tmp_path):
     assert runs["bf16"]["config"]["backward_precision"] == "bfloat16" and runs["bf16"]["config"]["streams"] == 2
     assert runs["bf16"]["fingerprint"] != runs["f32"]["fingerprint"] == runs["f32-1"]["fingerprint"]
     assert runs["f32"]["config"]["chunk_size"] == 64 and runs["f32"]["finished"]
+
+
+_TWO_DEVICES = r"""
+import json, sys
+import jax
+jax.config.update("jax_num_cpu_devices", 2)
+import jax.numpy as jnp
+import numpy as np
+from hjgym.reach.neural import TrainConfig, train
+from hjgym.reach.neural import training as tr
+from hjgym.reach.neural.presets import dubins_disk
+
+problem = dubins_disk()
+cfg = tr.resolve_config(problem, TrainConfig(width=16, depth=2, batch_size=4096, steps=3, pretrain_steps=1,
+                                             curriculum_steps=2, learning_rate=1e-3))
+out = {"resolved": [cfg.resolved_devices(), cfg.resolved_chunk(), cfg.resolved_streams()],
+       "one": [cfg.replace(devices=1).resolved_devices(), cfg.replace(devices=1).resolved_streams()],
+       "small": cfg.replace(batch_size=2048).resolved_devices()}
+vf = tr.initial_value_function(problem, cfg)
+x, t, boundary = tr.sample_batch(tr._keys(cfg.seed)[1], 2, problem, cfg)
+grads = {}
+for n in (1, 2):
+    loss, g = jax.jit(tr._batch_gradient(cfg.replace(devices=n)))(vf, problem.dynamics, x, t, boundary)
+    grads[n] = (float(loss), [np.asarray(a) for a in jax.tree.leaves(g)])
+out["loss"] = [grads[1][0], grads[2][0]]
+out["grad_rel_err"] = max(float(np.linalg.norm(a - b) / np.linalg.norm(b)) for a, b in zip(grads[2][1], grads[1][1]))
+result = train(problem, cfg, progress=False)
+leaf = jax.tree.leaves(result.value_function.network)[0]
+out["devices_after"] = len(leaf.sharding.device_set)
+out["value"] = float(result.value_function.value(jnp.zeros(3), 0.0))  # usable beside device-0 arrays
+print(json.dumps(out))
+"""
+
+
+def test_batch_split_across_two_cpu_devices(tmp_path):
+    """Data-parallel training in a process with two CPU devices: each device's share gives the
+    same loss and gradient as one device (float summation order aside), the defaults split a
+    4096-state batch in two with one chunk stream each, and the trained value function comes
+    back on one device. Then `hjgym train-value --cpu-devices 2` reports the split."""
+    import subprocess
+    import sys
+
+    run = subprocess.run([sys.executable, "-c", _TWO_DEVICES], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    out = json.loads(run.stdout.strip().splitlines()[-1])
+    assert out["resolved"] == [2, 2048, 1] and out["one"] == [1, 2] and out["small"] == 1
+    assert out["loss"][0] == pytest.approx(out["loss"][1], rel=1e-6)
+    assert out["grad_rel_err"] < 1e-5
+    assert out["devices_after"] == 1 and math.isfinite(out["value"])
+    cli = subprocess.run([sys.executable, "-m", "hjgym.cli", "train-value", "dubins_disk", "--cpu-devices", "2",
+                          "--width", "16", "--steps", "2", "--pretrain-steps", "1", "--curriculum-steps", "1",
+                          "--quiet", "--checkpoint-dir", str(tmp_path), "--out", str(tmp_path / "v.npz")],
+                         capture_output=True, text=True, timeout=300)
+    assert cli.returncode == 0, cli.stderr[-3000:]
+    assert "the batch split across 2 device(s), chunks of 2048, 1 at a time" in cli.stdout

@@ -21,6 +21,7 @@ def _config(args):
                                  "steps": args.steps, "pretrain_steps": args.pretrain_steps,
                                  "curriculum_steps": args.curriculum_steps, "learning_rate": args.lr,
                                  "seed": args.seed, "chunk_size": args.chunk, "streams": args.streams,
+                                 "devices": args.devices,
                                  "backward_precision": args.backward_precision}.items() if v is not None}
     return base.replace(**changes)
 
@@ -41,7 +42,9 @@ def run(args) -> int:
     print(f"{problem.name}: {type(problem.dynamics).__name__}, {problem.mode}, T = {problem.horizon} s; "
           f"{config.depth} x {config.width} sine network, batch {config.batch_size}, {config.steps} steps "
           f"(pretrain {config.pretrain_steps}, curriculum {config.curriculum_steps}), lr {config.learning_rate}, "
-          f"value scale {config.value_scale:.4g}; jax {jax.__version__} on {jax.devices()[0]}")
+          f"value scale {config.value_scale:.4g}; jax {jax.__version__} on {jax.devices()[0]}, the batch split "
+          f"across {config.resolved_devices()} device(s), chunks of {config.resolved_chunk()}, "
+          f"{config.resolved_streams()} at a time")
     print(f"fingerprint {fp[:16]}; checkpoints in {ckpt_dir}")
     started = time.perf_counter()
     result = train(problem, config, checkpoint_dir=ckpt_dir, resume=not args.no_resume, progress=not args.quiet,

@@ -14,12 +14,13 @@ from hjgym.reach.neural.value_function import FORMS
 __all__ = ["CPU_CHUNK", "CPU_STREAMS", "TrainConfig", "auto_value_scale"]
 
 #: the default chunk size and number of concurrent chunks on a CPU (bench/RESULTS.md: measured
-#: on a 2-core AVX-512/AMX machine, 3 x 128 network, batch 16,384)
+#: on a 2-core AVX-512/AMX machine, 3 x 128 network, batch 16,384); with the batch split across
+#: several CPU devices the devices run side by side and each takes one chunk at a time
 CPU_CHUNK = 2048
 CPU_STREAMS = 2
 
 #: fields that change how fast a run goes or how it is recorded, not what it computes
-_NOT_FINGERPRINTED = ("steps", "chunk_size", "streams", "checkpoint_every", "log_every")
+_NOT_FINGERPRINTED = ("steps", "chunk_size", "streams", "devices", "checkpoint_every", "log_every")
 #: fields added after weights were shipped: fingerprinted only away from their default, so
 #: existing files and checkpoints keep their fingerprints
 _LATER_FIELDS = {"backward_precision": "float32"}
@@ -45,10 +46,16 @@ class TrainConfig:
     in all (pretraining included); ``seed`` fixes the initialisation and every batch (batch i
     uses the key fold_in(seed's data key, i), so a resumed run sees the same batches).
 
-    ``chunk_size`` (None: CPU_CHUNK on a CPU, the whole batch elsewhere), ``streams`` (chunks
-    computed side by side, None: CPU_STREAMS on a CPU), ``checkpoint_every`` and ``log_every``
-    only change speed and records; they and ``steps`` are left out of the fingerprint, so a run
-    can be resumed with more steps or another chunk size.
+    ``devices`` (how many of the default backend's local devices each batch is split across,
+    data-parallel; None: all of them, on a CPU at most one per CPU_CHUNK states; a process has
+    one CPU device unless it asked for more before importing hjgym's modules,
+    ``jax.config.update("jax_num_cpu_devices", n)`` right after importing jax, as
+    ``hjgym train-value`` does), ``chunk_size`` (per device; None: CPU_CHUNK on a CPU, the
+    device's whole share elsewhere), ``streams`` (chunks computed side by side per device, None:
+    CPU_STREAMS on a single CPU device, else 1), ``checkpoint_every`` and ``log_every`` only
+    change speed and records; they and ``steps`` are left out of the fingerprint, so a run can
+    be resumed with more steps, another chunk size or on other devices (the gradient is the same
+    sum in another order).
     """
 
     width: int = 128
@@ -68,6 +75,7 @@ class TrainConfig:
     seed: int = 0
     chunk_size: int | None = None
     streams: int | None = None
+    devices: int | None = None
     checkpoint_every: int = 500
     log_every: int = 50
 
@@ -76,8 +84,9 @@ class TrainConfig:
             raise ValueError(f"unknown form {self.form!r}; expected one of {FORMS}")
         if self.backward_precision not in PRECISIONS:
             raise ValueError(f"unknown backward precision {self.backward_precision!r}; expected one of {PRECISIONS}")
-        if self.streams is not None and self.streams < 1:
-            raise ValueError(f"TrainConfig.streams must be >= 1 or None; got {self.streams}")
+        for name in ("streams", "devices", "chunk_size"):
+            if getattr(self, name) is not None and getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1 or None; got {getattr(self, name)}")
         for name in ("width", "depth", "batch_size", "steps", "checkpoint_every", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1; got {getattr(self, name)}")
@@ -105,20 +114,36 @@ class TrainConfig:
         names = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in names})
 
-    def resolved_chunk(self) -> int:
-        """The chunk size that divides the batch (the largest divisor <= the requested one)."""
-        want = self.chunk_size
+    def resolved_devices(self) -> int:
+        """How many local devices share each batch: the largest divisor of the batch <= the
+        requested number (None: all the default backend's local devices, on a CPU no more than
+        leave each device CPU_CHUNK states)."""
+        available = jax.local_device_count()
+        want = self.devices
         if want is None:
-            want = CPU_CHUNK if jax.default_backend() == "cpu" else self.batch_size
+            want = min(available, max(1, self.batch_size // CPU_CHUNK)) if jax.default_backend() == "cpu" else available
+        if want > available:
+            raise ValueError(f"TrainConfig.devices = {want}, but jax has {available} local "
+                             f"{jax.default_backend()} device(s)")
         return _largest_divisor(self.batch_size, want)
 
+    def resolved_chunk(self) -> int:
+        """The chunk size that divides each device's share of the batch (the largest divisor <=
+        the requested one)."""
+        share = self.batch_size // self.resolved_devices()
+        want = self.chunk_size
+        if want is None:
+            want = CPU_CHUNK if jax.default_backend() == "cpu" else share
+        return _largest_divisor(share, want)
+
     def resolved_streams(self) -> int:
-        """How many chunks run side by side (the largest divisor of the chunk count <= the
-        requested one)."""
+        """How many chunks run side by side on each device (the largest divisor of the device's
+        chunk count <= the requested one)."""
+        devices = self.resolved_devices()
         want = self.streams
         if want is None:
-            want = CPU_STREAMS if jax.default_backend() == "cpu" else 1
-        return _largest_divisor(self.batch_size // self.resolved_chunk(), want)
+            want = CPU_STREAMS if jax.default_backend() == "cpu" and devices == 1 else 1
+        return _largest_divisor(self.batch_size // devices // self.resolved_chunk(), want)
 
     def n_boundary(self) -> int:
         return int(round(self.boundary_fraction * self.batch_size))

@@ -44,13 +44,17 @@ def _chunk_loss(network, vf, dynamics, x, t, boundary, n_total, n_boundary, diri
 
 def loss_and_grad(vf: NeuralValueFunction, dynamics: ControlAffineDynamics, x, t, boundary, *, chunk: int,
                   n_boundary: int, dirichlet_weight: float = 1.0, backward_precision: str = "float32",
-                  streams: int = 1):
+                  streams: int = 1, total: int | None = None):
     """(loss, d loss / d network) over a batch x (B, n), t (B,), boundary mask (B,).
 
     ``chunk`` must divide B; ``chunk == B`` is one pass (what a GPU wants). ``streams`` chunks
-    are processed per scan iteration, side by side; it must divide B / chunk.
+    are processed per scan iteration, side by side; it must divide B / chunk. ``total`` is the
+    number of states the loss is a mean over (default B; a device's share of a batch split
+    across devices passes the whole batch's size, so that the devices' results sum to the
+    batch's loss and gradient); ``n_boundary`` counts the whole batch's boundary states.
     """
     b = x.shape[0]
+    total = b if total is None else total
     if b % chunk:
         raise ValueError(f"chunk {chunk} does not divide the batch {b}")
     n = b // chunk
@@ -59,7 +63,7 @@ def loss_and_grad(vf: NeuralValueFunction, dynamics: ControlAffineDynamics, x, t
     grad_fn = jax.value_and_grad(_chunk_loss)
 
     def chunk_grad(xc, tc, bc):
-        return grad_fn(vf.network, vf, dynamics, xc, tc, bc, b, n_boundary, dirichlet_weight, backward_precision)
+        return grad_fn(vf.network, vf, dynamics, xc, tc, bc, total, n_boundary, dirichlet_weight, backward_precision)
 
     if n == 1:
         return chunk_grad(x, t, boundary)

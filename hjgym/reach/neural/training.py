@@ -6,7 +6,10 @@ every ``config.checkpoint_every`` steps to ``<checkpoint_dir>/<name>-<fingerprin
 (`hjgym.reach.io.atomic_write_bytes`: a reader sees the old file or the whole new one). Called
 again with the same problem and config it continues from the last checkpoint; batch i always
 uses the key ``fold_in(data_key, i)``, so an interrupted and resumed run computes the same steps
-as an uninterrupted one. Runs on jax's default device (a GPU when jax has one).
+as an uninterrupted one. Runs on jax's default backend (a GPU when jax has one), each batch split
+across its local devices (`TrainConfig.devices`; several GPUs, or CPU devices where the process
+asked for them: on a 2-core CPU two devices of one core's share each are 4-9% faster than one
+device with two concurrent chunks, bench/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -106,10 +109,39 @@ def sample_batch(key, step, problem: NeuralProblem, config: TrainConfig):
     return x, t, boundary
 
 
+def _batch_gradient(config: TrainConfig):
+    """``(vf, dynamics, x, t, boundary) -> (loss, grads)`` for a whole batch: on one device
+    `loss_and_grad`, on several each device computes its share's part of the batch's loss and
+    gradient (`jax.shard_map`, the batch split along its first axis) and the parts are summed."""
+    devices = config.resolved_devices()
+    settings = dict(chunk=config.resolved_chunk(), n_boundary=config.n_boundary(), total=config.batch_size,
+                    dirichlet_weight=config.dirichlet_weight, backward_precision=config.backward_precision,
+                    streams=config.resolved_streams())
+    if devices == 1:
+        return lambda vf, dynamics, x, t, boundary: loss_and_grad(vf, dynamics, x, t, boundary, **settings)
+    mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:devices]), ("batch",))
+    replicated, split = jax.sharding.PartitionSpec(), jax.sharding.PartitionSpec("batch")
+
+    def gradient(vf, dynamics, x, t, boundary):
+        arrays, static = eqx.partition((vf, dynamics), eqx.is_array)
+
+        def share(arrays, x, t, boundary):
+            loss, grads = loss_and_grad(*eqx.combine(arrays, static), x, t, boundary, **settings)
+            return jax.lax.psum(loss, "batch"), jax.lax.psum(grads, "batch")
+
+        # check_vma off: the network's hand-written backward (a custom_vjp) returns per-device
+        # gradients for replicated weights, which JAX's varying-axis check refuses; the psum
+        # above is what makes the results replicated
+        return jax.shard_map(share, mesh=mesh, in_specs=(replicated, split, split, split),
+                             out_specs=(replicated, replicated), check_vma=False)(arrays, x, t, boundary)
+
+    return gradient
+
+
 def _make_steps(problem: NeuralProblem, config: TrainConfig, n_steps: int):
     """A jitted function running ``n_steps`` training steps from step index ``start``."""
     optimizer = _optimizer(config)
-    chunk = config.resolved_chunk()
+    gradient = _batch_gradient(config)
     data_key = _keys(config.seed)[1]
 
     @eqx.filter_jit
@@ -117,10 +149,7 @@ def _make_steps(problem: NeuralProblem, config: TrainConfig, n_steps: int):
         def one(carry, i):
             network, opt_state = carry
             x, t, boundary = sample_batch(data_key, i, problem, config)
-            loss, grads = loss_and_grad(vf.with_network(network), dynamics, x, t, boundary, chunk=chunk,
-                                        n_boundary=config.n_boundary(), dirichlet_weight=config.dirichlet_weight,
-                                        backward_precision=config.backward_precision,
-                                        streams=config.resolved_streams())
+            loss, grads = gradient(vf.with_network(network), dynamics, x, t, boundary)
             updates, opt_state = optimizer.update(grads, opt_state, network)
             return (eqx.apply_updates(network, updates), opt_state), loss
 
@@ -222,6 +251,9 @@ def train(problem: NeuralProblem, config: TrainConfig | None = None, *, checkpoi
             bar.close()
     wall = wall_before + time.perf_counter() - started
     history = np.concatenate(rows)
+    # trained across several devices the weights are replicated on all of them; the value
+    # function goes back to the default device, where the filters and environments run
+    vf = jax.device_put(vf, jax.local_devices()[0])
     if ckpt is not None and last_ckpt != step:
         _write_checkpoint(ckpt, fp, problem, config, vf.network, opt_state, step, history, wall)
     vf = vf.with_metadata(
