@@ -411,7 +411,8 @@ cfg = tr.resolve_config(problem, TrainConfig(width=16, depth=2, batch_size=4096,
                                              curriculum_steps=2, learning_rate=1e-3))
 out = {"resolved": [cfg.resolved_devices(), cfg.resolved_chunk(), cfg.resolved_streams()],
        "one": [cfg.replace(devices=1).resolved_devices(), cfg.replace(devices=1).resolved_streams()],
-       "small": cfg.replace(batch_size=2048).resolved_devices()}
+       "small": cfg.replace(batch_size=2048).resolved_devices(),
+       "wide": [cfg.replace(width=w, batch_size=16384).resolved_chunk() for w in (128, 256, 512)]}
 vf = tr.initial_value_function(problem, cfg)
 x, t, boundary = tr.sample_batch(tr._keys(cfg.seed)[1], 2, problem, cfg)
 grads = {}
@@ -431,7 +432,8 @@ print(json.dumps(out))
 def test_batch_split_across_two_cpu_devices(tmp_path):
     """Data-parallel training in a process with two CPU devices: each device's share gives the
     same loss and gradient as one device (float summation order aside), the defaults split a
-    4096-state batch in two with one chunk stream each, and the trained value function comes
+    4096-state batch in two with one chunk stream each (chunks sized by the width), and the
+    trained value function comes
     back on one device. Then `hjgym train-value --cpu-devices 2` reports the split."""
     import subprocess
     import sys
@@ -440,6 +442,7 @@ def test_batch_split_across_two_cpu_devices(tmp_path):
     assert run.returncode == 0, run.stderr[-3000:]
     out = json.loads(run.stdout.strip().splitlines()[-1])
     assert out["resolved"] == [2, 2048, 1] and out["one"] == [1, 2] and out["small"] == 1
+    assert out["wide"] == [1024, 512, 256]  # 512 KB of float32 activations per layer and chunk
     assert out["loss"][0] == pytest.approx(out["loss"][1], rel=1e-6)
     assert out["grad_rel_err"] < 1e-5
     assert out["devices_after"] == 1 and math.isfinite(out["value"])

@@ -11,13 +11,17 @@ import numpy as np
 from hjgym.reach.neural.network import PRECISIONS
 from hjgym.reach.neural.value_function import FORMS
 
-__all__ = ["CPU_CHUNK", "CPU_STREAMS", "TrainConfig", "auto_value_scale"]
+__all__ = ["CPU_CHUNK", "CPU_DEVICE_CHUNK_ACTIVATIONS", "CPU_STREAMS", "TrainConfig", "auto_value_scale"]
 
-#: the default chunk size and number of concurrent chunks on a CPU (bench/RESULTS.md: measured
-#: on a 2-core AVX-512/AMX machine, 3 x 128 network, batch 16,384); with the batch split across
-#: several CPU devices the devices run side by side and each takes one chunk at a time
+#: the default chunk size and number of concurrent chunks on a single CPU device (bench/RESULTS.md:
+#: measured on a 2-core AVX-512/AMX machine, 3 x 128 network, batch 16,384)
 CPU_CHUNK = 2048
 CPU_STREAMS = 2
+#: with the batch split across several CPU devices (which run side by side, one chunk at a time
+#: each), a chunk holds this many activations per layer, width x states (512 KB in float32):
+#: 1024 states at width 128, 512 at 256, 256 at 512 (measured best or within noise of it at
+#: each, both precisions)
+CPU_DEVICE_CHUNK_ACTIVATIONS = 131072
 
 #: fields that change how fast a run goes or how it is recorded, not what it computes
 _NOT_FINGERPRINTED = ("steps", "chunk_size", "streams", "devices", "checkpoint_every", "log_every")
@@ -50,10 +54,11 @@ class TrainConfig:
     data-parallel; None: all of them, on a CPU at most one per CPU_CHUNK states; a process has
     one CPU device unless it asked for more before importing hjgym's modules,
     ``jax.config.update("jax_num_cpu_devices", n)`` right after importing jax, as
-    ``hjgym train-value`` does), ``chunk_size`` (per device; None: CPU_CHUNK on a CPU, the
-    device's whole share elsewhere), ``streams`` (chunks computed side by side per device, None:
-    CPU_STREAMS on a single CPU device, else 1), ``checkpoint_every`` and ``log_every`` only
-    change speed and records; they and ``steps`` are left out of the fingerprint, so a run can
+    ``hjgym train-value`` does), ``chunk_size`` (per device; None: on a CPU, CPU_CHUNK on one
+    device, CPU_DEVICE_CHUNK_ACTIVATIONS / width on several; the device's whole share
+    elsewhere), ``streams`` (chunks computed side by side per device, None: CPU_STREAMS on a
+    single CPU device, else 1), ``checkpoint_every`` and ``log_every`` only change speed and
+    records; they and ``steps`` are left out of the fingerprint, so a run can
     be resumed with more steps, another chunk size or on other devices (the gradient is the same
     sum in another order).
     """
@@ -130,10 +135,13 @@ class TrainConfig:
     def resolved_chunk(self) -> int:
         """The chunk size that divides each device's share of the batch (the largest divisor <=
         the requested one)."""
-        share = self.batch_size // self.resolved_devices()
+        devices = self.resolved_devices()
+        share = self.batch_size // devices
         want = self.chunk_size
-        if want is None:
-            want = CPU_CHUNK if jax.default_backend() == "cpu" else share
+        if want is None and jax.default_backend() == "cpu":
+            want = CPU_CHUNK if devices == 1 else max(1, CPU_DEVICE_CHUNK_ACTIVATIONS // self.width)
+        elif want is None:
+            want = share
         return _largest_divisor(share, want)
 
     def resolved_streams(self) -> int:
