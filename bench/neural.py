@@ -57,7 +57,7 @@ def _early_option(name: str, default: int) -> int:
     return default
 
 
-# one CPU device per core, before hjgym's imports start JAX: the package's step splits each batch
+# one CPU device per core, set before anything runs JAX: the package's step splits each batch
 # across them (TrainConfig.devices), as `hjgym train-value` does
 CPU_DEVICES = _early_option("--cpu-devices", len(os.sched_getaffinity(0)))
 jax.config.update("jax_num_cpu_devices", CPU_DEVICES)

@@ -127,7 +127,7 @@ def _ask_for_cpu_devices(args) -> None:
 
 
 def _cmd_train_value(args) -> int:
-    _ask_for_cpu_devices(args)  # first: importing hjgym's modules starts JAX
+    _ask_for_cpu_devices(args)  # first: before anything runs JAX
     from hjgym.reach.neural.command import run  # jax loads here, not for --help
 
     return run(args)

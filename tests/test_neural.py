@@ -399,12 +399,13 @@ def test_train_value_cli_passes_speed_and_precision_settings(tmp_path):
 _TWO_DEVICES = r"""
 import json, sys
 import jax
-jax.config.update("jax_num_cpu_devices", 2)
 import jax.numpy as jnp
 import numpy as np
+import hjgym.envs, hjgym.filters, hjgym.metrics, hjgym.wrappers  # importing hjgym does not start JAX
 from hjgym.reach.neural import TrainConfig, train
 from hjgym.reach.neural import training as tr
 from hjgym.reach.neural.presets import dubins_disk
+jax.config.update("jax_num_cpu_devices", 2)  # so this still may
 
 problem = dubins_disk()
 cfg = tr.resolve_config(problem, TrainConfig(width=16, depth=2, batch_size=4096, steps=3, pretrain_steps=1,
@@ -433,8 +434,9 @@ def test_batch_split_across_two_cpu_devices(tmp_path):
     """Data-parallel training in a process with two CPU devices: each device's share gives the
     same loss and gradient as one device (float summation order aside), the defaults split a
     4096-state batch in two with one chunk stream each (chunks sized by the width), and the
-    trained value function comes
-    back on one device. Then `hjgym train-value --cpu-devices 2` reports the split."""
+    trained value function comes back on one device. The devices are asked for after importing
+    hjgym's modules, which must not start JAX. Then `hjgym train-value --cpu-devices 2` reports
+    the split."""
     import subprocess
     import sys
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import equinox as eqx
 import jax.numpy as jnp
 
 from hjgym.dynamics.base import ControlAffineDynamics, param
@@ -20,7 +21,9 @@ class Dubins3D(ControlAffineDynamics):
     """
 
     speed: jnp.ndarray = param(0.3)
-    control_set: InputSet = Box.symmetric(0.75)
+    # sets as default_factory: built with each instance, not at import (importing hjgym must not
+    # start JAX, so that a program can still choose its devices afterwards)
+    control_set: InputSet = eqx.field(default_factory=lambda: Box.symmetric(0.75))
     disturbance_set: InputSet | None = None
     state_names = ("x", "y", "phi")
     angle_dims = (2,)
@@ -45,8 +48,8 @@ class Blimp4D(ControlAffineDynamics):
     """
 
     speed: jnp.ndarray = param(2.0)
-    control_set: InputSet = Box([-1.0, -math.pi], [1.0, math.pi])
-    disturbance_set: InputSet | None = Ball.centered(2, 0.5)
+    control_set: InputSet = eqx.field(default_factory=lambda: Box([-1.0, -math.pi], [1.0, math.pi]))
+    disturbance_set: InputSet | None = eqx.field(default_factory=lambda: Ball.centered(2, 0.5))
     state_names = ("x", "y", "z", "theta")
     angle_dims = (3,)
 
@@ -72,7 +75,7 @@ class Rocket6D(ControlAffineDynamics):
 
     alpha: jnp.ndarray = param(0.3)
     gravity: jnp.ndarray = param(9.81)
-    control_set: InputSet = Box.symmetric([250.0, 250.0])
+    control_set: InputSet = eqx.field(default_factory=lambda: Box.symmetric([250.0, 250.0]))
     disturbance_set: InputSet | None = None
     state_names = ("y", "z", "theta", "vy", "vz", "omega")
     angle_dims = (2,)

@@ -52,9 +52,9 @@ class TrainConfig:
 
     ``devices`` (how many of the default backend's local devices each batch is split across,
     data-parallel; None: all of them, on a CPU at most one per CPU_CHUNK states; a process has
-    one CPU device unless it asked for more before importing hjgym's modules,
-    ``jax.config.update("jax_num_cpu_devices", n)`` right after importing jax, as
-    ``hjgym train-value`` does), ``chunk_size`` (per device; None: on a CPU, CPU_CHUNK on one
+    one CPU device unless it asks for more before its first JAX computation,
+    ``jax.config.update("jax_num_cpu_devices", n)``, as ``hjgym train-value`` does; importing
+    hjgym does not start JAX), ``chunk_size`` (per device; None: on a CPU, CPU_CHUNK on one
     device, CPU_DEVICE_CHUNK_ACTIVATIONS / width on several; the device's whole share
     elsewhere), ``streams`` (chunks computed side by side per device, None: CPU_STREAMS on a
     single CPU device, else 1), ``checkpoint_every`` and ``log_every`` only change speed and

@@ -35,10 +35,10 @@ def dubins_disk(speed: float = 0.6, turn_rate: float = 1.1, radius: float = 0.25
 
 
 #: the shipped rocket network's settings (see leaderboards/rocket/verification.md): 3 x 256, the
-#: backward pass's width x width matmuls in bfloat16 (trains as well as float32 here, 2.4x the
-#: float32 PyTorch loop's speed on an AMX CPU with one CPU device per core: bench/RESULTS.md; on a CPU without bfloat16 matrix
-#: units pass backward_precision="float32", a run of its own fingerprint); 3 x 512 on this
-#: schedule verified worse
+#: backward pass's width x width matmuls in bfloat16 (trains as well as float32 here; 2.4x the
+#: float32 PyTorch loop's speed on an AMX CPU with one CPU device per core: bench/RESULTS.md; on
+#: a CPU without bfloat16 matrix units pass backward_precision="float32", a run of its own
+#: fingerprint); 3 x 512 on this schedule verified worse
 ROCKET_CONFIG = TrainConfig(width=256, depth=3, batch_size=16384, learning_rate=1e-4, pretrain_steps=200,
                             curriculum_steps=2600, steps=3600, seed=0, backward_precision="bfloat16")
 
