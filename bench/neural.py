@@ -45,23 +45,6 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import jax  # noqa: E402
-
-
-def _early_option(name: str, default: int) -> int:
-    """An integer option read before argparse runs (it must act before hjgym's imports)."""
-    for i, arg in enumerate(sys.argv):
-        if arg == name and i + 1 < len(sys.argv):
-            return int(sys.argv[i + 1])
-        if arg.startswith(name + "="):
-            return int(arg.split("=", 1)[1])
-    return default
-
-
-# one CPU device per core, set before anything runs JAX: the package's step splits each batch
-# across them (TrainConfig.devices), as `hjgym train-value` does
-CPU_DEVICES = _early_option("--cpu-devices", len(os.sched_getaffinity(0)))
-jax.config.update("jax_num_cpu_devices", CPU_DEVICES)
-
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -281,8 +264,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps-per-round", type=int, default=6,
                     help="steps per variant per round (the package's JAX steps run them in one compiled call)")
     ap.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))
-    ap.add_argument("--cpu-devices", type=int, default=CPU_DEVICES,
-                    help="CPU devices for JAX (default: one per core); read before JAX starts")
+    ap.add_argument("--cpu-devices", type=int, default=len(os.sched_getaffinity(0)),
+                    help="CPU devices for JAX (default: one per core)")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--quick", action="store_true", help="width 64, batch 4096, 3 rounds")
     ap.add_argument("--save", default=None, help="append a markdown table to this file")
@@ -293,6 +276,9 @@ def main(argv=None) -> int:
     ap.add_argument("--backward-precision", default="float32", choices=["float32", "bfloat16"],
                     help="--grid: the training's backward precision")
     args = ap.parse_args(argv)
+    # one CPU device per core, set before anything runs JAX (importing hjgym does not): the
+    # package's step splits each batch across them (TrainConfig.devices), as `hjgym train-value` does
+    jax.config.update("jax_num_cpu_devices", args.cpu_devices)
     if args.grid:
         if args.width == 128 and args.batch == 16384:
             args.batch = 8192

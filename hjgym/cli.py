@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 
@@ -107,27 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _ask_for_cpu_devices(args) -> None:
-    """One CPU device per core (or ``--cpu-devices``), set before anything runs JAX: each batch
-    is then split across them (`TrainConfig.devices`). A process that already ran JAX (a caller
-    in Python) keeps the devices it has; asking for another number there is an error."""
-    import jax
-
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    want = cores if args.cpu_devices is None else args.cpu_devices
-    if want < 1:
-        raise SystemExit(f"--cpu-devices must be >= 1; got {want}")
-    try:
-        jax.config.update("jax_num_cpu_devices", want)
-    except RuntimeError:
-        have = jax.local_device_count("cpu")
-        if args.cpu_devices is not None and have != want:
-            raise SystemExit(f"--cpu-devices {want}: JAX already runs in this process with {have} CPU "
-                             "device(s), and their number can only be set before it starts") from None
-
-
 def _cmd_train_value(args) -> int:
-    _ask_for_cpu_devices(args)  # first: before anything runs JAX
     from hjgym.reach.neural.command import run  # jax loads here, not for --help
 
     return run(args)

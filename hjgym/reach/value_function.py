@@ -57,7 +57,6 @@ class ValueFunction(eqx.Module):
     def in_domain(self, x) -> jnp.ndarray:
         raise NotImplementedError
 
-
     def _batched(self, fn, x, t, out_tail: tuple[int, ...]):
         x = jnp.asarray(x, dtype=jnp.float32)
         if x.shape[-1:] != (self.state_dim,):

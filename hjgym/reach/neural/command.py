@@ -26,7 +26,28 @@ def _config(args):
     return base.replace(**changes)
 
 
+def _ask_for_cpu_devices(args) -> None:
+    """One CPU device per core (or ``--cpu-devices``), set before anything runs JAX: each batch
+    is then split across them (`TrainConfig.devices`). A process that already ran JAX (a caller
+    in Python) keeps the devices it has; asking for another number there is an error."""
+    import jax
+
+    from hjgym.reach.neural.training import _cpu_count
+
+    want = _cpu_count() if args.cpu_devices is None else args.cpu_devices
+    if want < 1:
+        raise SystemExit(f"--cpu-devices must be >= 1; got {want}")
+    try:
+        jax.config.update("jax_num_cpu_devices", want)
+    except RuntimeError:
+        have = jax.local_device_count("cpu")
+        if args.cpu_devices is not None and have != want:
+            raise SystemExit(f"--cpu-devices {want}: JAX already runs in this process with {have} CPU "
+                             "device(s), and their number can only be set before it starts") from None
+
+
 def run(args) -> int:
+    _ask_for_cpu_devices(args)  # first: before anything runs JAX (importing hjgym does not)
     import jax
 
     from hjgym.problems import cache_dir

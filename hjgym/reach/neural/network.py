@@ -125,13 +125,6 @@ def _row_sums(a):
                            preferred_element_type=jnp.float32)
 
 
-def _sincos_stacked(a):
-    """sin and cos of ``a`` from one fused pass (one output holding both)."""
-    n = a.shape[0]
-    both = jnp.concatenate(sincos(a), axis=0)
-    return both[:n], both[n:]
-
-
 def _forward(w0, weights, biases, z):
     """Forward and reverse pass in feature-major layout (activations (width, B)).
 
@@ -144,7 +137,7 @@ def _forward(w0, weights, biases, z):
     weights_t = lax.optimization_barrier(tuple(w.T for w in weights[:-1]))
     hs, cs = [z.T], []
     for k in range(n_hidden):
-        s, c = _sincos_stacked(w0 * (weights[k] @ hs[-1] + biases[k][:, None]))
+        s, c = sincos(w0 * (weights[k] @ hs[-1] + biases[k][:, None]))
         hs.append(s)
         cs.append(c)
     w_out = weights[-1][0]
