@@ -6,7 +6,9 @@ its compiled functions -- serves every test file that asks for it. A test module
 fixture of the same name (test_neural.py's ``dubins_vf``, for one) uses its own.
 
 For every test session (not only the environment tests) it also turns on a JAX compilation cache
-in a temporary folder (`pytest_configure`).
+in a temporary folder (`pytest_configure`) and loads the Hypothesis profile ``ci`` (derandomized:
+every run draws the same examples, so a property test cannot pass on one run and fail on the next;
+``HYPOTHESIS_PROFILE=explore`` draws fresh random examples, for hunting new counterexamples).
 """
 
 from __future__ import annotations
@@ -16,8 +18,13 @@ import shutil
 import tempfile
 
 import pytest
+from hypothesis import settings
 
 import hjgym
+
+settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
+settings.register_profile("explore", derandomize=False, print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 #: grid shapes of the small value functions (coarse, but with the paper problems' obstacles)
 SMALL_DUBINS_GRID = (21, 51, 31)

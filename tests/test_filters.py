@@ -299,6 +299,37 @@ def test_step_is_validated(dubins):
         make_filter("cbf", problem.dynamics, target=problem.target, gain=1.0, step=0.1)
 
 
+@pytest.mark.parametrize("name,params,message", [
+    ("lr", {"epsilon": float("nan")}, "epsilon must be a finite number; got nan"),
+    ("slr", {"epsilon": float("nan")}, "epsilon must be a finite number; got nan"),
+    ("sb", {"gamma": 1.0, "epsilon": float("nan")}, "epsilon must be a finite number; got nan"),
+    ("lr", {"epsilon": -0.05}, "epsilon must be >= 0; got -0.05"),
+    ("slr", {"epsilon": -0.05}, "epsilon must be >= 0; got -0.05"),
+    ("sb", {"gamma": 1.0, "epsilon": -0.05}, "epsilon must be >= 0; got -0.05"),
+    ("sb", {"gamma": float("inf")}, "gamma must be a finite number; got inf"),
+    ("sb", {"gamma": float("nan")}, "gamma must be a finite number; got nan"),
+], ids=["lr-eps-nan", "slr-eps-nan", "sb-eps-nan", "lr-eps-negative", "slr-eps-negative", "sb-eps-negative",
+        "sb-gamma-inf", "sb-gamma-nan"])
+def test_filter_parameters_are_validated_by_the_filter(dubins, name, params, message):
+    """NaN margins silently turned LR and SLR off (every comparison with NaN is False), a negative
+    safety margin waits until V < 0, gamma = inf accepts anything: each is refused where the filter
+    is built, so make_filter, the wrapper, the harness and the CLI all get the same error."""
+    problem, vf = dubins
+    with pytest.raises(ValueError, match=message.replace("(", r"\(")):
+        make_filter(name, problem.dynamics, vf, **params)
+    cls = {"lr": LeastRestrictive, "slr": SmoothLeastRestrictive, "sb": SmoothBlending}[name]
+    with pytest.raises(ValueError, match=message):
+        cls(problem.dynamics, vf, "safety", **params)
+
+
+def test_negative_margin_is_legal_for_liveness(dubins):
+    problem, vf = dubins
+    flt = LeastRestrictive(problem.dynamics, vf, "liveness", epsilon=-0.1)
+    assert float(flt.epsilon) == pytest.approx(-0.1)
+    with pytest.raises(ValueError, match="CBF: gain must be a finite number; got inf"):
+        make_filter("cbf", problem.dynamics, target=problem.target, gain=float("inf"))
+
+
 def test_margin_matters_at_the_boundary(converged_disk):
     """Section VII-A on one disk: with epsilon = 0, SLR switches too late and enters the obstacle
     (the paper's simulations), while SB's approach to the boundary only grazes it, within the
@@ -377,7 +408,7 @@ def test_make_filter_rejects_unknown_names_and_parameters(dubins):
         make_filter("smooth", problem.dynamics, vf)
     with pytest.raises(ValueError, match="takes parameters"):
         make_filter("least_restrictive", problem.dynamics, vf, gamma=2.0)
-    with pytest.raises(ValueError, match="gamma >= 0"):
+    with pytest.raises(ValueError, match="gamma must be >= 0; got -1.0"):
         make_filter("smooth_blending", problem.dynamics, vf, gamma=-1.0)
     with pytest.raises(ValueError, match="mode"):
         make_filter("smooth_blending", problem.dynamics, vf, mode="avoid", gamma=1.0)

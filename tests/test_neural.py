@@ -113,8 +113,11 @@ def test_derivatives_match_finite_differences(dubins_vf):
         np.testing.assert_allclose(grad[:, i], fd, rtol=2e-2, atol=2e-3)
     np.testing.assert_allclose(dt, (vf.value(x, t + h) - vf.value(x, t - h)) / (2 * h), rtol=2e-2, atol=2e-3)
     v, dt2, grad2 = vf.value_and_derivatives(x, t)
-    np.testing.assert_allclose(grad2, grad, atol=1e-6)
-    np.testing.assert_allclose(dt2, dt, atol=1e-6)
+    # two float32 programs for the same derivatives (summation orders differ between them and
+    # between CPUs: 3e-6 apart on an AMD EPYC): 256 ulps of the derivatives' own scale
+    scale = float(np.finfo(np.float32).eps) * 256 * (1.0 + float(jnp.max(jnp.abs(grad))) + float(jnp.max(jnp.abs(dt))))
+    np.testing.assert_allclose(grad2, grad, rtol=0, atol=scale)
+    np.testing.assert_allclose(dt2, dt, rtol=0, atol=scale)
     assert vf.value(x[0], 0.2).shape == () and vf.gradient(x[0]).shape == (3,)
     assert vf.value(np.zeros((4, 5, 3)), 0.1).shape == (4, 5)
 
@@ -370,6 +373,18 @@ def test_shipped_rocket_value_function():
     from hjgym.reach.neural.shipped import WEIGHTS_DIR
 
     assert tr.checkpoint_path(WEIGHTS_DIR / "checkpoints", rocket(), ROCKET_CONFIG).exists()
+    # ... on every CPU: the preset pins its value scale, so the fingerprint holds no float32 mean
+    assert ROCKET_CONFIG.value_scale is not None
+    assert tr.resolve_config(rocket(), ROCKET_CONFIG) == ROCKET_CONFIG
+
+
+def test_auto_value_scale_is_rounded():
+    """The automatic value scale keys checkpoints: it is rounded (3 significant digits), so one
+    ulp of a float32 mean on another CPU does not change a run's fingerprint."""
+    from hjgym.reach.neural.config import auto_value_scale
+
+    s = auto_value_scale(rocket())
+    assert s == float(f"{s:.3g}") and 50 < s < 200
 
 
 def test_train_value_cli_passes_speed_and_precision_settings(tmp_path):

@@ -3,10 +3,11 @@
 References, all in float64 on the same float32-rounded inputs:
 
 * box: an independent bisection on the 1-D dual g(lambda) = a . clip(u0 - lambda a) - c
-  (nonincreasing; 200 halvings), DAQP through qpsolvers (when installed; tolerances 1e-10,
-  `hjgym.filters.qp.DAQP_SETTINGS`; checked against the bisection to 1e-8) and ProxQP through
-  qpsolvers with `hjgym.filters.qp.default_solver_options("proxqp")` (on problems with a Slater
-  point and no zero-width box side: on degenerate sets it can hit its iteration limit);
+  (nonincreasing; 200 halvings) and DAQP through qpsolvers (when installed; an active-set method,
+  exact to its tolerances 1e-10, `hjgym.filters.qp.DAQP_SETTINGS`; checked against the bisection
+  to 1e-8). ProxQP is not a reference here: it is an iterative method that can stop at a wrong
+  point while reporting success (measured on an AMD EPYC: (1.0, -0.5) where the bisection, DAQP and
+  hjgym give (0.5, -0.5)); tests/test_qp.py checks hjgym's guarded ProxQP path against exact ones;
 * ball: the same bisection with the ball's projection (the closed form of `project_ball` is not
   used as its own reference).
 
@@ -270,20 +271,6 @@ def test_box_matches_float64_references(problem):
         u_daqp = box_reference_qp(u0_, a_, float(c), lo_, hi_, equality, "daqp")
         np.testing.assert_allclose(u_daqp, u_ref, rtol=0, atol=1e-8 * scale, err_msg="daqp vs bisection")
         assert_box_close(u, (u0, a, c, lo, hi, equality, None), 1e-6 * scale, delta)
-    # ProxQP is backward-accurate: feasible and stationary to ~1e-8, i.e. exact for a c that
-    # close; ill-conditioning (a tiny component of a carrying the constraint) turns that into a
-    # larger error in u, so it is held to the same c-band check. It is a reference only where
-    # the feasible set has an interior (a Slater point) and no side of the box has zero width:
-    # on degenerate sets it can run to its iteration limit and return a wrong point.
-    c_scale = 1.0 + abs(float(c)) + float(np.sum(np.abs(a_) * np.maximum(np.abs(lo_), np.abs(hi_))))
-    interior = float(c) - gmin > 1e-3 * c_scale and (not equality or gmax - float(c) > 1e-3 * c_scale)
-    if not interior or np.any(hi_ <= lo_):
-        return
-    event("compared with proxqp")
-    u_prox = box_reference_qp(u0_, a_, float(c), lo_, hi_, equality, "proxqp")
-    assert_box_close(u_prox, (u0, a, c, lo, hi, equality, None), 1e-7 * scale, 1e-7 * delta / EPS32)
-    np.testing.assert_allclose(u, u_prox, rtol=0, atol=1e-6 * scale + np.max(np.abs(u_prox - u_ref)),
-                               err_msg="exact vs proxqp")
 
 
 @settings(max_examples=25, deadline=None)
@@ -293,7 +280,12 @@ def test_box_eager_matches_jit(problem):
     box = Box(lo, hi)
     eager = project_box(u0, a, c, box, equality)
     jitted = jit_box(u0, a, c, box, equality=equality)
-    np.testing.assert_allclose(np.asarray(eager.action), np.asarray(jitted.action), rtol=0, atol=1e-6)
+    # the two programs may round differently (fused or not); the tolerance is float32's, on the
+    # scale of the magnitudes they combine (a coefficient of 1e-3 carrying the constraint makes
+    # lambda, and so the rounding of lambda * a, large)
+    bound = float(np.max(np.maximum(np.abs(lo), np.abs(hi))))
+    scale = scale_of(u0, a, bound, max(abs(float(eager.multiplier)), abs(float(jitted.multiplier))))
+    np.testing.assert_allclose(np.asarray(eager.action), np.asarray(jitted.action), rtol=0, atol=1e-6 * scale)
     assert bool(eager.feasible) == bool(jitted.feasible)
     check_box_result(eager, problem)
 

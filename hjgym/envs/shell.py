@@ -3,7 +3,7 @@
 `hjgym.envs.single.HJEnv` (a core of one) and `hjgym.envs.vector.HJVectorEnv` (a core of N) both
 inherit `CoreShell`, so the properties of hjgym's FilterableEnv protocol
 (`hjgym.wrappers.protocol`) that do not depend on the batch -- ``dynamics``, ``reach_mode``,
-``target_function`` and ``value_function()`` -- are written once, here. The batch-dependent parts
+``target_function``, ``value_function()`` and the control step ``dt`` -- are written once, here. The batch-dependent parts
 stay with each shell: ``state``/``time`` (single) and ``states``/``times`` (vector).
 """
 
@@ -47,6 +47,12 @@ class CoreShell:
     def dynamics(self):
         """The `ControlAffineDynamics` that the core integrates (and the solver and filters use)."""
         return self.core.dynamics
+
+    @property
+    def dt(self) -> float:
+        """The control step (seconds): each action is held this long (what ``step="env"`` of the
+        filter wrappers reads)."""
+        return self.core.dt
 
     @property
     def reach_mode(self) -> str:

@@ -46,10 +46,6 @@ class HJEnv(CoreShell, gym.Env):
     def time(self) -> float:
         return float(self._steps[0] * self.core.dt)
 
-    @property
-    def dt(self) -> float:
-        return self.core.dt
-
     # ---- Gymnasium API -------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)

@@ -30,6 +30,7 @@ CBF), the filter falls back to pi* and sets ``fallback``. The action is always i
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import equinox as eqx
@@ -69,6 +70,21 @@ class FilterInfo(eqx.Module):
 
 def _is_concrete(v) -> bool:
     return not isinstance(v, jax.core.Tracer)
+
+
+def _check_parameter(owner: str, name: str, value, *, positive: bool = False, nonnegative: bool = False) -> None:
+    """A ValueError naming the parameter, its value and what is expected, for a concrete value
+    that is NaN, infinite, or on the wrong side of zero (traced values, e.g. a filter vmapped
+    over its parameters, are left to the caller)."""
+    if not _is_concrete(value):
+        return
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError(f"{owner}: {name} must be a finite number; got {v}")
+    if positive and not v > 0:
+        raise ValueError(f"{owner}: {name} must be > 0; got {v}")
+    if nonnegative and not v >= 0:
+        raise ValueError(f"{owner}: {name} must be >= 0; got {v}")
 
 
 def _changed(u, u_nom):
@@ -159,6 +175,12 @@ class _ValueFilter(Filter):
         if self.value_function.state_dim != self.dynamics.state_dim:
             raise ValueError(f"value function has {self.value_function.state_dim} states, dynamics "
                              f"{self.dynamics.state_dim}")
+
+    def check_margin(self, epsilon) -> None:
+        """The margin epsilon must be finite, and >= 0 for safety (a negative margin lets the
+        filter wait until V < 0, i.e. inside the unsafe set); liveness may use a negative one (the
+        paper's rocket uses -0.1)."""
+        _check_parameter(type(self).__name__, "epsilon", epsilon, nonnegative=self.mode == "safety")
 
     def linearise(self, x, t):
         """V, pi*(x, t), and (alpha, beta) with dV/dt = alpha + beta . u under d*."""
@@ -254,6 +276,9 @@ class LeastRestrictive(_ValueFilter):
 
     epsilon: jnp.ndarray = eqx.field(default=0.0, converter=lambda v: jnp.asarray(v, jnp.float32))
 
+    def __check_init__(self):
+        self.check_margin(self.epsilon)
+
     def decide(self, x, u_nom, t):
         value, u_star, alpha, beta, d_star = self.linearise(x, t)
         trig = self.switches(x, t, value, u_nom, d_star, self.epsilon)
@@ -268,6 +293,9 @@ class SmoothLeastRestrictive(_ValueFilter):
 
     epsilon: jnp.ndarray = eqx.field(default=0.0, converter=lambda v: jnp.asarray(v, jnp.float32))
     equality: bool = eqx.field(static=True, default=False)
+
+    def __check_init__(self):
+        self.check_margin(self.epsilon)
 
     def decide(self, x, u_nom, t):
         value, u_star, alpha, beta, d_star = self.linearise(x, t)
@@ -292,8 +320,8 @@ class SmoothBlending(_ValueFilter):
     epsilon: jnp.ndarray = eqx.field(default=0.0, converter=lambda v: jnp.asarray(v, jnp.float32))
 
     def __check_init__(self):
-        if _is_concrete(self.gamma) and not float(self.gamma) >= 0:
-            raise ValueError(f"smooth blending needs gamma >= 0; got {float(self.gamma)}")
+        _check_parameter("smooth blending", "gamma", self.gamma, nonnegative=True)
+        self.check_margin(self.epsilon)
 
     def decide(self, x, u_nom, t):
         value, u_star, alpha, beta, d_star = self.linearise(x, t)
@@ -321,8 +349,7 @@ class ControlBarrierFunction(Filter):
     def __check_init__(self):
         if self.order not in (1, 2):
             raise ValueError(f"CBF order must be 1 or 2; got {self.order}")
-        if _is_concrete(self.gain) and not float(self.gain) > 0:
-            raise ValueError(f"CBF gain must be > 0; got {float(self.gain)}")
+        _check_parameter("CBF", "gain", self.gain, positive=True)
 
     def barrier(self, x):
         if self.order == 1:

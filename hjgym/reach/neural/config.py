@@ -166,11 +166,16 @@ def _largest_divisor(n: int, want) -> int:
 
 def auto_value_scale(problem, n: int = 4096, seed: int = 12345) -> float:
     """A value scale s from the problem: the mean |H(x, grad l(x))| over uniform states, the
-    rate at which V leaves l at t = T, so that the network's output is of order 1."""
+    rate at which V leaves l at t = T, so that the network's output is of order 1.
+
+    Rounded to 3 significant digits: s enters the training fingerprint (it keys checkpoints), and
+    a float32 mean over 4096 states moves by an ulp between CPUs (measured: one-ulp changes of H
+    changed it in 82 of 200 trials), which would make another machine start a run from scratch
+    instead of resuming it. A shipped preset pins its own s (`hjgym.reach.neural.presets`)."""
     key = jax.random.PRNGKey(seed)
     lo, hi = jnp.asarray(problem.lo, jnp.float32), jnp.asarray(problem.hi, jnp.float32)
     x = lo + (hi - lo) * jax.random.uniform(key, (n, problem.state_dim))
     grads = jax.vmap(jax.grad(problem.target))(x)
     ham = jax.vmap(lambda xi, pi: problem.dynamics.hamiltonian(xi, pi, problem.mode))(x, grads)
-    scale = float(np.mean(np.abs(np.asarray(ham))))
-    return float(np.float32(scale if scale > 0 else 1.0))
+    scale = float(np.mean(np.abs(np.asarray(ham, np.float64))))
+    return float(f"{scale:.3g}") if scale > 0 else 1.0

@@ -38,9 +38,12 @@ def dubins_disk(speed: float = 0.6, turn_rate: float = 1.1, radius: float = 0.25
 #: backward pass's width x width matmuls in bfloat16 (trains as well as float32 here; 2.4x the
 #: float32 PyTorch loop's speed on an AMX CPU with one CPU device per core: bench/RESULTS.md; on
 #: a CPU without bfloat16 matrix units pass backward_precision="float32", a run of its own
-#: fingerprint); 3 x 512 on this schedule verified worse
+#: fingerprint); 3 x 512 on this schedule verified worse. The value scale is pinned to the float
+#: that the shipped run computed (`auto_value_scale` before it rounded): the checkpoint's name, a
+#: fingerprint that includes it, then does not depend on the CPU's rounding of a mean
 ROCKET_CONFIG = TrainConfig(width=256, depth=3, batch_size=16384, learning_rate=1e-4, pretrain_steps=200,
-                            curriculum_steps=2600, steps=3600, seed=0, backward_precision="bfloat16")
+                            curriculum_steps=2600, steps=3600, seed=0, backward_precision="bfloat16",
+                            value_scale=99.99797821044922)
 
 NEURAL_PROBLEMS = {"rocket": rocket, "dubins_disk": dubins_disk}
 
