@@ -3,8 +3,8 @@
 `hjgym.envs.single.HJEnv` (a core of one) and `hjgym.envs.vector.HJVectorEnv` (a core of N) both
 inherit `CoreShell`, so the properties of hjgym's FilterableEnv protocol
 (`hjgym.wrappers.protocol`) that do not depend on the batch -- ``dynamics``, ``reach_mode``,
-``target_function``, ``value_function()`` and the control step ``dt`` -- are written once, here. The batch-dependent parts
-stay with each shell: ``state``/``time`` (single) and ``states``/``times`` (vector).
+``target_function``, ``value_function()`` and the control step ``dt`` -- are written once, here.
+The batch-dependent parts stay with each shell: ``state``/``time`` (single) and ``states``/``times`` (vector).
 """
 
 from __future__ import annotations
