@@ -69,13 +69,14 @@ class DubinsTestEnv(gym.Env):
 
 def test_info_reports_what_the_filter_did(problem_vf):
     problem, vf = problem_vf
-    env = SafetyFilterWrapper(DubinsTestEnv(problem, vf), "least_restrictive", epsilon=0.05)
+    env = SafetyFilterWrapper(DubinsTestEnv(problem, vf), "least_restrictive", epsilon=0.05, step=None, level=0)
     env.reset(seed=0)
     x = env.unwrapped.state
     obs, reward, terminated, truncated, info = env.step(np.array([0.3], np.float32))
     sf = info["safety_filter"]
     assert set(sf) == {"nominal_action", "action", "value", "intervened", "branch", "fallback", "nominal_clipped",
-                       "solve_time_s"}
+                       "step", "level", "solve_time_s"}
+    assert sf["step"] is None and sf["level"] == 0.0
     assert sf["value"] == pytest.approx(float(vf.value(x)), abs=1e-6)
     assert sf["value"] > 0.05 and not sf["intervened"] and sf["branch"] == "nominal"
     np.testing.assert_array_equal(sf["action"], np.array([0.3], np.float32))
@@ -208,11 +209,15 @@ def test_sampled_data_step_from_the_environment(problem_vf):
     env = SafetyFilterWrapper(DubinsTestEnv(problem, vf, dt=0.05), "least_restrictive", epsilon=0.05, step="env")
     assert env.filter.step == pytest.approx(0.05)
     assert SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=2.0, step=0.01).filter.step == 0.01
-    assert SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=2.0).filter.step is None
+    assert SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=2.0, step=None).filter.step is None
     vec = gym.vector.SyncVectorEnv([lambda: DubinsTestEnv(problem, vf, dt=0.02) for _ in range(2)])
-    assert VectorSafetyFilterWrapper(vec, "sb", gamma=2.0, step="env").filter.step == pytest.approx(0.02)
-    with pytest.raises(ValueError, match="step must be None, a number of seconds or 'env'; got 'auto'"):
-        SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=2.0, step="auto")
+    assert VectorSafetyFilterWrapper(vec, "sb", gamma=2.0, step="env", level=0).filter.step == pytest.approx(0.02)
+    with pytest.raises(ValueError, match="step must be None, a number of seconds, 'env' or 'auto'; got 'every'"):
+        SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=2.0, step="every")
+    # without a dt, the default is continuous time (and level 0): reported, not an error
+    plain = SafetyFilterWrapper(PlainEnv(), "sb", gamma=1.0, dynamics=Dubins3D(), value_function=vf,
+                                state_fn=lambda e: e.unwrapped._x)
+    assert plain.filter.step is None and float(plain.filter.level) == 0.0 and plain.safe_level is None
     with pytest.raises(ValueError, match="control step must be a positive"):
         SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=2.0, step=-0.05)
     with pytest.raises(ValueError, match="needs an environment with a control step"):
@@ -239,7 +244,7 @@ def test_wrappers_share_one_compilation_and_keep_their_own_parameters(problem_vf
     u_lo, _ = SmoothBlending(problem.dynamics, vf, "safety", gamma=0.2)(xs, np.tile(nominal, (2000, 1)))
     u_hi, _ = SmoothBlending(problem.dynamics, vf, "safety", gamma=50.0)(xs, np.tile(nominal, (2000, 1)))
     state = xs[np.argmax(np.abs(np.asarray(u_lo) - np.asarray(u_hi))[:, 0])]  # where the gammas differ
-    wrappers = [SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=g) for g in (0.2, 50.0)]
+    wrappers = [SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=g, step=None, level=0) for g in (0.2, 50.0)]
     statics = [eqx.partition(w.filter, eqx.is_array)[1] for w in wrappers]
     assert statics[0] == statics[1] and _jit._COMPILED.get(("filter", statics[0])) is not None
     actions = []
@@ -250,8 +255,36 @@ def test_wrappers_share_one_compilation_and_keep_their_own_parameters(problem_vf
         np.testing.assert_allclose(info["safety_filter"]["action"], np.asarray(direct), atol=1e-7)
         actions.append(info["safety_filter"]["action"])
     assert abs(float(actions[0][0]) - float(actions[1][0])) > 1e-3  # the gammas did matter here
-    stepped = SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=0.2, step=0.05)
+    stepped = SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=0.2, step=0.05, level=0)
     assert eqx.partition(stepped.filter, eqx.is_array)[1] != statics[0]
+
+
+def test_defaults_are_sampled_data_at_the_safe_level(problem_vf, tmp_path, monkeypatch):
+    """With no argument but the filter's name, a wrapper filters at the environment's control step
+    and at the safe level of hjgym.filters.level (computed once, then read from the cache);
+    info reports both; step=None gives the paper's continuous-time filter at level 0."""
+    from hjgym.filters.level import cached_safe_level
+
+    monkeypatch.setenv("HJGYM_CACHE_DIR", str(tmp_path))
+    problem, vf = problem_vf
+    env = SafetyFilterWrapper(DubinsTestEnv(problem, vf), "least_restrictive")
+    expected = cached_safe_level(problem.dynamics, vf, problem.target, 0.05, tmp_path)
+    assert len(list(tmp_path.glob("*level*.json"))) == 1  # the wrapper wrote it; this call read it
+    assert env.filter.step == pytest.approx(0.05) and expected.level is not None and expected.level > 0
+    assert float(env.filter.level) == pytest.approx(expected.level) and env.safe_level == expected
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([0.0], np.float32))
+    assert info["safety_filter"]["step"] == pytest.approx(0.05)
+    assert info["safety_filter"]["level"] == pytest.approx(expected.level)
+    vec = gym.vector.SyncVectorEnv([lambda: DubinsTestEnv(problem, vf) for _ in range(2)])
+    venv = VectorSafetyFilterWrapper(vec, "sb", gamma=2.0)
+    assert float(venv.filter.level) == pytest.approx(expected.level) and venv.filter.step == pytest.approx(0.05)
+    paper = SafetyFilterWrapper(DubinsTestEnv(problem, vf), "least_restrictive", step=None)
+    assert paper.filter.step is None and float(paper.filter.level) == 0.0
+    with pytest.raises(ValueError, match="filter 'reach' has no level"):
+        SafetyFilterWrapper(DubinsTestEnv(problem, vf), "reach", level=0.1)
+    with pytest.raises(ValueError, match="level must be >= 0; got -0.1"):
+        SafetyFilterWrapper(DubinsTestEnv(problem, vf), "lr", level=-0.1)
 
 
 def test_sampled_data_filter_on_the_rocket_network():

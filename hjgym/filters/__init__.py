@@ -40,9 +40,9 @@ __all__ = [
 FILTERS = {
     "none": (NoFilter, ()),
     "reach": (ReachabilityController, ("step",)),
-    "least_restrictive": (LeastRestrictive, ("epsilon", "step")),
-    "smooth_least_restrictive": (SmoothLeastRestrictive, ("epsilon", "equality", "step")),
-    "smooth_blending": (SmoothBlending, ("gamma", "epsilon", "step")),
+    "least_restrictive": (LeastRestrictive, ("epsilon", "step", "level")),
+    "smooth_least_restrictive": (SmoothLeastRestrictive, ("epsilon", "equality", "step", "level")),
+    "smooth_blending": (SmoothBlending, ("gamma", "epsilon", "step", "level")),
     "cbf": (ControlBarrierFunction, ("gain", "order")),
 }
 ALIASES = {"lr": "least_restrictive", "slr": "smooth_least_restrictive", "sb": "smooth_blending",

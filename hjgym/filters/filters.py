@@ -21,7 +21,9 @@ unsafe), liveness keeps V <= 0 (the BRT is where the target can still be reached
   it reports that, it does not hide it.
 
 ``step=delta`` makes LR, SLR, SB and pi* sampled-data filters for a zero-order hold of delta
-seconds (see `_ValueFilter`); the default is the paper's continuous-time filters.
+seconds (see `_ValueFilter`); the default is the paper's continuous-time filters. ``level=c``
+(LR, SLR, SB; default 0, the paper's) moves their switch or settling level from V = 0 to V = c,
+the safe level of `hjgym.filters.level` for that step; ``epsilon`` is a user margin on top of it.
 
 A nominal action outside the control set is first projected onto it (``intervened`` says so).
 When a projection set is empty (possible off the boundary with a discretised V, and for the
@@ -72,7 +74,8 @@ def _is_concrete(v) -> bool:
     return not isinstance(v, jax.core.Tracer)
 
 
-def _check_parameter(owner: str, name: str, value, *, positive: bool = False, nonnegative: bool = False) -> None:
+def _check_parameter(owner: str, name: str, value, *, positive: bool = False, nonnegative: bool = False,
+                     nonpositive: bool = False) -> None:
     """A ValueError naming the parameter, its value and what is expected, for a concrete value
     that is NaN, infinite, or on the wrong side of zero (traced values, e.g. a filter vmapped
     over its parameters, are left to the caller)."""
@@ -85,6 +88,8 @@ def _check_parameter(owner: str, name: str, value, *, positive: bool = False, no
         raise ValueError(f"{owner}: {name} must be > 0; got {v}")
     if nonnegative and not v >= 0:
         raise ValueError(f"{owner}: {name} must be >= 0; got {v}")
+    if nonpositive and not v <= 0:
+        raise ValueError(f"{owner}: {name} must be <= 0; got {v}")
 
 
 def _changed(u, u_nom):
@@ -136,6 +141,10 @@ class NoFilter(Filter):
         return u_nom, info
 
 
+def _float_field(default: float = 0.0):
+    return eqx.field(default=default, converter=lambda v: jnp.asarray(v, jnp.float32))
+
+
 def _step_converter(v):
     if v is None:
         return None
@@ -176,11 +185,18 @@ class _ValueFilter(Filter):
             raise ValueError(f"value function has {self.value_function.state_dim} states, dynamics "
                              f"{self.dynamics.state_dim}")
 
-    def check_margin(self, epsilon) -> None:
-        """The margin epsilon must be finite, and >= 0 for safety (a negative margin lets the
-        filter wait until V < 0, i.e. inside the unsafe set); liveness may use a negative one (the
-        paper's rocket uses -0.1)."""
-        _check_parameter(type(self).__name__, "epsilon", epsilon, nonnegative=self.mode == "safety")
+    def check_margin(self, epsilon, level) -> None:
+        """The margin epsilon and the level must be finite. For safety both must be >= 0 (a
+        negative one lets the filter wait until V < 0, i.e. inside the unsafe set); liveness may
+        use a negative epsilon (the paper's rocket uses -0.1) and a level <= 0."""
+        name, safety = type(self).__name__, self.mode == "safety"
+        _check_parameter(name, "epsilon", epsilon, nonnegative=safety)
+        _check_parameter(name, "level", level, nonnegative=safety, nonpositive=not safety)
+
+    def threshold(self, epsilon, level):
+        """Where LR and SLR switch and SB settles: the level c (`hjgym.filters.level`, 0 for the
+        paper's filters) plus the user's margin epsilon."""
+        return level + epsilon
 
     def linearise(self, x, t):
         """V, pi*(x, t), and (alpha, beta) with dV/dt = alpha + beta . u under d*."""
@@ -274,14 +290,15 @@ class ReachabilityController(_ValueFilter):
 class LeastRestrictive(_ValueFilter):
     """u_nom while V > epsilon (safety; V < epsilon for liveness), pi* otherwise."""
 
-    epsilon: jnp.ndarray = eqx.field(default=0.0, converter=lambda v: jnp.asarray(v, jnp.float32))
+    epsilon: jnp.ndarray = _float_field()
+    level: jnp.ndarray = _float_field()
 
     def __check_init__(self):
-        self.check_margin(self.epsilon)
+        self.check_margin(self.epsilon, self.level)
 
     def decide(self, x, u_nom, t):
         value, u_star, alpha, beta, d_star = self.linearise(x, t)
-        trig = self.switches(x, t, value, u_nom, d_star, self.epsilon)
+        trig = self.switches(x, t, value, u_nom, d_star, self.threshold(self.epsilon, self.level))
         u = jnp.where(trig, u_star, u_nom)
         info = FilterInfo(value, _changed(u, u_nom), jnp.where(trig, OPTIMAL, NOMINAL), jnp.array(False),
                           alpha + beta @ u)
@@ -291,15 +308,16 @@ class LeastRestrictive(_ValueFilter):
 class SmoothLeastRestrictive(_ValueFilter):
     """u_nom while V > epsilon (safety), else the closest action keeping dV/dt >= 0 (<= 0 liveness)."""
 
-    epsilon: jnp.ndarray = eqx.field(default=0.0, converter=lambda v: jnp.asarray(v, jnp.float32))
+    epsilon: jnp.ndarray = _float_field()
     equality: bool = eqx.field(static=True, default=False)
+    level: jnp.ndarray = _float_field()
 
     def __check_init__(self):
-        self.check_margin(self.epsilon)
+        self.check_margin(self.epsilon, self.level)
 
     def decide(self, x, u_nom, t):
         value, u_star, alpha, beta, d_star = self.linearise(x, t)
-        trig = self.switches(x, t, value, u_nom, d_star, self.epsilon)
+        trig = self.switches(x, t, value, u_nom, d_star, self.threshold(self.epsilon, self.level))
         proj = self.project_held(x, t, value, u_nom, u_star, alpha, beta, d_star, 0.0, self.equality)
         filtered = jnp.where(proj.feasible, proj.action, u_star)
         u = jnp.where(trig, filtered, u_nom)
@@ -316,17 +334,18 @@ class SmoothBlending(_ValueFilter):
     smooth blending, a buffer against the time step and the grid's discretisation error.
     """
 
-    gamma: jnp.ndarray = eqx.field(default=1.0, converter=lambda v: jnp.asarray(v, jnp.float32))
-    epsilon: jnp.ndarray = eqx.field(default=0.0, converter=lambda v: jnp.asarray(v, jnp.float32))
+    gamma: jnp.ndarray = _float_field(1.0)
+    epsilon: jnp.ndarray = _float_field()
+    level: jnp.ndarray = _float_field()
 
     def __check_init__(self):
         _check_parameter("smooth blending", "gamma", self.gamma, nonnegative=True)
-        self.check_margin(self.epsilon)
+        self.check_margin(self.epsilon, self.level)
 
     def decide(self, x, u_nom, t):
         value, u_star, alpha, beta, d_star = self.linearise(x, t)
         proj = self.project_held(x, t, value, u_nom, u_star, alpha, beta, d_star,
-                                 -self.gamma * (value - self.epsilon))
+                                 -self.gamma * (value - self.threshold(self.epsilon, self.level)))
         u = jnp.where(proj.feasible, proj.action, u_star)
         branch = jnp.where(proj.feasible, PROJECTION, FALLBACK)
         return u, FilterInfo(value, _changed(u, u_nom), branch, ~proj.feasible, alpha + beta @ u)

@@ -28,9 +28,9 @@ BUILTIN_NOMINALS = ("zero",)
 FILTER_PARAMS = {
     "none": (),
     "reach": ("step",),
-    "least_restrictive": ("epsilon", "step"),
-    "smooth_least_restrictive": ("epsilon", "equality", "step"),
-    "smooth_blending": ("gamma", "epsilon", "step"),
+    "least_restrictive": ("epsilon", "step", "level"),
+    "smooth_least_restrictive": ("epsilon", "equality", "step", "level"),
+    "smooth_blending": ("gamma", "epsilon", "step", "level"),
     "cbf": ("gain", "order"),
 }
 FILTER_ALIASES = {"lr": "least_restrictive", "slr": "smooth_least_restrictive", "sb": "smooth_blending",
@@ -157,7 +157,11 @@ class FilterSpec:
         from hjgym.wrappers import SafetyFilterWrapper
 
         if self.is_builtin:
-            return SafetyFilterWrapper(env, filter=self.name, **self.kwargs, **wrapper_kwargs)
+            # the harness runs the filters as the spec names them: the paper's continuous-time
+            # filters at level 0 unless the spec gives a step or a level (the wrapper's own
+            # defaults are the sampled-data filters at the safe level)
+            params = {"step": None, "level": None, **self.kwargs}
+            return SafetyFilterWrapper(env, filter=self.name, **params, **wrapper_kwargs)
         return SafetyFilterWrapper(env, filter=self._build_user_filter(env.unwrapped), **wrapper_kwargs)
 
     def _build_user_filter(self, base):

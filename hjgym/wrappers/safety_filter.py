@@ -11,7 +11,8 @@ import jax
 import numpy as np
 
 from hjgym._jit import shared_jit
-from hjgym.filters import BRANCHES, Filter, make_filter
+from hjgym.filters import ALIASES, BRANCHES, FILTERS, Filter, make_filter
+from hjgym.filters.level import cached_safe_level, supports_level
 from hjgym.wrappers.protocol import resolve_source
 
 __all__ = ["SafetyFilterWrapper", "VectorSafetyFilterWrapper", "validate_action"]
@@ -59,15 +60,72 @@ def _filter_from(spec, source, params) -> Filter:
 
 
 def _resolve_step(step, env):
-    """The filter's control step: None, a number of seconds, or "env" (the environment's ``dt``)."""
+    """The filter's control step: None (continuous time), a number of seconds, ``"env"`` (the
+    environment's ``dt``) or ``"auto"`` (the default: ``dt`` when the environment has one, else
+    continuous time)."""
     if step is None or isinstance(step, (int, float)) and not isinstance(step, bool):
         return step
-    if step != "env":
-        raise ValueError(f"step must be None, a number of seconds or 'env'; got {step!r}")
+    if step not in ("env", "auto"):
+        raise ValueError(f"step must be None, a number of seconds, 'env' or 'auto'; got {step!r}")
     dt = getattr(env.unwrapped, "dt", None)
     if dt is None:
+        if step == "auto":
+            return None
         raise ValueError("step='env' needs an environment with a control step `dt` (seconds); pass step=<seconds>")
     return float(dt)
+
+
+def _takes_level(spec) -> bool:
+    return isinstance(spec, str) and "level" in FILTERS.get(ALIASES.get(spec, spec), (None, ()))[1]
+
+
+def _resolve_level(level, spec, source, step):
+    """The filter's level c: a number, or ``"auto"`` (the default): the safe level of
+    `hjgym.filters.level` for a sampled-data LR, SLR or SB on a time-invariant grid value function
+    of a safety problem (computed once, cached beside the value functions), else 0 (the paper's
+    filters: continuous time, a liveness problem, a learned value function). Returns the level
+    (None for filters without one) and the `SafeLevel` it came from, if any."""
+    if not _takes_level(spec):
+        if level not in (None, "auto"):
+            raise ValueError(f"filter {spec!r} has no level; got level={level!r}")
+        return None, None
+    if level is None:
+        return 0.0, None
+    if level != "auto":
+        if isinstance(level, bool) or not isinstance(level, (int, float, np.floating, np.integer)):
+            raise ValueError(f"level must be a number or 'auto'; got {level!r}")
+        return float(level), None
+    if step is None or not supports_level(source.value_function, source.mode):
+        return 0.0, None
+    from hjgym.problems import cache_dir
+
+    found = cached_safe_level(source.dynamics, source.value_function, source.target, step, cache_dir(),
+                              name=getattr(source.value_function, "metadata", {}).get("problem", "level"))
+    if found.level is None:
+        raise ValueError(f"no safe level for this value function at the control step {step:g} s: "
+                         f"{found.summary()}. Pass level=<number> to choose one (the paper's filters: step=None, "
+                         f"level=0), or solve the value function on a finer grid")
+    return found.level, found
+
+
+def _build_filter(spec, source, probe, *, step, level, **params):
+    """The filter, its control step and level (see `_resolve_step`, `_resolve_level`), and the
+    `SafeLevel` behind the level, for either wrapper."""
+    if isinstance(spec, Filter):  # a filter object carries its own step and level
+        if level not in (None, "auto"):
+            raise ValueError("level applies to a filter given by name, not to a filter object")
+        flt = _filter_from(spec, source, {**params, "step": None if step == "auto" else step})
+        return flt, None
+    step_s = _resolve_step(step, probe)
+    lvl, found = _resolve_level(level, spec, source, step_s)
+    return _filter_from(spec, source, {**params, "step": step_s, "level": lvl}), found
+
+
+def _report(flt: Filter) -> dict[str, Any]:
+    """The filter's control step and level, for ``info["safety_filter"]``."""
+    step = getattr(flt, "step", None)
+    level = getattr(flt, "level", None)
+    return {"step": step, "level": None if level is None else float(level)}
 
 
 def _compiled(flt: Filter):
@@ -99,10 +157,16 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         filter: a name (``"smooth_blending"``, ``"least_restrictive"``, ``"smooth_least_restrictive"``,
             ``"cbf"``, ``"reach"``, ``"none"``) or a `hjgym.filters.Filter`.
         gamma, epsilon, gain, order, equality: the named filter's parameters (see `make_filter`).
-        step: None (default: the paper's continuous-time filters), seconds, or ``"env"`` (the
-            environment's control step ``dt``): a sampled-data filter that accounts for the
-            zero-order hold over one step (see `hjgym.filters`; with it LR, SLR and SB with a
-            margin, and SB without one, keep the Dubins car out of the obstacles in the tests).
+        step: ``"auto"`` (default: the environment's control step ``dt`` when it has one, else
+            continuous time), ``"env"`` (``dt``, an error without one), seconds, or None (the
+            paper's continuous-time filters). With a step the filter is sampled-data: it accounts
+            for the zero-order hold over one step (see `hjgym.filters`).
+        level: ``"auto"`` (default) or a number: the level c at which LR and SLR switch and SB
+            settles (``epsilon`` is a margin on top). ``"auto"`` is the safe level of
+            `hjgym.filters.level` for a sampled-data filter on a time-invariant grid value
+            function of a safety problem (computed once per value function and step, then cached
+            beside the value functions), and 0 otherwise. The paper's filters: ``step=None,
+            level=0``.
         value_function, dynamics, mode, target, state_fn, time_fn: override what the environment
             provides (see `hjgym.wrappers.protocol`).
         clip_actions: clip out-of-bounds nominal actions (reported as ``nominal_clipped``) instead
@@ -112,17 +176,19 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             ``check_env`` compares them).
 
     Each step writes ``info["safety_filter"]``: ``nominal_action``, ``action`` (applied), ``value``,
-    ``intervened``, ``branch``, ``fallback``, ``nominal_clipped``, ``solve_time_s``.
+    ``intervened``, ``branch``, ``fallback``, ``nominal_clipped``, ``step`` and ``level`` (the
+    filter's), ``solve_time_s``. ``safe_level`` holds the `SafeLevel` behind an automatic level.
     """
 
     def __init__(self, env: gym.Env, filter: str | Filter = "smooth_blending", *, gamma=None, epsilon=None,
-                 gain=None, order=None, equality=None, step=None, value_function=None, dynamics=None, mode=None,
-                 target=None, state_fn=None, time_fn=None, clip_actions: bool = False, action_tolerance: float = 1e-6,
-                 report_time: bool = True):
+                 gain=None, order=None, equality=None, step="auto", level="auto", value_function=None, dynamics=None,
+                 mode=None, target=None, state_fn=None, time_fn=None, clip_actions: bool = False,
+                 action_tolerance: float = 1e-6, report_time: bool = True):
         gym.utils.RecordConstructorArgs.__init__(
             self, filter=filter, gamma=gamma, epsilon=epsilon, gain=gain, order=order, equality=equality, step=step,
-            value_function=value_function, dynamics=dynamics, mode=mode, target=target, state_fn=state_fn,
-            time_fn=time_fn, clip_actions=clip_actions, action_tolerance=action_tolerance, report_time=report_time)
+            level=level, value_function=value_function, dynamics=dynamics, mode=mode, target=target,
+            state_fn=state_fn, time_fn=time_fn, clip_actions=clip_actions, action_tolerance=action_tolerance,
+            report_time=report_time)
         gym.Wrapper.__init__(self, env)
         self.report_time = report_time
         if not isinstance(env.action_space, gym.spaces.Box):
@@ -131,9 +197,9 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.source = resolve_source(env, dynamics=dynamics, value_function=value_function, mode=mode,
                                      state_fn=state_fn, time_fn=time_fn, target=target,
                                      need_value_function=needs_vf)
-        params = dict(gamma=gamma, epsilon=epsilon, gain=gain, order=order, equality=equality,
-                      step=_resolve_step(step, env))
-        self.filter = _filter_from(filter, self.source, params)
+        self.filter, self.safe_level = _build_filter(filter, self.source, env, step=step, level=level, gamma=gamma,
+                                                     epsilon=epsilon, gain=gain, order=order, equality=equality)
+        self._report = _report(self.filter)
         if self.filter.dynamics.control_dim != int(np.prod(env.action_space.shape)):
             raise ValueError(f"the filter's dynamics have {self.filter.dynamics.control_dim} controls; the action "
                              f"space has shape {env.action_space.shape}")
@@ -162,6 +228,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "branch": BRANCHES[int(host["branch"])],
             "fallback": bool(host["fallback"]),
             "nominal_clipped": clipped,
+            **self._report,
             "solve_time_s": elapsed if self.report_time else None,
         }
         return obs, reward, terminated, truncated, env_info
@@ -173,17 +240,19 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstr
     States come from ``states_fn(vector_env) -> (num_envs, n)`` if given, else from the vector
     environment's ``states`` attribute (native vector environments), else from each
     sub-environment's ``state`` (``get_attr``). ``info["safety_filter"]`` holds arrays with one
-    row per sub-environment.
+    row per sub-environment. ``step`` and ``level`` are the single wrapper's: by default the
+    environment's ``dt`` (native vector environments have it) and the safe level.
     """
 
     def __init__(self, env: gym.vector.VectorEnv, filter: str | Filter = "smooth_blending", *, gamma=None,
-                 epsilon=None, gain=None, order=None, equality=None, step=None, value_function=None, dynamics=None,
-                 mode=None, target=None, states_fn=None, times_fn=None, clip_actions: bool = False,
+                 epsilon=None, gain=None, order=None, equality=None, step="auto", level="auto", value_function=None,
+                 dynamics=None, mode=None, target=None, states_fn=None, times_fn=None, clip_actions: bool = False,
                  action_tolerance: float = 1e-6, report_time: bool = True):
         gym.utils.RecordConstructorArgs.__init__(
             self, filter=filter, gamma=gamma, epsilon=epsilon, gain=gain, order=order, equality=equality, step=step,
-            value_function=value_function, dynamics=dynamics, mode=mode, target=target, states_fn=states_fn,
-            times_fn=times_fn, clip_actions=clip_actions, action_tolerance=action_tolerance, report_time=report_time)
+            level=level, value_function=value_function, dynamics=dynamics, mode=mode, target=target,
+            states_fn=states_fn, times_fn=times_fn, clip_actions=clip_actions, action_tolerance=action_tolerance,
+            report_time=report_time)
         gym.vector.VectorWrapper.__init__(self, env)
         self.report_time = report_time
         space = env.single_action_space
@@ -194,8 +263,9 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstr
         self.source = resolve_source(probe, dynamics=dynamics, value_function=value_function, mode=mode,
                                      state_fn=lambda e: None, time_fn=lambda e: 0.0, target=target,
                                      need_value_function=needs_vf)
-        self.filter = _filter_from(filter, self.source, dict(gamma=gamma, epsilon=epsilon, gain=gain, order=order,
-                                                              equality=equality, step=_resolve_step(step, probe)))
+        self.filter, self.safe_level = _build_filter(filter, self.source, probe, step=step, level=level, gamma=gamma,
+                                                     epsilon=epsilon, gain=gain, order=order, equality=equality)
+        self._report = _report(self.filter)
         self.states_fn = states_fn or _default_states
         self.times_fn = times_fn or _default_times
         self.clip_actions = clip_actions
@@ -226,6 +296,7 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstr
             "branch": np.array([BRANCHES[int(b)] for b in host["branch"]]),
             "fallback": host["fallback"],
             "nominal_clipped": row_clipped,
+            **self._report,
             "solve_time_s": elapsed if self.report_time else None,
         }
         return obs, rewards, terminations, truncations, infos
@@ -248,7 +319,7 @@ class _Attrs:
     """Reads protocol attributes of an async vector environment's first sub-environment."""
 
     def __init__(self, vec_env):
-        for name in ("dynamics", "reach_mode", "target_function"):
+        for name in ("dynamics", "reach_mode", "target_function", "dt"):
             try:
                 setattr(self, name, vec_env.get_attr(name)[0])
             except Exception:  # noqa: BLE001 - an attribute the sub-environment does not have
