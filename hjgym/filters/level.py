@@ -166,6 +166,15 @@ def _lipschitz(values: np.ndarray, grid, lo: float, hi: float) -> np.ndarray:
     return np.asarray(out)
 
 
+def _expm_nonnegative(a: np.ndarray, terms: int = 30) -> np.ndarray:
+    """exp(a) of a small nonnegative matrix by its series (every term is nonnegative)."""
+    out, term = np.eye(len(a)), np.eye(len(a))
+    for k in range(1, terms):
+        term = term @ a / k
+        out = out + term
+    return out
+
+
 def _candidates(input_set, dim: int) -> np.ndarray:
     return np.asarray(input_set.extreme_points(), np.float32).reshape(-1, dim)
 
@@ -217,19 +226,18 @@ def _build(dynamics, vf, target, step: float, steps: int):
 
 
 def _in_batches(fn, xs: np.ndarray, batch: int, progress=None):
+    """``fn`` over ``xs`` in calls of exactly ``batch`` states (the last one padded): one compiled
+    shape."""
     outs = []
     for start in range(0, len(xs), batch):
         chunk = xs[start:start + batch]
-        size = batch if len(chunk) > batch // 2 else max(64, 1 << (len(chunk) - 1).bit_length())
-        pad = size - len(chunk)  # a few compiled shapes (powers of two), not one per slice
+        pad = batch - len(chunk)
         if pad:
             chunk = np.concatenate([chunk, np.repeat(chunk[-1:], pad, axis=0)])
         res = fn(jnp.asarray(chunk))
-        outs.append([np.asarray(r)[:len(r) - pad] for r in res])
+        outs.append([np.asarray(r)[:batch - pad] for r in res])
         if progress is not None:
             progress(min(start + batch, len(xs)), len(xs))
-    if not outs:
-        return None
     return [np.concatenate(parts) for parts in zip(*outs, strict=True)]
 
 
@@ -249,7 +257,8 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
         target: l(x), the obstacle function (l <= 0 is a collision).
         step: the control step delta (seconds) that the filter holds each action.
         settings: `LevelSettings`.
-        progress: optional ``callback(done, total)``.
+        progress: optional ``callback(done, total)`` over the candidate nodes (the search usually
+            stops well before ``total``).
     """
     import time
 
@@ -293,19 +302,18 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
     # lower than predicted with d* a step can end), plus one level step as a cushion
     below = float(gap.max()) + resolution if len(gap) else resolution
 
-    # the Lipschitz constant of the held step in the weighted norm |z| = sum_i L_i |z_i|
-    weights = np.maximum(lips, 1e-12)
+    # how far apart two held steps from the same cell end, per component: for |a - b| <= h / 2
+    # componentwise, |Phi(a) - Phi(b)| <= M h / 2 with M = exp(delta |J|) (the comparison system
+    # of the flow's variational equation, |J| the elementwise largest |df_i / dx_j| seen over the
+    # band's states and the candidate controls), so |V(Phi(a)) - V(Phi(b))| <= L . M h / 2
     u_ext = _candidates(dynamics.control_set, dynamics.control_dim)
-    probe = xs[:: max(1, len(xs) // 20000)]
-
-    def jac_norm(x):
-        d = None if dynamics.disturbance_set is None else jnp.zeros(dynamics.disturbance_dim, jnp.float32)
-        norms = [jnp.max(jnp.sum(jnp.abs(weights[:, None] * jax.jacfwd(lambda y, u=u: dynamics(y, u, d))(x)
-                                         / weights[None, :]), axis=0)) for u in jnp.asarray(u_ext)]
-        return jnp.max(jnp.stack(norms))
-
-    l_f = float(np.max(np.asarray(jax.jit(jax.vmap(jac_norm))(jnp.asarray(probe))))) if len(probe) else 0.0
-    cover = math.exp(step * l_f) * half_cell
+    probe = jnp.asarray(xs[:: max(1, len(xs) // 20000)])
+    d0 = None if dynamics.disturbance_set is None else jnp.zeros(dynamics.disturbance_dim, jnp.float32)
+    jac = jax.jit(jax.vmap(lambda x: jnp.max(jnp.stack([jnp.abs(jax.jacfwd(lambda y, u=u: dynamics(y, u, d0))(x))
+                                                          for u in jnp.asarray(u_ext)]), axis=0)))
+    abs_jac = np.max(np.asarray(jac(probe)), axis=0) if len(probe) else np.zeros((grid.ndim, grid.ndim))
+    growth = _expm_nonnegative(step * abs_jac)
+    cover = float(lips @ growth @ (np.asarray(grid.spacings) / 2))
 
     levels = np.arange(0.0, max_level + 0.5 * resolution, resolution)
     certified, shortfall = None, math.inf
@@ -324,10 +332,13 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
     level, failing_at_zero, level_min_l, checked, returned = None, 0, None, 0, None
     for c in levels:
         a, b = np.searchsorted(v_nodes, c - below, "left"), np.searchsorted(v_nodes, c + band, "right")
-        start = a if done is None else max(done, a)
-        if b > start:
-            min_l[start:b], max_v[start:b] = _in_batches(rollout, xs[start:b], settings.batch, progress)
-        done = b if done is None else max(done, b)
+        done = a if done is None else max(done, a)
+        while done < b:  # whole batches ahead of the band: one compiled shape, few calls
+            end = min(done + settings.batch, len(nodes))
+            min_l[done:end], max_v[done:end] = _in_batches(rollout, xs[done:end], settings.batch)
+            done = end
+            if progress is not None:
+                progress(done, len(nodes))
         ok = min_l[a:b] > 0  # safe at every step end of the fallback's horizon
         if c == 0.0:
             failing_at_zero = int(np.sum(~ok))
@@ -339,7 +350,8 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
     if level is not None:
         safe = flat > 0
         share = float(np.sum(safe & (flat < level)) / max(1, np.sum(safe)))
-    return SafeLevel(level=level, step=step, horizon=steps * step, band=band, band_below=below, resolution=float(resolution),
+    return SafeLevel(level=level, step=step, horizon=steps * step, band=band, band_below=below,
+                     resolution=float(resolution),
                      max_level=float(max_level), nodes_checked=checked, failing_at_zero=failing_at_zero,
                      min_l=level_min_l, returned_share=returned, domain_share=share,
                      certified_one_step=certified, one_step_cover=float(cover),
