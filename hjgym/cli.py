@@ -41,6 +41,13 @@ def _cmd_solve(args) -> int:
     elif problem.convergence is not None:
         print(f"not converged by {problem.horizon} s (last max |dV| {stats.get('last_change')})")
     print(f"BRT volume fraction {{V <= 0}}: {vf.brt_fraction():.4f}")
+    if args.step > 0:
+        from hjgym.filters.level import cached_safe_level
+
+        started = time.perf_counter()
+        found = cached_safe_level(problem.dynamics, vf.with_options(out_of_domain="clamp"), problem.target, args.step,
+                                  args.cache_dir or cache_dir())
+        print(f"{found.summary()} [{time.perf_counter() - started:.1f} s]")
     print(f"cache folder: {args.cache_dir or cache_dir()}")
     if args.plot:
         _plot_slice(vf, problem, args.plot, brt_slice)
@@ -93,6 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--recompute", action="store_true", help="ignore the cache")
     p.add_argument("--cache-dir", default=None, help="cache folder (default: $HJGYM_CACHE_DIR or the user cache)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--step", type=float, default=0.05, metavar="SECONDS",
+                   help="also find (or load) the safe level of the sampled-data filters at this control step "
+                        "(hjgym.filters.level; default 0.05 s, the environments' dt; 0: skip)")
     p.set_defaults(func=_cmd_solve)
 
     from hjgym.baselines.cli_train import add_train_parser  # argparse only: torch and SB3 load on use

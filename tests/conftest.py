@@ -74,6 +74,14 @@ def dubins_vf(envs_cache):
 
 
 @pytest.fixture(scope="session")
+def dubins_vf_medium(envs_cache):
+    """The Dubins clutter value function on a 41 x 101 x 61 grid (5 cm, 6 degrees), clamped: fine
+    enough for a safe level that leaves the car room (c = 0.04 at 0.05 s)."""
+    return hjgym.value_function("dubins", grid_shape=(41, 101, 61), progress=False, directory=envs_cache,
+                                out_of_domain="clamp")
+
+
+@pytest.fixture(scope="session")
 def blimp_vf(envs_cache):
     """The blimp safety value function on a 21 x 21 x 11 x 9 grid, clamped outside its domain."""
     return hjgym.value_function("blimp", grid_shape=SMALL_BLIMP_GRID, progress=False, directory=envs_cache,

@@ -1,5 +1,5 @@
 """Environments of one kind share their compiled step (`hjgym.envs.compiled`): a second ``gym.make``
-compiles nothing, the step is bitwise the per-core closure it replaced, and cores that share a
+compiles nothing, the step is the per-core closure it replaced (to float32 rounding), and cores that share a
 compilation but differ in parameter values (a Dubins speed, the blimp's obstacles) each compute
 with their own values."""
 
@@ -23,6 +23,18 @@ from hjgym.envs.compiled import batched_summary, rk4_stepper
 from hjgym.sets import Sphere, Union
 
 IDS = list(ENVIRONMENTS)
+
+
+EPS32 = float(np.finfo(np.float32).eps)
+
+
+def assert_same_program_output(got, expected):
+    """Two compilations of the same arithmetic (parameters as arguments vs as constants): XLA may
+    fold constants or fuse differently, and CPUs round fused operations differently, so "the same"
+    is within 8 float32 ulps of each value (measured: bitwise on the CPUs seen so far)."""
+    got, expected = np.asarray(got), np.asarray(expected)
+    assert got.dtype == expected.dtype == np.float32 and got.shape == expected.shape
+    np.testing.assert_allclose(got, expected, rtol=8 * EPS32, atol=8 * EPS32)
 
 
 def closure_stepper(dynamics, h, substeps, summary):
@@ -84,16 +96,14 @@ def test_a_second_env_of_one_id_shares_the_compilation_and_traces_nothing(env_id
 
 
 @pytest.mark.parametrize("env_id", [i for i in IDS if i != "hjgym/DubinsClutterPhysics-v0"])
-def test_shared_step_is_bitwise_the_closure_it_replaced(env_id):
+def test_shared_step_is_the_closure_it_replaced(env_id):
     core = gym.make(env_id).unwrapped.core
     reference = closure_stepper(core.dynamics, core.dt / core.substeps, core.substeps, core.summary)
     x, u, d = random_batch(core, np.random.default_rng(0))
     if not core.dynamics.disturbance_dim:
         d = d[:, :0]
-    got, expected = np.asarray(core._step(x, u, d)), np.asarray(reference(x, u, d))
-    assert got.dtype == expected.dtype == np.float32 and got.tobytes() == expected.tobytes()
-    summary = np.asarray(jax.jit(jax.vmap(core.summary))(x, u))
-    assert np.asarray(core._summary_fn(x, u)).tobytes() == summary.tobytes()
+    assert_same_program_output(core._step(x, u, d), reference(x, u, d))
+    assert_same_program_output(core._summary_fn(x, u), jax.jit(jax.vmap(core.summary))(x, u))
 
 
 @pytest.mark.parametrize("other_first", [False, True])
@@ -127,7 +137,7 @@ def test_dubins_cores_of_different_speeds_share_a_step_but_keep_their_speeds(mon
         assert np.linalg.norm(env.state[:2] - x0[:2]) == pytest.approx(speed * core.dt, rel=1e-3)
         reference = closure_stepper(env.dynamics, core.dt / core.substeps, core.substeps, core.summary)
         x, uu, d = random_batch(core, np.random.default_rng(1))
-        assert np.asarray(core._step(x, uu, d[:, :0])).tobytes() == np.asarray(reference(x, uu, d[:, :0])).tobytes()
+        assert_same_program_output(core._step(x, uu, d[:, :0]), reference(x, uu, d[:, :0]))
 
 
 def test_blimp_cores_with_other_obstacles_share_a_step_but_report_their_own_l(monkeypatch):

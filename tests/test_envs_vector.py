@@ -12,6 +12,8 @@ import hjgym
 from hjgym.envs import ENVIRONMENTS
 from hjgym.wrappers import SafetyFilterWrapper, VectorSafetyFilterWrapper
 
+EPS32 = float(np.finfo(np.float32).eps)
+
 # short horizons, so that every sub-environment truncates (and autoresets) within the rollout
 CASES = [("hjgym/DubinsClutter-v0", {"horizon": 0.5}),
          ("hjgym/DubinsClutterPhysics-v0", {"horizon": 0.5, "sensor_noise": 0.02}),
@@ -30,7 +32,7 @@ def assert_same_infos(a: dict, b: dict):
         elif a[key].dtype == bool:
             np.testing.assert_array_equal(a[key], b[key], err_msg=key)
         else:
-            np.testing.assert_allclose(a[key], b[key], atol=1e-5, err_msg=key)
+            np.testing.assert_allclose(a[key], b[key], rtol=32 * EPS32, atol=1e-5, err_msg=key)
 
 
 def rollouts(env_id, kwargs, mode, steps=25, n=3):
@@ -59,10 +61,12 @@ def test_native_vector_env_matches_single_envs(env_id, kwargs, mode):
     assert isinstance(native.unwrapped, gym.vector.VectorEnv) and not hasattr(native.unwrapped, "envs")
     ends = 0
     for k, (a, b) in enumerate(zip(mine, theirs, strict=True)):
-        np.testing.assert_allclose(a[0], b[0], atol=1e-5, err_msg=f"observations at step {k}")
+        # the batched and the one-row programs may round differently: 32 float32 ulps of the value
+        # (the rocket's observations are ~100), 1e-5 absolute near zero
+        np.testing.assert_allclose(a[0], b[0], rtol=32 * EPS32, atol=1e-5, err_msg=f"observations at step {k}")
         assert a[0].dtype == b[0].dtype == np.float32
         if k:
-            np.testing.assert_allclose(a[1], b[1], atol=1e-5, err_msg=f"rewards at step {k}")
+            np.testing.assert_allclose(a[1], b[1], rtol=32 * EPS32, atol=1e-5, err_msg=f"rewards at step {k}")
             np.testing.assert_array_equal(a[2], b[2])
             np.testing.assert_array_equal(a[3], b[3])
             ends += int(np.sum(a[2] | a[3]))
@@ -154,8 +158,14 @@ def test_stable_baselines3_trains_under_the_filter(dubins_vf):
                               "least_restrictive", epsilon=0.05)
     model = PPO("MlpPolicy", env, n_steps=64, batch_size=32, n_epochs=1, seed=0, device="cpu")
     model.learn(total_timesteps=128)
+    assert model.num_timesteps >= 128
     action, _ = model.predict(env.reset(seed=0)[0], deterministic=True)
-    assert env.action_space.contains(np.clip(action, -0.75, 0.75))
+    assert action.shape == env.action_space.shape and np.all(np.isfinite(action))
+    # SB3 clips a Box policy's action itself before env.step; the filter then acts on it
+    _, _, _, _, info = env.step(np.clip(action, env.action_space.low, env.action_space.high))
+    applied = info["safety_filter"]["action"]
+    assert np.all(applied >= env.action_space.low) and np.all(applied <= env.action_space.high)
+    assert info["safety_filter"]["step"] == pytest.approx(env.unwrapped.dt)  # the default: sampled-data
 
 
 def test_every_id_has_a_native_vector_env():

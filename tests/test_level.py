@@ -82,8 +82,8 @@ def test_one_step_certificate_needs_v_to_rise(wind, certified):
 def test_level_is_cached_and_damage_is_recomputed(wall, tmp_path, monkeypatch):
     grid, target, exact, _ = wall
     settings = LevelSettings(horizon=0.5, max_level=0.3, resolution=0.02)
-    first = cached_safe_level(Dubins3D(), exact, target, 0.05, tmp_path, name="wall", settings=settings)
-    files = list(tmp_path.glob("wall-level-*.json"))
+    first = cached_safe_level(Dubins3D(), exact, target, 0.05, tmp_path, settings=settings)
+    files = list(tmp_path.glob("safe-level-*.json"))
     assert len(files) == 1 and load_level(files[0], first.fingerprint) == first
 
     def fail(*args, **kwargs):
@@ -91,16 +91,16 @@ def test_level_is_cached_and_damage_is_recomputed(wall, tmp_path, monkeypatch):
 
     with monkeypatch.context() as m:
         m.setattr(level_module, "safe_level", fail)
-        assert cached_safe_level(Dubins3D(), exact, target, 0.05, tmp_path, name="wall", settings=settings) == first
+        assert cached_safe_level(Dubins3D(), exact, target, 0.05, tmp_path, settings=settings) == first
     # another step is another file; a damaged file is reported and recomputed
-    other = cached_safe_level(Dubins3D(), exact, target, 0.1, tmp_path, name="wall", settings=settings)
-    assert other.fingerprint != first.fingerprint and len(list(tmp_path.glob("wall-level-*.json"))) == 2
+    other = cached_safe_level(Dubins3D(), exact, target, 0.1, tmp_path, settings=settings)
+    assert other.fingerprint != first.fingerprint and len(list(tmp_path.glob("safe-level-*.json"))) == 2
     files[0].write_text(files[0].read_text().replace('"step": 0.05', '"step": 0.5'))
     with pytest.raises(LevelFileError, match="corrupted"):
         load_level(files[0])
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        again = cached_safe_level(Dubins3D(), exact, target, 0.05, tmp_path, name="wall", settings=settings)
+        again = cached_safe_level(Dubins3D(), exact, target, 0.05, tmp_path, settings=settings)
     assert again == first and any("recomputing" in str(w.message) for w in caught)
 
 

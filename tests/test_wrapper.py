@@ -269,7 +269,7 @@ def test_defaults_are_sampled_data_at_the_safe_level(problem_vf, tmp_path, monke
     problem, vf = problem_vf
     env = SafetyFilterWrapper(DubinsTestEnv(problem, vf), "least_restrictive")
     expected = cached_safe_level(problem.dynamics, vf, problem.target, 0.05, tmp_path)
-    assert len(list(tmp_path.glob("*level*.json"))) == 1  # the wrapper wrote it; this call read it
+    assert len(list(tmp_path.glob("safe-level-*.json"))) == 1  # the wrapper wrote it; this call read it
     assert env.filter.step == pytest.approx(0.05) and expected.level is not None and expected.level > 0
     assert float(env.filter.level) == pytest.approx(expected.level) and env.safe_level == expected
     env.reset(seed=0)

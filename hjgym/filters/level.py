@@ -8,9 +8,11 @@ or settle (SB) at a level c >= 0 instead of 0. `safe_level` finds the smallest s
 function, a control step and the dynamics' control and disturbance sets:
 
 **Verified level** (``SafeLevel.level``, what the filters use). For every grid node x_k in the
-band c - e <= V(x_k) <= c + w, where w is the largest one-step change of V seen at the nodes and
-e how much lower than its d* prediction a held step can end there, plus one level step (a
-filter whose look-ahead keeps V >= c enters its fallback only from that band), the fallback is
+band c - e <= V(x_k) <= c + w, and for one random state in each band node's cell (between the
+nodes: on a coarse grid that is where the fallback fails), where w is the largest one-step
+change of V seen at the nodes and e how much lower than its d* prediction a held step can end
+there, plus one level step (a filter whose look-ahead keeps V >= c enters its fallback only from
+that band), the fallback is
 rolled out for ``horizon`` seconds: the sampled-data pi* of `hjgym.filters` (the candidate
 control whose held step ends at the highest V) against the worst held disturbance of each step
 among d* and the disturbance set's extreme points (a greedy one-step adversary, stronger than
@@ -57,7 +59,7 @@ from hjgym.reach import io
 
 __all__ = ["LevelFileError", "LevelSettings", "SafeLevel", "cached_safe_level", "safe_level", "supports_level"]
 
-LEVEL_FORMAT = 1
+LEVEL_FORMAT = 2
 
 
 class LevelFileError(ValueError):
@@ -66,13 +68,16 @@ class LevelFileError(ValueError):
 
 @dataclass(frozen=True)
 class LevelSettings:
-    """How `safe_level` searches: rollouts of ``horizon`` seconds; levels on a grid of
-    ``resolution`` up to ``max_level`` (None: 1/200 and 1/2 of the largest V); ``batch`` states
-    per compiled call."""
+    """How `safe_level` searches: rollouts of ``horizon`` seconds from the band's nodes and from
+    ``samples_per_node`` random states in each node's cell (drawn with ``seed``); levels on a grid
+    of ``resolution`` up to ``max_level`` (None: 1/200 and 1/2 of the largest V); ``batch``
+    states per compiled call."""
 
     horizon: float = 3.0
     resolution: float | None = None
     max_level: float | None = None
+    samples_per_node: int = 1
+    seed: int = 0
     batch: int = 4096
 
     def __post_init__(self):
@@ -82,6 +87,8 @@ class LevelSettings:
                 raise ValueError(f"LevelSettings.{name} must be a positive number of seconds/units; got {v}")
         if int(self.batch) != self.batch or self.batch < 1:
             raise ValueError(f"LevelSettings.batch must be a positive integer; got {self.batch}")
+        if int(self.samples_per_node) != self.samples_per_node or self.samples_per_node < 0:
+            raise ValueError(f"LevelSettings.samples_per_node must be an integer >= 0; got {self.samples_per_node}")
 
 
 @dataclass(frozen=True)
@@ -114,7 +121,8 @@ class SafeLevel:
         else:
             share = "" if self.domain_share is None else f", gives up {100 * self.domain_share:.1f}% of the safe set"
             head = (f"safe level c = {self.level:.4g} at step {self.step:g} s (fallback rollouts of {self.horizon:g} s "
-                    f"from {self.nodes_checked} band nodes keep l > 0, min l {self.min_l:+.4f}, "
+                    f"from {self.nodes_checked} band states (nodes and cell samples) keep l > 0, "
+                    f"min l {self.min_l:+.4f}, "
                     f"{100 * self.returned_share:.1f}% back to V >= c{share})")
         one = ("one-step certificate: none (V must rise by "
                f"{self.one_step_cover:.3g} per step between nodes; short by {self.one_step_shortfall:.3g})"
@@ -326,19 +334,35 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
             break
 
     # the verified level: rollouts from the band of each candidate level, computed once per node
-    min_l = np.full(len(nodes), np.nan)
-    max_v = np.full(len(nodes), np.nan)
+    # the rollouts start from the nodes and from ``samples_per_node`` random states in each node's
+    # cell (|x - x_k| <= h / 2 per dimension, clipped into the domain), sorted by V
+    starts, v_starts = xs, v_nodes
+    if settings.samples_per_node:
+        rng = np.random.default_rng(settings.seed)
+        half = np.asarray(grid.spacings, np.float32) / 2
+        lo, hi = np.asarray(grid.lo, np.float32), np.asarray(grid.hi, np.float32)
+        periodic = np.asarray(grid.is_periodic)
+        jitter = np.concatenate([xs + rng.uniform(-half, half, xs.shape).astype(np.float32)
+                                 for _ in range(settings.samples_per_node)])
+        jitter = np.where(periodic, jitter, np.clip(jitter, lo, hi)).astype(np.float32)
+        v_jitter = np.concatenate(_in_batches(jax.jit(lambda z: (vf.value(z),)), jitter, settings.batch))
+        starts = np.concatenate([xs, jitter])
+        v_starts = np.concatenate([v_nodes, v_jitter.astype(np.float64)])
+        order = np.argsort(v_starts, kind="stable")
+        starts, v_starts = starts[order], v_starts[order]
+    min_l = np.full(len(starts), np.nan)
+    max_v = np.full(len(starts), np.nan)
     done = None  # the sorted nodes [first, done) have their rollouts; the bands move up with c
     level, failing_at_zero, level_min_l, checked, returned = None, 0, None, 0, None
     for c in levels:
-        a, b = np.searchsorted(v_nodes, c - below, "left"), np.searchsorted(v_nodes, c + band, "right")
+        a, b = np.searchsorted(v_starts, c - below, "left"), np.searchsorted(v_starts, c + band, "right")
         done = a if done is None else max(done, a)
         while done < b:  # whole batches ahead of the band: one compiled shape, few calls
-            end = min(done + settings.batch, len(nodes))
-            min_l[done:end], max_v[done:end] = _in_batches(rollout, xs[done:end], settings.batch)
+            end = min(done + settings.batch, len(starts))
+            min_l[done:end], max_v[done:end] = _in_batches(rollout, starts[done:end], settings.batch)
             done = end
             if progress is not None:
-                progress(done, len(nodes))
+                progress(done, len(starts))
         ok = min_l[a:b] > 0  # safe at every step end of the fallback's horizon
         if c == 0.0:
             failing_at_zero = int(np.sum(~ok))
@@ -360,13 +384,13 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
                      seconds=time.perf_counter() - started)
 
 
-def cached_safe_level(dynamics, value_function, target, step: float, directory, *, name: str = "level",
+def cached_safe_level(dynamics, value_function, target, step: float, directory, *,
                       settings: LevelSettings | None = None, progress=None) -> SafeLevel:
     """`safe_level`, loaded from ``directory`` when a file with its fingerprint is there, else
     computed and written atomically. A damaged or mismatched file is reported and recomputed."""
     settings = settings or LevelSettings()
     fp = level_fingerprint(dynamics, value_function, target, step, settings)
-    path = Path(directory) / f"{name}-level-{fp[:16]}.json"
+    path = Path(directory) / f"safe-level-{fp[:16]}.json"
     if path.exists():
         try:
             return load_level(path, fp)

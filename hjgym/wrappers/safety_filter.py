@@ -75,8 +75,25 @@ def _resolve_step(step, env):
     return float(dt)
 
 
-def _takes_level(spec) -> bool:
-    return isinstance(spec, str) and "level" in FILTERS.get(ALIASES.get(spec, spec), (None, ()))[1]
+def _takes(spec, parameter: str) -> bool:
+    """Whether the filter named ``spec`` has ``parameter`` (an unknown name: make_filter says so)."""
+    return isinstance(spec, str) and parameter in FILTERS.get(ALIASES.get(spec, spec), (None, ()))[1]
+
+
+def _progress_bar(description: str):
+    """A ``callback(done, total)`` drawing a tqdm bar, opened on its first call."""
+    bar = None
+
+    def update(done, total):
+        nonlocal bar
+        if bar is None:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=total, desc=description, unit="node", leave=False)
+        bar.n = done
+        bar.refresh()
+
+    return update
 
 
 def _resolve_level(level, spec, source, step):
@@ -85,7 +102,7 @@ def _resolve_level(level, spec, source, step):
     of a safety problem (computed once, cached beside the value functions), else 0 (the paper's
     filters: continuous time, a liveness problem, a learned value function). Returns the level
     (None for filters without one) and the `SafeLevel` it came from, if any."""
-    if not _takes_level(spec):
+    if not _takes(spec, "level"):
         if level not in (None, "auto"):
             raise ValueError(f"filter {spec!r} has no level; got level={level!r}")
         return None, None
@@ -100,7 +117,7 @@ def _resolve_level(level, spec, source, step):
     from hjgym.problems import cache_dir
 
     found = cached_safe_level(source.dynamics, source.value_function, source.target, step, cache_dir(),
-                              name=getattr(source.value_function, "metadata", {}).get("problem", "level"))
+                              progress=_progress_bar(f"safe level at step {step:g} s (once, then cached)"))
     if found.level is None:
         raise ValueError(f"no safe level for this value function at the control step {step:g} s: "
                          f"{found.summary()}. Pass level=<number> to choose one (the paper's filters: step=None, "
@@ -117,6 +134,8 @@ def _build_filter(spec, source, probe, *, step, level, **params):
         flt = _filter_from(spec, source, {**params, "step": None if step == "auto" else step})
         return flt, None
     step_s = _resolve_step(step, probe)
+    if step == "auto" and not _takes(spec, "step"):  # none, cbf: no control step of their own
+        step_s = None
     lvl, found = _resolve_level(level, spec, source, step_s)
     return _filter_from(spec, source, {**params, "step": step_s, "level": lvl}), found
 

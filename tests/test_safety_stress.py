@@ -1,0 +1,50 @@
+"""The filters at their defaults against nominals that try to make them fail, at small size: 100
+episodes per cell on the native vector environments (hjgym.metrics.stress, the engine of
+bench/safety_stress.py, which runs 1,000 per cell at the paper's grids).
+
+Each default cell must show 0 violating episodes and a positive smallest signed distance; the
+paper's continuous-time filter at level 0 in the same cells must be caught violating, so the run
+can tell a failing filter from a safe one."""
+
+from __future__ import annotations
+
+import pytest
+
+from hjgym.envs import BlimpVectorEnv, DubinsClutterVectorEnv
+from hjgym.metrics.stress import stress_cell
+
+EPISODES = 100
+
+
+@pytest.mark.parametrize("nominal", ["greedy", "seek"])
+@pytest.mark.parametrize("name,params", [("least_restrictive", {}), ("smooth_least_restrictive", {}),
+                                         ("smooth_blending", {"gamma": 4.0})], ids=["lr", "slr", "sb4"])
+def test_default_filters_keep_the_dubins_car_out(dubins_vf_medium, name, params, nominal):
+    venv = DubinsClutterVectorEnv(num_envs=EPISODES, value_function=dubins_vf_medium, horizon=10.0)
+    r = stress_cell(venv, name, nominal, EPISODES, **params)
+    assert r.step == pytest.approx(0.05) and r.level is not None and r.level > 0
+    assert r.violating == 0 and r.min_signed_distance > 0, r
+    assert r.intervention_rate > 0.05  # the nominal did push: the filter had work to do
+
+
+def test_the_stress_run_catches_the_continuous_filter(dubins_vf_medium):
+    venv = DubinsClutterVectorEnv(num_envs=EPISODES, value_function=dubins_vf_medium, horizon=10.0)
+    r = stress_cell(venv, "smooth_blending", "greedy", EPISODES, gamma=4.0, step=None, level=0)
+    assert r.step is None and r.level == 0.0
+    assert r.violating > 0 and r.min_signed_distance < 0, r
+
+
+@pytest.mark.parametrize("nominal", ["greedy", "seek", "random"])
+@pytest.mark.parametrize("name,params", [("least_restrictive", {}), ("smooth_blending", {"gamma": 4.0})],
+                         ids=["lr", "sb4"])
+def test_default_filters_keep_the_blimp_out_in_adversarial_wind(blimp_vf, name, params, nominal):
+    venv = BlimpVectorEnv(num_envs=EPISODES, value_function=blimp_vf, disturbance="adversarial")
+    r = stress_cell(venv, name, nominal, EPISODES, **params)
+    assert r.level is not None and r.level > 0
+    assert r.violating == 0 and r.min_signed_distance > 0, r
+
+
+def test_the_blimp_stress_run_catches_the_continuous_filter(blimp_vf):
+    venv = BlimpVectorEnv(num_envs=EPISODES, value_function=blimp_vf, disturbance="adversarial")
+    r = stress_cell(venv, "least_restrictive", "seek", EPISODES, step=None, level=0)
+    assert r.violating > 0 and r.min_signed_distance < 0, r
