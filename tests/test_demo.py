@@ -45,7 +45,7 @@ def test_demo_quick_end_to_end(cache, tmp_path, capsys):
     assert min(r.metrics.min_distance for r in by_filter["none"]) < 0
     for name in ("least_restrictive", "smooth_least_restrictive", "reach"):
         assert all(r.metrics.min_distance > 0 and r.metrics.violations == 0 for r in by_filter[name]), name
-    sampled = [r for r in rows.values() if r.config["filter"]["params"].get("step") == "env"]
+    sampled = [r for r in rows.values() if r.config["filter"]["params"].get("step") == "auto"]
     assert len(sampled) == 2 and all(r.metrics.min_distance > 0 and r.metrics.violations == 0 for r in sampled)
     # warm: the value function comes from the cache (and --resume reuses the rows in --out)
     assert main(["demo", "--quick", "--resume", "--out", str(out), "--quiet", "--no-figures"]) == 0

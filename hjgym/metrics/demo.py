@@ -4,9 +4,9 @@ The paper's hardware comparison (section VI) in simulation: the value function o
 101 x 281 x 181 grid (solved once with a progress bar, then loaded from the cache), the MPC that
 ignores the obstacles, and the filters none, LR and SLR (epsilon = 0.05), SB (gamma = 2 and 0.5),
 SB with gamma = 2 and the margin epsilon = 0.05 (dV/dt >= -gamma (V - epsilon), the remedy of the
-paper's section VII-A for the grid's and the time step's errors), SB with gamma = 2 as a
-sampled-data filter at the environment's control step (``step="env"``: it accounts for the
-zero-order hold instead of adding a margin) and pi*. Collisions do not end
+paper's section VII-A for the grid's and the time step's errors), SB with gamma = 2 as the
+wrapper builds it by default (sampled-data at the environment's control step, settling at the
+safe level of `hjgym.filters.level`, computed once and cached) and pi*. Collisions do not end
 the episode, so the unfiltered MPC drives through obstacles and its minimum signed distance and
 violating steps show how far. It prints the metric table and writes the figures (trajectories,
 control profiles, metrics) and the rows to a folder.
@@ -35,7 +35,7 @@ DEMO_FILTERS = (
     ("SB gamma=2", "smooth_blending", {"gamma": 2.0}),
     ("SB gamma=0.5", "smooth_blending", {"gamma": 0.5}),
     ("SB gamma=2 eps=0.05", "smooth_blending", {"gamma": 2.0, "epsilon": 0.05}),
-    ("SB gamma=2 sampled", "smooth_blending", {"gamma": 2.0, "step": "env"}),
+    ("SB gamma=2 default", "smooth_blending", {"gamma": 2.0, "step": "auto", "level": "auto"}),
     ("pi*", "reach", {}),
 )
 

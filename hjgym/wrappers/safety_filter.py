@@ -89,9 +89,9 @@ def _progress_bar(description: str):
         if bar is None:
             from tqdm.auto import tqdm
 
-            bar = tqdm(total=total, desc=description, unit="node", leave=False)
-        bar.n = done
-        bar.refresh()
+            bar = tqdm(total=total, initial=done, desc=description, unit="state", leave=False, mininterval=1.0)
+        else:
+            bar.update(done - bar.n)
 
     return update
 
