@@ -69,6 +69,8 @@ def test_checkers_under_the_filter_wrapper(env_id, dubins_vf, blimp_vf, blimp_wa
     vf = small_vf(env_id, dubins_vf, blimp_vf, blimp_walls_vf)
     # the rocket has no value function yet: "none" needs none ("cbf" is safety-only)
     flt = dict(filter="none") if vf is None else dict(filter="smooth_blending", gamma=2.0)
+    if env_id == "hjgym/BlimpWalls-v0":  # its 21 x 21 x 11 x 9 grid has no safe level (test_envs_blimp_walls.py)
+        flt["level"] = 0
     kwargs = {} if vf is None else {"value_function": vf}
     # report_time=False: the checker compares the infos of two identical steps exactly
     checked(check_env, SafetyFilterWrapper(gym.make(env_id, **kwargs), report_time=False, **flt))
@@ -79,7 +81,8 @@ def test_model_mismatch_eats_the_epsilon_margin(dubins_vf):
     """The paper's hardware lesson: switching at V = 0 collides in discrete time, epsilon = 0.05
     keeps the robot clear, and the rigid-body robot uses up more of that margin."""
     def episode(env_id, epsilon):
-        env = SafetyFilterWrapper(gym.make(env_id, value_function=dubins_vf), "least_restrictive", epsilon=epsilon)
+        env = SafetyFilterWrapper(gym.make(env_id, value_function=dubins_vf), "least_restrictive", epsilon=epsilon,
+                                  step=None, level=0)  # the paper's continuous-time LR
         env.reset(seed=0)
         clearance = np.inf
         for _ in range(600):  # nominal: turn towards the goal, ignoring the obstacles

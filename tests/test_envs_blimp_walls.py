@@ -85,8 +85,17 @@ def test_checkers_under_the_filter_wrapper(walls_vf):
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
     checked(check_env, SafetyFilterWrapper(gym.make(WALLS, value_function=walls_vf), "least_restrictive",
-                                           epsilon=0.12, step="env", report_time=False))
-    checked(sb3_check_env, SafetyFilterWrapper(gym.make(WALLS, value_function=walls_vf), "smooth_blending", gamma=2.0))
+                                           epsilon=0.12, step="env", level=0, report_time=False))
+    checked(sb3_check_env, SafetyFilterWrapper(gym.make(WALLS, value_function=walls_vf), "smooth_blending", gamma=2.0,
+                                               level=0))
+
+
+def test_default_filter_refuses_a_grid_without_a_safe_level(walls_vf):
+    """On this coarse grid (0.55 m cells) no level up to half the largest V keeps the fallback safe
+    from the band's states: the wrapper's default says so, and how to choose, instead of filtering
+    with a level that is not one."""
+    with pytest.raises(ValueError, match=r"no safe level .* Pass level=<number>"):
+        SafetyFilterWrapper(gym.make(WALLS, value_function=walls_vf), "least_restrictive")
 
 
 def test_l_is_v0s_inside_and_negative_outside_the_arena():
@@ -152,7 +161,7 @@ def test_least_restrictive_keeps_a_wall_seeking_policy_inside(walls_vf, disturba
     walls (V > 0 there); without the filter it leaves."""
     starts = [None] * 4 + [(9.0, 5.0, 2.5, 0.0), (5.0, 5.0, 4.5, 0.0)]
     env = SafetyFilterWrapper(gym.make(WALLS, value_function=walls_vf, disturbance=disturbance),
-                              "least_restrictive", epsilon=0.12, step="env")
+                              "least_restrictive", epsilon=0.12, step="env", level=0)  # the margin tuned here
     bare = gym.make(WALLS, disturbance="random")
     for i, start in enumerate(starts):
         options = None if start is None else {"state": start}

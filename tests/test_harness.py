@@ -214,7 +214,8 @@ def test_import_path_plugins(cache, plugin):
 def test_bad_specs_give_clear_errors(cache, plugin):
     with pytest.raises(SpecError, match="unknown filter 'smooth'.*smooth_blending"):
         FilterSpec.make("smooth")
-    with pytest.raises(SpecError, match="takes parameters \\['epsilon', 'step'\\]; got unexpected \\['gamma'\\]"):
+    with pytest.raises(SpecError,
+                       match="takes parameters \\['epsilon', 'step', 'level'\\]; got unexpected \\['gamma'\\]"):
         FilterSpec.make("lr", gamma=2.0)
     with pytest.raises(SpecError, match="not an import path"):
         load_object("no colon here")
