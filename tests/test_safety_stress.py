@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import pytest
 
-from hjgym.envs import BlimpVectorEnv, DubinsClutterVectorEnv
+from hjgym.envs import BlimpVectorEnv, DubinsClutterPhysicsVectorEnv, DubinsClutterVectorEnv
 from hjgym.metrics.stress import stress_cell
 
 EPISODES = 100
@@ -48,3 +48,18 @@ def test_the_blimp_stress_run_catches_the_continuous_filter(blimp_vf):
     venv = BlimpVectorEnv(num_envs=EPISODES, value_function=blimp_vf, disturbance="adversarial")
     r = stress_cell(venv, "least_restrictive", "seek", EPISODES, step=None, level=0)
     assert r.violating > 0 and r.min_signed_distance < 0, r
+
+
+def test_the_physics_twin_is_not_covered_and_the_wrapper_says_so(dubins_vf_medium):
+    """The safe level is checked for the filter's kinematic model; the pymunk body with actuator lag
+    is not that model (bench/RESULTS.md: the defaults violate there). The wrapper warns instead of
+    implying a guarantee it does not have; the kinematic twin gets no such warning."""
+    import warnings
+
+    from hjgym.wrappers import VectorSafetyFilterWrapper
+
+    with pytest.warns(RuntimeWarning, match="does not cover that"):
+        VectorSafetyFilterWrapper(DubinsClutterPhysicsVectorEnv(num_envs=2, value_function=dubins_vf_medium), "lr")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        VectorSafetyFilterWrapper(DubinsClutterVectorEnv(num_envs=2, value_function=dubins_vf_medium), "lr")

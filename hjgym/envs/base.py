@@ -96,6 +96,9 @@ class Core:
     problem_name: str = ""
     value_grid: tuple[int, ...] | None = None
     value_progress: bool = True
+    #: what the filter's model does not capture of this core's motion (None: the core integrates
+    #: its Dynamics object itself); the filter wrappers warn that their safe level does not cover it
+    model_mismatch: str | None = None
 
     def _setup(self, num_envs: int, dynamics, target_function, reach_mode: str, summary, dt: float, substeps: int,
                horizon: float | None, obs_low, obs_high, *, terminate_on_collision: bool = True,

@@ -20,6 +20,8 @@ class DubinsPhysicsCore(Core):
     """Each environment is a pymunk space with the static arena and one dynamic robot disk."""
 
     problem_name = "dubins"
+    model_mismatch = ("a pymunk rigid body with actuator lag (and sensor noise when set) moves the robot, not the "
+                      "kinematic Dubins3D that the value function and the filter predict with")
 
     def __init__(self, num_envs: int = 1, *, dt: float = 0.05, substeps: int = 5, horizon: float | None = 30.0,
                  start_noise=(0.1, 0.1, 0.3), turn_lag: float = 0.1, drive_lag: float = 0.05, mass: float = 3.3,

@@ -49,6 +49,11 @@ class CoreShell:
         return self.core.dynamics
 
     @property
+    def model_mismatch(self) -> str | None:
+        """What the filter's model does not capture of this environment's motion (None: nothing)."""
+        return self.core.model_mismatch
+
+    @property
     def dt(self) -> float:
         """The control step (seconds): each action is held this long (what ``step="env"`` of the
         filter wrappers reads)."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time as _time
+import warnings
 from typing import Any
 
 import equinox as eqx
@@ -96,7 +97,7 @@ def _progress_bar(description: str):
     return update
 
 
-def _resolve_level(level, spec, source, step):
+def _resolve_level(level, spec, source, step, env):
     """The filter's level c: a number, or ``"auto"`` (the default): the safe level of
     `hjgym.filters.level` for a sampled-data LR, SLR or SB on a time-invariant grid value function
     of a safety problem (computed once, cached beside the value functions), else 0 (the paper's
@@ -114,6 +115,10 @@ def _resolve_level(level, spec, source, step):
         return float(level), None
     if step is None or not supports_level(source.value_function, source.mode):
         return 0.0, None
+    if source.target is None:
+        warnings.warn("the environment gives no target function l(x), so the safe level cannot be checked; the "
+                      "filter runs at level 0 (pass target=... or level=...)", RuntimeWarning, stacklevel=4)
+        return 0.0, None
     from hjgym.problems import cache_dir
 
     found = cached_safe_level(source.dynamics, source.value_function, source.target, step, cache_dir(),
@@ -122,6 +127,11 @@ def _resolve_level(level, spec, source, step):
         raise ValueError(f"no safe level for this value function at the control step {step:g} s: "
                          f"{found.summary()}. Pass level=<number> to choose one (the paper's filters: step=None, "
                          f"level=0), or solve the value function on a finer grid")
+    mismatch = getattr(env.unwrapped, "model_mismatch", None)
+    if mismatch:
+        warnings.warn(f"the safe level {found.level:.4g} is checked for the filter's model, and here {mismatch}: it "
+                      "does not cover that (bench/RESULTS.md: on DubinsClutterPhysics-v0 the default filters violate "
+                      "in most episodes); add a margin with epsilon=...", RuntimeWarning, stacklevel=4)
     return found.level, found
 
 
@@ -136,7 +146,7 @@ def _build_filter(spec, source, probe, *, step, level, **params):
     step_s = _resolve_step(step, probe)
     if step == "auto" and not _takes(spec, "step"):  # none, cbf: no control step of their own
         step_s = None
-    lvl, found = _resolve_level(level, spec, source, step_s)
+    lvl, found = _resolve_level(level, spec, source, step_s, probe)
     return _filter_from(spec, source, {**params, "step": step_s, "level": lvl}), found
 
 
@@ -338,7 +348,7 @@ class _Attrs:
     """Reads protocol attributes of an async vector environment's first sub-environment."""
 
     def __init__(self, vec_env):
-        for name in ("dynamics", "reach_mode", "target_function", "dt"):
+        for name in ("dynamics", "reach_mode", "target_function", "dt", "model_mismatch"):
             try:
                 setattr(self, name, vec_env.get_attr(name)[0])
             except Exception:  # noqa: BLE001 - an attribute the sub-environment does not have
