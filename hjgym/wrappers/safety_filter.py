@@ -130,8 +130,8 @@ def _resolve_level(level, spec, source, step, env):
     mismatch = getattr(env.unwrapped, "model_mismatch", None)
     if mismatch:
         warnings.warn(f"the safe level {found.level:.4g} is checked for the filter's model, and here {mismatch}: it "
-                      "does not cover that (bench/RESULTS.md: on DubinsClutterPhysics-v0 the default filters violate "
-                      "in most episodes); add a margin with epsilon=...", RuntimeWarning, stacklevel=4)
+                      "does not cover that (bench/RESULTS.md: on DubinsClutterPhysics-v0 the default filters violated "
+                      "in every stress episode); add a margin with epsilon=...", RuntimeWarning, stacklevel=4)
     return found.level, found
 
 
