@@ -71,7 +71,7 @@ def _plot_slice(vf, problem, path, brt_slice) -> None:
 
     l_grid = evaluate_target(problem.target, grid)
     x, y = grid.coordinate_vector(0), grid.coordinate_vector(1)
-    fig, ax = plt.subplots(figsize=(5, 5 * (y[-1] - y[0]) / (x[-1] - x[0]) if problem.name == "dubins" else 5))
+    fig, ax = plt.subplots(figsize=(5, 5 * (y[-1] - y[0]) / (x[-1] - x[0]) if problem.name.startswith("dubins") else 5))
     ax.contourf(x, y, v.T, levels=[float(v.min()) - 1.0, 0.0], colors=["#7fb3d5"])
     ax.contour(x, y, v.T, levels=[0.0], colors="#1f4e79", linewidths=1.2)
     index = tuple(slice(None) if i < 2 else int(np.argmin(np.abs(grid.coordinate_vector(i) - fixed[i])))
@@ -90,10 +90,12 @@ def _plot_slice(vf, problem, path, brt_slice) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from hjgym.problems import PROBLEMS
+
     parser = argparse.ArgumentParser(prog="hjgym", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("solve", help="compute (or load) and cache a named value function")
-    p.add_argument("problem", choices=["dubins", "blimp", "blimp_walls"])
+    p.add_argument("problem", choices=sorted(PROBLEMS))
     p.add_argument("--grid", type=_grid_shape, default=None, help="grid shape, e.g. 101,281,181")
     p.add_argument("--accuracy", choices=["low", "medium", "high", "very_high"], default=None)
     p.add_argument("--plot", metavar="FILE", default=None, help="save a figure of a BRT slice")

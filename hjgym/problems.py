@@ -20,10 +20,10 @@ from hjgym.dynamics import Blimp4D, ControlAffineDynamics, Dubins3D
 from hjgym.reach import io
 from hjgym.reach.grid.grid import Grid
 from hjgym.reach.grid.solver import Convergence, SolverSettings, evaluate_target, solve
-from hjgym.sets import Complement, Offset, Rectangle, Sphere, TargetFunction, Union
+from hjgym.sets import Ball, Complement, Offset, Rectangle, Sphere, TargetFunction, Union
 
-__all__ = ["BLIMP_LAYOUT", "BLIMP_WALL_MARGIN", "brt_slice", "DUBINS_LAYOUT", "PROBLEMS", "BlimpLayout",
-           "DubinsLayout", "ReachProblem", "cache_dir", "get_problem", "value_function"]
+__all__ = ["BLIMP_LAYOUT", "BLIMP_WALL_MARGIN", "brt_slice", "DUBINS_LAYOUT", "DUBINS_PHYSICS_MISMATCH", "PROBLEMS",
+           "BlimpLayout", "DubinsLayout", "ReachProblem", "cache_dir", "get_problem", "value_function"]
 
 log = logging.getLogger(__name__)
 
@@ -146,6 +146,24 @@ def _dubins() -> ReachProblem:
                         convergence=Convergence(tol=5e-3, window=0.1, band=0.05))
 
 
+#: m/s: the bound on the planar velocity error of ``hjgym/DubinsClutterPhysics-v0``'s pymunk body against
+#: `Dubins3D` read at the body's effective heading (`hjgym.envs.dubins_physics`), at that env's default
+#: lags, damping and step. Its first-order budget: the heading offset of the turn still in the actuator,
+#: V c max|u| = 0.0214 (c = 0.0951 s); the traction lag, about V (drive_lag - h/2) max|u| = 0.0101; ground
+#: damping's speed loss, 0.0017; pymunk's sub-stepping, 0.0023; about 0.036 in all. Measured over
+#: adversarial control sequences (`measure_mismatch`, bench/RESULTS.md): at most 0.0325.
+DUBINS_PHYSICS_MISMATCH = 0.04
+
+
+def _dubins_physics() -> ReachProblem:
+    """The Dubins arena for the pymunk body: the car's velocity error against the model, a disturbance
+    ||(d1, d2)|| <= `DUBINS_PHYSICS_MISMATCH` that the filter's fallback must beat, on the grid and
+    convergence settings of ``"dubins"``."""
+    base = _dubins()
+    dynamics = Dubins3D(disturbance_set=Ball.centered(2, DUBINS_PHYSICS_MISMATCH))
+    return replace(base, name="dubins_physics", dynamics=dynamics)
+
+
 def _blimp() -> ReachProblem:
     lay = BLIMP_LAYOUT
     sx, sy, sz = lay.size
@@ -174,7 +192,7 @@ def _blimp_walls() -> ReachProblem:
                         convergence=Convergence(tol=2e-3, window=0.1, band=0.05))
 
 
-PROBLEMS = {"dubins": _dubins, "blimp": _blimp, "blimp_walls": _blimp_walls}
+PROBLEMS = {"dubins": _dubins, "dubins_physics": _dubins_physics, "blimp": _blimp, "blimp_walls": _blimp_walls}
 
 
 def get_problem(name: str) -> ReachProblem:

@@ -11,8 +11,9 @@ import numpy as np
 def checked(fn, *args, **kwargs):
     """Run a checker; fail on any warning except the advice to normalise Box actions to [-1, 1]
     (the actions are physical units, as the paper states them), to check unwrapped envs, and the
-    filter wrapper's notice that its safe level does not cover a physics twin's model mismatch
-    (the checker rebuilds the wrapped environment from its spec, which repeats that notice)."""
+    filter wrapper's notice that its safe level does not cover a model mismatch (the tests give
+    the physics twin the kinematic car's small value function; the checker rebuilds the wrapped
+    environment from its spec, which repeats that notice)."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         fn(*args, **kwargs)

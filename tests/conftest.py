@@ -82,6 +82,14 @@ def dubins_vf_medium(envs_cache):
 
 
 @pytest.fixture(scope="session")
+def dubins_physics_vf_medium(envs_cache):
+    """The physics twin's value function (``"dubins_physics"``: the model's velocity error as a
+    disturbance) on the 41 x 101 x 61 grid, clamped."""
+    return hjgym.value_function("dubins_physics", grid_shape=(41, 101, 61), progress=False, directory=envs_cache,
+                                out_of_domain="clamp")
+
+
+@pytest.fixture(scope="session")
 def blimp_vf(envs_cache):
     """The blimp safety value function on a 21 x 21 x 11 x 9 grid, clamped outside its domain."""
     return hjgym.value_function("blimp", grid_shape=SMALL_BLIMP_GRID, progress=False, directory=envs_cache,

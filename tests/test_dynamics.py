@@ -17,6 +17,7 @@ from hjgym.sets import Ball, Box
 
 SYSTEMS = {
     "dubins": Dubins3D,
+    "dubins_drift": lambda: Dubins3D(disturbance_set=Ball.centered(2, 0.04)),
     "blimp": Blimp4D,
     "rocket_box": Rocket6D,
     "rocket_disk": Rocket6D.with_disk_control,
@@ -25,6 +26,7 @@ SYSTEMS = {
 # states drawn from these boxes (angles over a full turn)
 STATE_BOXES = {
     "dubins": ([-2.0, -2.0, -math.pi], [2.0, 2.0, math.pi]),
+    "dubins_drift": ([-2.0, -2.0, -math.pi], [2.0, 2.0, math.pi]),
     "blimp": ([0.0, 0.0, 0.0, -math.pi], [10.0, 10.0, 5.0, math.pi]),
     "rocket_box": ([-10.0, 0.0, -math.pi, -5.0, -5.0, -2.0], [10.0, 50.0, math.pi, 5.0, 5.0, 2.0]),
     "rocket_disk": ([-10.0, 0.0, -math.pi, -5.0, -5.0, -2.0], [10.0, 50.0, math.pi, 5.0, 5.0, 2.0]),
@@ -208,6 +210,11 @@ def test_call_adds_disturbance_only_when_given():
                                [2.1, -0.2, 0.5, 1.0], rtol=1e-6)
     assert (dyn.state_dim, dyn.control_dim, dyn.disturbance_dim) == (4, 2, 2)
     assert (Dubins3D().state_dim, Dubins3D().control_dim, Dubins3D().disturbance_dim) == (3, 1, 0)
+    drift = Dubins3D(disturbance_set=Ball.centered(2, 0.04))
+    np.testing.assert_allclose(np.asarray(drift(jnp.zeros(3), jnp.array([0.5]), jnp.array([0.01, -0.02]))),
+                               [0.01, 0.28, 0.5], rtol=1e-6)
+    with pytest.raises(ValueError, match="velocity error.*3-dimensional"):
+        Dubins3D(disturbance_set=Box.symmetric([0.1, 0.1, 0.1]))
 
 
 @pytest.mark.parametrize("method", ["hamiltonian", "optimal_control", "optimal_disturbance"])

@@ -100,16 +100,21 @@ def test_model_mismatch_eats_the_epsilon_margin(dubins_vf):
     assert episode(DUBINS_IDS[1], 0.0)[0], "switching exactly at V = 0 should collide"
 
 
-def test_filter_reads_the_true_state_and_time(dubins_vf):
+def test_filter_reads_the_model_state_and_time(dubins_vf):
+    """The filter sees the true state in its model's coordinates (model_state: the physics twin's
+    effective heading), never the noisy observation."""
     assert isinstance(gym.make(DUBINS_IDS[1]).unwrapped, FilterableEnv)
     env = SafetyFilterWrapper(gym.make("hjgym/DubinsClutterPhysics-v0", value_function=dubins_vf, sensor_noise=0.05),
-                              filter="least_restrictive", epsilon=0.05)
+                              filter="least_restrictive", epsilon=0.05, step=None, level=0)
     obs, _ = env.reset(seed=3)
     x = env.unwrapped.state
     assert not np.allclose(obs, x) and np.allclose(obs, x, atol=0.3)
-    _, _, _, _, info = env.step(np.array([0.2], np.float32))
-    assert info["safety_filter"]["value"] == pytest.approx(float(dubins_vf.value(x)), abs=1e-6)
-    assert env.unwrapped.time == pytest.approx(0.05)
+    for _ in range(3):
+        x = env.unwrapped.model_state
+        _, _, _, _, info = env.step(np.array([0.7], np.float32))
+        assert info["safety_filter"]["value"] == pytest.approx(float(dubins_vf.value(x)), abs=1e-6)
+    assert abs(env.unwrapped.model_state[2] - env.unwrapped.state[2]) > 0.01, "the turn in the actuator counts"
+    assert env.unwrapped.time == pytest.approx(0.15)
 
 
 @pytest.mark.parametrize("env_id,kwargs", [("hjgym/DubinsClutter-v0", {}),

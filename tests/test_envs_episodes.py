@@ -84,6 +84,44 @@ def test_physics_variant_lags_slides_and_keeps_true_state():
     assert phys.state[0] > 0.8, "pymunk lets it slide around the disk"
 
 
+def test_the_effective_heading_takes_the_commanded_turn_without_lag():
+    """In model_state's coordinates (heading + heading_lead x lagged turn rate) one held turn rate u
+    turns the heading by exactly dt u, as Dubins3D has it, while the body's own heading lags."""
+    env = gym.make("hjgym/DubinsClutterPhysics-v0", terminate_on_collision=False).unwrapped
+    env.reset(options={"state": (1.0, 2.4, 0.3)})
+    assert np.array_equal(env.model_state, env.state), "at rest in the actuator, the two agree"
+    lagged = []
+    for u in (0.75, 0.75, -0.75, 0.75, -0.75, 0.2, 0.0):
+        before, true_before = env.model_state.astype(np.float64), env.state.astype(np.float64)
+        env.step(np.array([u], np.float32))
+        turn = math.remainder(float(env.model_state[2]) - before[2], 2 * math.pi)
+        assert turn == pytest.approx(0.05 * u, abs=1e-5)
+        lagged.append(abs(math.remainder(float(env.state[2]) - true_before[2], 2 * math.pi) - 0.05 * u))
+    assert max(lagged) > 0.03, "the body's heading itself lags the command by a lot after a reversal"
+    core = env.core
+    assert env.model_state[2] == pytest.approx(env.state[2] + core.heading_lead * core.turn_rates[0], abs=1e-6)
+
+
+def test_the_measured_mismatch_is_within_the_problem_s_disturbance_bound():
+    """What the model still misses in those coordinates is a planar velocity error below the
+    disturbance bound the "dubins_physics" value function is solved with, and near it (the bound is
+    not vacuous); the heading takes no error beyond float32 rounding."""
+    from hjgym.envs.dubins_physics import measure_mismatch
+    from hjgym.problems import DUBINS_PHYSICS_MISMATCH, get_problem
+
+    m = measure_mismatch(num_envs=32, steps=60, seed=1)
+    assert len(m.heading_rate_error) > 1000
+    assert 0.6 * DUBINS_PHYSICS_MISMATCH < m.max_velocity_error <= DUBINS_PHYSICS_MISMATCH
+    assert m.max_heading_rate_error < 1e-4
+    dyn = get_problem("dubins_physics").dynamics
+    assert float(dyn.disturbance_set.radius) == pytest.approx(DUBINS_PHYSICS_MISMATCH)
+    env = gym.make("hjgym/DubinsClutterPhysics-v0").unwrapped
+    assert env.dynamics is not None and float(env.dynamics.disturbance_set.radius) == pytest.approx(
+        DUBINS_PHYSICS_MISMATCH)
+    assert env.model_mismatch is None
+    assert "turn_lag" in gym.make("hjgym/DubinsClutterPhysics-v0", turn_lag=0.2).unwrapped.model_mismatch
+
+
 def test_blimp_collision_success_and_leaving():
     env = gym.make("hjgym/Blimp-v0")
     env.reset(options={"state": (2.0, 2.0, 2.5, math.pi / 4)})  # straight at the big central sphere

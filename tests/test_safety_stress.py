@@ -50,16 +50,29 @@ def test_the_blimp_stress_run_catches_the_continuous_filter(blimp_vf):
     assert r.violating > 0 and r.min_signed_distance < 0, r
 
 
-def test_the_physics_twin_is_not_covered_and_the_wrapper_says_so(dubins_vf_medium):
-    """The safe level is checked for the filter's kinematic model; the pymunk body with actuator lag
-    is not that model (bench/RESULTS.md: the defaults violate there). The wrapper warns instead of
-    implying a guarantee it does not have; the kinematic twin gets no such warning."""
+@pytest.mark.parametrize("name,params,nominal", [("least_restrictive", {}, "greedy"),
+                                                  ("smooth_blending", {"gamma": 4.0}, "seek")], ids=["lr", "sb4"])
+def test_default_filters_keep_the_physics_twin_out(dubins_physics_vf_medium, name, params, nominal):
+    """The pymunk body with actuator lag: filtered at its effective heading with the value function
+    solved for its measured velocity error, the defaults keep every episode clear."""
+    venv = DubinsClutterPhysicsVectorEnv(num_envs=EPISODES, value_function=dubins_physics_vf_medium, horizon=10.0)
+    r = stress_cell(venv, name, nominal, EPISODES, **params)
+    assert r.level is not None and r.level > 0
+    assert r.violating == 0 and r.min_signed_distance > 0, r
+    assert r.intervention_rate > 0.05
+
+
+def test_a_value_function_of_other_dynamics_gets_a_warning(dubins_vf_medium, dubins_physics_vf_medium):
+    """The kinematic car's value function on the physics twin: its safe level is checked for a model
+    without the body's velocity error, and the wrapper says so; the matching one gets no warning."""
     import warnings
 
     from hjgym.wrappers import VectorSafetyFilterWrapper
 
-    with pytest.warns(RuntimeWarning, match="does not cover that"):
+    with pytest.warns(RuntimeWarning, match="solved for other dynamics"):
         VectorSafetyFilterWrapper(DubinsClutterPhysicsVectorEnv(num_envs=2, value_function=dubins_vf_medium), "lr")
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
+        VectorSafetyFilterWrapper(DubinsClutterPhysicsVectorEnv(num_envs=2, value_function=dubins_physics_vf_medium),
+                                  "lr")
         VectorSafetyFilterWrapper(DubinsClutterVectorEnv(num_envs=2, value_function=dubins_vf_medium), "lr")

@@ -217,6 +217,42 @@ def test_dubins_avoid_matches_hj_reachability():
     assert (v <= 0).sum() > 1.2 * (np.linalg.norm(states[..., :2], axis=-1) <= 0.55).sum()
 
 
+class HJDubinsDrift(hj.dynamics.ControlAndDisturbanceAffineDynamics):
+    """Our Dubins car with a planar velocity disturbance ||(d1, d2)|| <= radius, for hj_reachability."""
+
+    def __init__(self, speed, turn_rate, radius):
+        self.speed = speed
+        super().__init__("max", "min", hj.sets.Box(jnp.array([-turn_rate]), jnp.array([turn_rate])),
+                         hj.sets.Ball(jnp.zeros(2), radius))
+
+    def open_loop_dynamics(self, state, time):
+        return jnp.array([self.speed * jnp.sin(state[2]), self.speed * jnp.cos(state[2]), 0.0])
+
+    def control_jacobian(self, state, time):
+        return jnp.array([[0.0], [0.0], [1.0]])
+
+    def disturbance_jacobian(self, state, time):
+        return jnp.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]])
+
+
+def test_dubins_with_a_velocity_disturbance_matches_hj_reachability():
+    """The disturbance of the physics twin's problem: the BRT grows past the undisturbed one."""
+    lo, hi, shape, horizon = (-1.5, -1.5, -math.pi), (1.5, 1.5, math.pi), (31, 31, 27), 1.0
+    grid = Grid(lo, hi, shape, periodic_dims=(2,))
+    dyn = Dubins3D(speed=1.0, control_set=Box.symmetric(1.0), disturbance_set=Ball.centered(2, 0.3))
+    ours = solve(dyn, grid, DISK, horizon, "safety", settings=SolverSettings(semantics="hj_reachability"),
+                 progress=False)
+    states, ref = hj_reference(HJDubinsDrift(1.0, 1.0, 0.3), lo, hi, shape, 2,
+                               lambda s: jnp.linalg.norm(s[..., :2], axis=-1) - 0.55, horizon)
+    v = np.asarray(ours.values[0])
+    assert np.abs(v - ref).max() < 1e-4
+    assert iou(v <= 0, ref <= 0) > 0.999
+    calm = np.asarray(solve(Dubins3D.with_turn_rate(1.0, speed=1.0), grid, DISK, horizon, "safety",
+                            settings=SolverSettings(semantics="hj_reachability"), progress=False).values[0])
+    assert np.all(v[calm <= 0] <= 1e-5), "the disturbed BRT must contain the undisturbed one"
+    assert (v <= 0).sum() > 1.2 * (calm <= 0).sum()
+
+
 def test_dubins_liveness_with_box_control_matches_hj_reachability():
     """Liveness (the control minimises) with a non-symmetric control box."""
     lo, hi, shape, horizon = (-1.5, -1.5, -math.pi), (1.5, 1.5, math.pi), (31, 31, 24), 0.8

@@ -125,7 +125,9 @@ def training_value_function(config: TrainConfig, progress: bool = True):
     probe = gym.make(config.env_id, **config.env_kwargs)
     try:
         problem = getattr(probe.unwrapped.core, "problem_name", "")
-        if problem in ("dubins", "blimp", "blimp_walls"):  # a grid value function, on the requested grid
+        from hjgym.problems import PROBLEMS
+
+        if problem in PROBLEMS:  # a grid value function, on the requested grid
             import hjgym
 
             return hjgym.value_function(problem, grid_shape=config.value_grid, out_of_domain="clamp",

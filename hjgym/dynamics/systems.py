@@ -14,10 +14,12 @@ __all__ = ["Blimp4D", "Dubins3D", "Rocket6D"]
 
 
 class Dubins3D(ControlAffineDynamics):
-    """Dubins car (the paper's Turtlebot): x' = V sin(phi), y' = V cos(phi), phi' = u.
+    """Dubins car (the paper's Turtlebot): x' = V sin(phi) + d1, y' = V cos(phi) + d2, phi' = u.
 
     State (x, y, phi); phi is measured from the y axis, the paper's convention. V = 0.3 m/s and
-    |u| <= 0.75 rad/s by default.
+    |u| <= 0.75 rad/s by default. The paper's car has no disturbance (``disturbance_set=None``);
+    a 2-dimensional ``disturbance_set`` bounds a velocity error (d1, d2) in m/s, what the model
+    misses of a real body's motion (the ``"dubins_physics"`` problem of `hjgym.problems`).
     """
 
     speed: jnp.ndarray = param(0.3)
@@ -32,6 +34,11 @@ class Dubins3D(ControlAffineDynamics):
     def with_turn_rate(cls, turn_rate: float, speed: float = 0.3) -> Dubins3D:
         return cls(speed=speed, control_set=Box.symmetric(turn_rate))
 
+    def __check_init__(self):
+        if self.disturbance_set is not None and self.disturbance_set.dim != 2:
+            raise ValueError(f"Dubins3D's disturbance is a velocity error (d1, d2) in the plane; got a "
+                             f"{self.disturbance_set.dim}-dimensional disturbance_set")
+
     def drift(self, x):
         phi = x[2]
         zero = jnp.zeros_like(phi)
@@ -39,6 +46,11 @@ class Dubins3D(ControlAffineDynamics):
 
     def control_matrix(self, x):
         return jnp.array([[0.0], [0.0], [1.0]], dtype=jnp.float32)
+
+    def disturbance_matrix(self, x):
+        if self.disturbance_set is None:
+            return super().disturbance_matrix(x)
+        return jnp.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]], dtype=jnp.float32)
 
 
 class Blimp4D(ControlAffineDynamics):

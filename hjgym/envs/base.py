@@ -96,8 +96,9 @@ class Core:
     problem_name: str = ""
     value_grid: tuple[int, ...] | None = None
     value_progress: bool = True
-    #: what the filter's model does not capture of this core's motion (None: the core integrates
-    #: its Dynamics object itself); the filter wrappers warn that their safe level does not cover it
+    #: what the filter's model does not capture of this core's motion (None: the core integrates its
+    #: Dynamics object itself, or the Dynamics' disturbance bound covers the difference); the filter
+    #: wrappers warn that their safe level does not cover it
     model_mismatch: str | None = None
 
     def _setup(self, num_envs: int, dynamics, target_function, reach_mode: str, summary, dt: float, substeps: int,
@@ -167,6 +168,11 @@ class Core:
     def cached_value_function(self):
         """The value function if already at hand (never triggers a solve; for rendering)."""
         return self._vf
+
+    def model_states(self) -> np.ndarray:
+        """The states (N, n) in the coordinates of ``dynamics`` (what the filter wrappers read): the
+        true states, unless the core's motion is the model's only after a change of coordinates."""
+        return self.states
 
     def observe(self, rngs, rows: np.ndarray | None = None) -> np.ndarray:
         """The observations (N, n) after updating ``rows`` (a bool mask; all when None): the true

@@ -211,7 +211,12 @@ class BlimpEnv(HJEnv):
     disturbance: ``"none"``; ``"random"``, uniform in the disk of radius 0.5, drawn each step from
     the environment's seeded generator; ``"adversarial"``, the optimal disturbance
     d* = argmin_d grad V(x) . f3 d of the value function (this solves or loads it on first use).
-    d is held over each step, like the action. The integrator is RK4 of the Dynamics object.
+    d is held over each step, like the action; it is computed at the step's start state. The
+    integrator is RK4 of the Dynamics object. Every one of these lies in the Dynamics' disturbance
+    set, the set the value function is solved with, and follows the same held-step convention as
+    the filters' sampled-data prediction and the safe level's check (`hjgym.filters.level`: d* and
+    the set's extreme points, each held over the step), so the adversary's choice is among those
+    the default filter's level was checked against.
 
     ## Action Space
     ``Box([-1, -pi], [1, pi], (2,), float32)``: (u1 climb rate [m/s], u2 turn rate [rad/s]).

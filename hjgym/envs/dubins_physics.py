@@ -3,25 +3,36 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import pymunk
 
-from hjgym.envs.base import Core
+from hjgym.envs.base import Core, wrap_angles
 from hjgym.envs.dubins import DubinsSummary, dubins_start, start_noise_of
 from hjgym.envs.dubins_world import OBSTACLE_CATEGORY, ROBOT_CATEGORY, DubinsScene, DubinsWorld
 from hjgym.envs.single import HJEnv
 from hjgym.envs.vector import HJVectorEnv
 
-__all__ = ["DubinsClutterPhysicsEnv", "DubinsClutterPhysicsVectorEnv", "DubinsPhysicsCore"]
+__all__ = ["DubinsClutterPhysicsEnv", "DubinsClutterPhysicsVectorEnv", "DubinsPhysicsCore", "measure_mismatch"]
+
+#: the body's parameters for which `hjgym.problems.DUBINS_PHYSICS_MISMATCH` was measured
+MEASURED_FOR = {"dt": 0.05, "substeps": 5, "turn_lag": 0.1, "drive_lag": 0.05, "ground_damping": 0.9}
 
 
 class DubinsPhysicsCore(Core):
-    """Each environment is a pymunk space with the static arena and one dynamic robot disk."""
+    """Each environment is a pymunk space with the static arena and one dynamic robot disk.
 
-    problem_name = "dubins"
-    model_mismatch = ("a pymunk rigid body with actuator lag (and sensor noise when set) moves the robot, not the "
-                      "kinematic Dubins3D that the value function and the filter predict with")
+    The filter's model is read at the *effective heading* psi = phi + c w (`model_states`), with w the
+    lagged turn rate and c = h a / (1 - a), a = exp(-h / turn_lag) per pymunk step h: the body's
+    discrete lag w' = u + (w - u) a and pymunk's heading update phi' = phi + h w' give psi' = psi + h u
+    exactly, so in these coordinates the commanded turn rate acts without lag, as in `Dubins3D`. What
+    is left -- the velocity's direction off by the turn still in the actuator, the traction lag,
+    ground damping, sub-stepping -- is a planar velocity error that the ``"dubins_physics"`` problem
+    bounds as its disturbance (`measure_mismatch` measures it).
+    """
+
+    problem_name = "dubins_physics"
 
     def __init__(self, num_envs: int = 1, *, dt: float = 0.05, substeps: int = 5, horizon: float | None = 30.0,
                  start_noise=(0.1, 0.1, 0.3), turn_lag: float = 0.1, drive_lag: float = 0.05, mass: float = 3.3,
@@ -30,7 +41,7 @@ class DubinsPhysicsCore(Core):
                  value_grid=None, value_progress: bool = True):
         from hjgym.problems import DUBINS_LAYOUT, get_problem
 
-        problem = get_problem("dubins")
+        problem = get_problem(self.problem_name)
         lay = self.layout = DUBINS_LAYOUT
         self._setup(num_envs, problem.dynamics, problem.target, "safety", DubinsSummary(lay), dt, substeps, horizon,
                     (0.0, 0.0, -math.pi), (lay.width, lay.length, math.pi),
@@ -51,6 +62,14 @@ class DubinsPhysicsCore(Core):
         h = self.dt / self.substeps
         self._turn_keep = math.exp(-h / turn_lag)
         self._drive_gain = 1.0 - math.exp(-h / drive_lag)
+        #: s: the effective heading's lead per unit of turn rate (see the class docstring)
+        self.heading_lead = h * self._turn_keep / (1.0 - self._turn_keep)
+        given = {"dt": self.dt, "substeps": self.substeps, "turn_lag": turn_lag, "drive_lag": drive_lag,
+                 "ground_damping": ground_damping}
+        changed = {k: v for k, v in given.items() if not math.isclose(float(v), MEASURED_FOR[k])}
+        self.model_mismatch = None if not changed else (
+            f"the pymunk body runs with {changed}, and the disturbance bound of the value function was measured "
+            f"for {MEASURED_FOR} (hjgym.envs.dubins_physics.measure_mismatch measures it for these)")
         self.world = DubinsWorld(lay)
         self.spaces, self.bodies = [], []
         for _ in range(self.num_envs):
@@ -74,6 +93,11 @@ class DubinsPhysicsCore(Core):
 
     def sample_start(self, rng):
         return dubins_start(self.layout, self.start_noise, rng)
+
+    def model_states(self):
+        out = self.states.astype(np.float64)
+        out[:, 2] += self.heading_lead * self.turn_rates
+        return wrap_angles(out, self.angle_dims)
 
     def set_state(self, i, x):
         super().set_state(i, x)
@@ -133,6 +157,74 @@ class DubinsPhysicsCore(Core):
         return self._scene.frame(state, path, time, self.cached_value_function)
 
 
+@dataclass(frozen=True)
+class Mismatch:
+    """What `measure_mismatch` found: per step without contact, the equivalent constant velocity error
+    (m/s) and heading-rate error (rad/s) that turn the model's held-control step into the body's."""
+
+    velocity_error: np.ndarray  # (K, 2)
+    heading_rate_error: np.ndarray  # (K,)
+    contact_steps: int
+
+    @property
+    def max_velocity_error(self) -> float:
+        return float(np.max(np.hypot(self.velocity_error[:, 0], self.velocity_error[:, 1])))
+
+    @property
+    def max_heading_rate_error(self) -> float:
+        return float(np.max(np.abs(self.heading_rate_error)))
+
+
+def measure_mismatch(num_envs: int = 64, steps: int = 200, seed: int = 0, **env_kwargs) -> Mismatch:
+    """Drive ``num_envs`` pymunk bodies from random poses in the free arena for ``steps`` steps under
+    control sequences chosen to bring out the lags -- bang-bang switching at every step, bang-bang
+    held for 2-10 steps, uniform random, and a full turn held then reversed -- and compare each step
+    with `Dubins3D`'s exact held-control step from the model state (`DubinsPhysicsCore.model_states`).
+
+    The velocity error of a step is (body position - model position) / dt: the constant disturbance
+    (d1, d2) held over the step that makes the model land where the body did (the position is affine
+    in a held (d1, d2)); the heading-rate error likewise. Steps with a pymunk contact are left out
+    (contact is the violation itself) and counted. ``env_kwargs`` go to `DubinsPhysicsCore`.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    core = DubinsPhysicsCore(num_envs, terminate_on_collision=False, **env_kwargs)
+    rng = np.random.default_rng(seed)
+    rngs = [np.random.default_rng([seed, i]) for i in range(num_envs)]
+    lay, umax, speed, dt = core.layout, float(core.action_high[0]), core.speed, core.dt
+    clearance = jax.jit(jax.vmap(core.target_function))
+    starts = np.zeros((0, 3))
+    while len(starts) < num_envs:  # poses at least 0.1 m from every obstacle and wall
+        cand = np.stack([rng.uniform(0, lay.width, 4 * num_envs), rng.uniform(0, lay.length, 4 * num_envs),
+                         rng.uniform(-math.pi, math.pi, 4 * num_envs)], axis=1)
+        keep = np.asarray(clearance(jnp.asarray(cand, jnp.float32))) > 0.1
+        starts = np.concatenate([starts, cand[keep]])
+    core.reset_rows(np.ones(num_envs, bool), rngs, starts[:num_envs])
+    pattern = np.arange(num_envs) % 4
+    hold = rng.integers(2, 11, num_envs)
+    sign = rng.choice([-1.0, 1.0], num_envs)
+    errors, heading_errors, contacts = [], [], 0
+    for k in range(steps):
+        flip = np.where(pattern == 1, (k // hold) % 2, np.where(pattern == 3, (k >= steps // 2), k % 2))
+        u = np.where(pattern == 2, rng.uniform(-umax, umax, num_envs), sign * umax * np.where(flip, -1.0, 1.0))
+        before = core.model_states().astype(np.float64)
+        core.integrate(u[:, None].astype(np.float32), None, np.ones(num_envs, bool))
+        after = np.array([[b.position[0], b.position[1], math.pi / 2 - b.angle] for b in core.bodies])
+        after[:, 2] += core.heading_lead * core.turn_rates
+        u = u.astype(np.float32).astype(np.float64)
+        phi0, phi1 = before[:, 2], before[:, 2] + u * dt
+        turning = np.abs(u) > 1e-9
+        us = np.where(turning, u, 1.0)  # the exact arc of a held turn rate, or the straight line
+        dx = np.where(turning, speed * (np.cos(phi0) - np.cos(phi1)) / us, speed * np.sin(phi0) * dt)
+        dy = np.where(turning, speed * (np.sin(phi1) - np.sin(phi0)) / us, speed * np.cos(phi0) * dt)
+        free = ~core._contact
+        contacts += int((~free).sum())
+        errors.append(((after[:, :2] - before[:, :2] - np.stack([dx, dy], 1)) / dt)[free])
+        heading_errors.append((np.remainder(after[:, 2] - phi1 + math.pi, 2 * math.pi) - math.pi)[free] / dt)
+    return Mismatch(np.concatenate(errors), np.concatenate(heading_errors), contacts)
+
+
 class DubinsClutterPhysicsEnv(HJEnv):
     """The Turtlebot arena of `DubinsClutterEnv` with a rigid-body robot: model mismatch on purpose.
 
@@ -146,10 +238,18 @@ class DubinsClutterPhysicsEnv(HJEnv):
     ``drive_lag`` = 0.05 s), ground friction damps it (pymunk ``damping``: ``ground_damping`` =
     0.9 of the velocity kept per second), and pymunk resolves contacts with the static obstacles
     (contact ``friction`` 0.5). Optional Gaussian ``sensor_noise`` (std in m, m, rad) perturbs
-    the observation only; ``state`` (what the filter wrapper reads) stays the true pose. Like the
-    paper's hardware run, a filter that switches exactly at V = 0 can fail here; the epsilon margin
-    (``SafetyFilterWrapper(..., epsilon=0.05)``) is the remedy. The lagged turn rate is hidden
-    state: reset sets it to zero.
+    the observation only; ``state`` stays the true pose. The lagged turn rate is hidden state:
+    reset sets it to zero.
+
+    ## Filtering
+    The filter wrappers read ``model_state``: the pose with the heading ahead by the turn still in
+    the actuator (``heading_lead`` times the lagged turn rate; `DubinsPhysicsCore`), in which the
+    commanded turn rate acts without lag. What the kinematic model still misses is a planar velocity
+    error, at most 0.0325 m/s measured (`measure_mismatch`); the value function (problem
+    ``"dubins_physics"``) is solved with it as a disturbance ||d|| <= 0.04 m/s that the filter's
+    fallback must beat, and the default filter's safe level is checked against it. This holds for
+    the default ``dt``, ``substeps``, ``turn_lag``, ``drive_lag`` and ``ground_damping``; with others
+    the wrapper warns (``model_mismatch``) until the bound is measured again.
 
     ## Action Space
     ``Box(-0.75, 0.75, (1,), float32)``: the commanded turn rate in rad/s (out-of-bounds or NaN

@@ -43,6 +43,12 @@ class HJEnv(CoreShell, gym.Env):
         return self.core.states[0].copy()
 
     @property
+    def model_state(self) -> np.ndarray:
+        """The state in the coordinates of ``dynamics``, what the filter wrappers read (the true
+        ``state`` except where a core says otherwise: `hjgym.envs.base.Core.model_states`)."""
+        return np.array(self.core.model_states()[0], np.float32)
+
+    @property
     def time(self) -> float:
         return float(self._steps[0] * self.core.dt)
 

@@ -69,6 +69,11 @@ class HJVectorEnv(CoreShell, VectorEnv):
         return self.core.states.copy()
 
     @property
+    def model_states(self) -> np.ndarray:
+        """The states in the coordinates of ``dynamics`` (see `HJEnv.model_state`)."""
+        return np.array(self.core.model_states(), np.float32)
+
+    @property
     def times(self) -> np.ndarray:
         return self._steps * self.core.dt
 

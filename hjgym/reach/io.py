@@ -20,8 +20,8 @@ import numpy as np
 
 from hjgym.reach.grid.grid import Grid
 
-__all__ = ["FORMAT_VERSION", "ValueFunctionFileError", "atomic_write_bytes", "describe_pytree", "fingerprint",
-           "load", "save"]
+__all__ = ["FORMAT_VERSION", "ValueFunctionFileError", "atomic_write_bytes", "describe_pytree", "dynamics_fingerprint",
+           "fingerprint", "load", "save"]
 
 #: bump when the file layout or the solver's numerics change, so old caches are not reused
 FORMAT_VERSION = 1
@@ -39,6 +39,13 @@ def describe_pytree(tree) -> dict:
         "treedef": str(treedef),
         "leaves": [np.asarray(leaf).astype(np.float64).round(12).tolist() for leaf in leaves],
     }
+
+
+def dynamics_fingerprint(dynamics) -> str:
+    """The fingerprint of a Dynamics object alone (its type, structure and parameter values): a
+    value function's metadata records the one it was solved for, so a filter can tell when its own
+    model is another."""
+    return fingerprint({"dynamics": describe_pytree(dynamics)})
 
 
 def fingerprint(spec: dict) -> str:

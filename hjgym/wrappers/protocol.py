@@ -4,6 +4,9 @@ An environment is *filterable* when its unwrapped object gives:
 
 * ``dynamics`` -- the `ControlAffineDynamics` its integrator uses;
 * ``state`` -- the true state, an array of shape (n,) (not the observation, which may be noisy);
+* ``model_state`` (optional) -- the state in the coordinates of ``dynamics``, where the true state
+  is not (``hjgym/DubinsClutterPhysics-v0``: its heading ahead by the turn still in the actuator);
+  the wrapper reads it in place of ``state`` when the environment has it;
 * ``time`` -- the time t since the episode started (seconds; liveness value functions use it);
 * ``value_function()`` -- its value function (a `ValueFunction`);
 * ``reach_mode`` -- ``"safety"`` or ``"liveness"``;
@@ -65,9 +68,10 @@ def resolve_source(env, *, dynamics=None, value_function=None, mode=None, state_
         if dynamics is None:
             missing.append("dynamics")
     if state_fn is None:
-        if hasattr(type(base), "state") or hasattr(base, "state"):
+        name = "model_state" if hasattr(base, "model_state") else "state"
+        if hasattr(type(base), name) or hasattr(base, name):
             def state_fn(e):
-                return np.asarray(_unwrapped_attr(e, "state"), dtype=np.float32)
+                return np.asarray(_unwrapped_attr(e, name), dtype=np.float32)
         else:
             missing.append("state_fn")
     if time_fn is None:

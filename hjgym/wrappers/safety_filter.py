@@ -120,6 +120,7 @@ def _resolve_level(level, spec, source, step, env):
                       "filter runs at level 0 (pass target=... or level=...)", RuntimeWarning, stacklevel=4)
         return 0.0, None
     from hjgym.problems import cache_dir
+    from hjgym.reach.io import dynamics_fingerprint
 
     found = cached_safe_level(source.dynamics, source.value_function, source.target, step, cache_dir(),
                               progress=_progress_bar(f"safe level at step {step:g} s (once, then cached)"))
@@ -128,10 +129,14 @@ def _resolve_level(level, spec, source, step, env):
                          f"{found.summary()}. Pass level=<number> to choose one (the paper's filters: step=None, "
                          f"level=0), or solve the value function on a finer grid")
     mismatch = getattr(env.unwrapped, "model_mismatch", None)
+    solved_for = getattr(source.value_function, "metadata", {}).get("dynamics_fingerprint")
+    if not mismatch and solved_for is not None and solved_for != dynamics_fingerprint(source.dynamics):
+        mismatch = ("the value function was solved for other dynamics than the filter's (another disturbance "
+                    "bound or other parameters)")
     if mismatch:
         warnings.warn(f"the safe level {found.level:.4g} is checked for the filter's model, and here {mismatch}: it "
-                      "does not cover that (bench/RESULTS.md: on DubinsClutterPhysics-v0 the default filters violated "
-                      "in every stress episode); add a margin with epsilon=...", RuntimeWarning, stacklevel=4)
+                      "does not cover that; add a margin with epsilon=... or a disturbance bound that covers it "
+                      "to the dynamics the value function is solved for", RuntimeWarning, stacklevel=4)
     return found.level, found
 
 
@@ -267,10 +272,11 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstr
     """The filter for all sub-environments of a vector environment, in one batched call.
 
     States come from ``states_fn(vector_env) -> (num_envs, n)`` if given, else from the vector
-    environment's ``states`` attribute (native vector environments), else from each
-    sub-environment's ``state`` (``get_attr``). ``info["safety_filter"]`` holds arrays with one
-    row per sub-environment. ``step`` and ``level`` are the single wrapper's: by default the
-    environment's ``dt`` (native vector environments have it) and the safe level.
+    environment's ``model_states`` or ``states`` attribute (native vector environments), else from
+    each sub-environment's ``model_state`` or ``state`` (``get_attr``; see the protocol).
+    ``info["safety_filter"]`` holds arrays with one row per sub-environment. ``step`` and ``level``
+    are the single wrapper's: by default the environment's ``dt`` (native vector environments have
+    it) and the safe level.
     """
 
     def __init__(self, env: gym.vector.VectorEnv, filter: str | Filter = "smooth_blending", *, gamma=None,
@@ -364,9 +370,19 @@ class _Attrs:
 
 def _default_states(vec_env):
     base = vec_env.unwrapped
-    if hasattr(base, "states"):
-        return np.asarray(base.states)
-    return np.stack([np.asarray(s) for s in vec_env.get_attr("state")])
+    for name in ("model_states", "states"):  # the filter model's coordinates where they differ
+        if hasattr(base, name):
+            return np.asarray(getattr(base, name))
+    first = vec_env.get_attr("model_state") if _has_sub_attr(vec_env, "model_state") else vec_env.get_attr("state")
+    return np.stack([np.asarray(s) for s in first])
+
+
+def _has_sub_attr(vec_env, name) -> bool:
+    try:
+        vec_env.get_attr(name)
+    except AttributeError:
+        return False
+    return True
 
 
 def _default_times(vec_env):

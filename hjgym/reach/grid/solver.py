@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hjgym.dynamics.base import ControlAffineDynamics, mode_sign
+from hjgym.reach import io
 from hjgym.reach.grid import schemes
 from hjgym.reach.grid.coefficients import sample_dynamics
 from hjgym.reach.grid.grid import Grid
@@ -338,6 +339,7 @@ def solve(
         horizon_eff = float(horizon)
     meta = {
         "mode": mode,
+        "dynamics_fingerprint": io.dynamics_fingerprint(dynamics),
         "horizon": horizon_eff,
         "settings": settings.describe(),
         "convergence": None if convergence is None else asdict(convergence),
