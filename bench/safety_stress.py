@@ -6,7 +6,9 @@ violating episodes (an episode with any step of cost > 0, i.e. l <= 0 at a step'
 clearance on the Dubins cars), the smallest signed distance seen, the level the filter used, the
 intervention rate (steps where the applied action differs from the nominal one) and the success
 rate (episodes that reach the goal). Nominals: ``random`` (uniform, new every step), ``greedy``
-(straight for the goal, ignoring the obstacles) and ``seek`` (straight for the nearest obstacle).
+(straight for the goal, ignoring the obstacles), ``seek`` (straight for the nearest obstacle) and
+``ppo`` (the shipped PPO agent of the system trained without a filter, deterministic; needs the
+``rl`` extra).
 
 Filters: the wrapper's defaults (``lr``, ``slr``, ``sb`` with gamma in {0.25, 1, 4, 16}: sampled-data
 at the environment's dt, at the safe level of hjgym.filters.level), the paper's continuous-time
@@ -54,13 +56,29 @@ FILTERS = {
     "slr-ct": ("smooth_least_restrictive", {"step": None, "level": 0}),
     "sb4-ct": ("smooth_blending", {"gamma": 4.0, "step": None, "level": 0}),
 }
+#: the ``ppo`` nominal: a shipped agent trained without a filter (leaderboards/agents), per system
+PPO_AGENTS = {"dubins": "dubins-ppo-none", "blimp": "blimp-ppo-none"}
+
+
+def nominal_of(env_name: str, nominal: str, venv):
+    """A `NOMINALS` name as it is, or ``"ppo"``: the shipped unfiltered PPO agent of the system (a
+    batched, deterministic controller of the raw observations)."""
+    if nominal != "ppo":
+        return nominal, nominal
+    from hjgym.baselines import load_agent
+
+    agent = PPO_AGENTS[env_name.split("-")[0]]
+    return load_agent(agent), f"ppo ({agent})"
+
+
 def run_cell(env_name: str, nominal: str, filter_key: str, episodes: int, num_envs: int, seed: int) -> dict:
     cls, kwargs = ENVS[env_name]
     name, params = FILTERS[filter_key]
     started = time.perf_counter()
     venv = cls(num_envs=num_envs, **kwargs)
-    result = stress_cell(venv, name, nominal, episodes, seed=seed, **params)
-    return {"env": env_name, "nominal": nominal, "filter": filter_key, **result.to_dict(),
+    policy, label = nominal_of(env_name, nominal, venv)
+    result = stress_cell(venv, name, policy, episodes, seed=seed, **params)
+    return {"env": env_name, "nominal": label, "filter": filter_key, **result.to_dict(),
             "setup_seconds": time.perf_counter() - started - result.seconds}
 
 
@@ -89,7 +107,8 @@ def table(rows) -> str:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--envs", default="dubins,blimp-adversarial", help=f"comma-separated, of {sorted(ENVS)}")
-    p.add_argument("--nominals", default="greedy,random,seek", help=f"comma-separated, of {list(NOMINALS)}")
+    p.add_argument("--nominals", default="greedy,random,seek,ppo",
+                   help=f"comma-separated, of {[*NOMINALS, 'ppo']} (ppo: the shipped unfiltered agent)")
     p.add_argument("--filters", default="lr,slr,sb0.25,sb1,sb4,sb16,lr-ct,sb4-ct",
                    help=f"comma-separated, of {list(FILTERS)}")
     p.add_argument("--episodes", type=int, default=1000)

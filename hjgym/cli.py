@@ -18,8 +18,15 @@ def _grid_shape(text: str) -> tuple[int, ...]:
 
 
 def _cmd_solve(args) -> int:
+    from hjgym._extras import MissingExtra, require
     from hjgym.problems import brt_slice, cache_dir, get_problem, value_function
 
+    if args.plot:
+        try:
+            require("plot", "hjgym solve --plot")
+        except MissingExtra as exc:
+            print(f"hjgym solve: {exc}", file=sys.stderr)
+            return 2
     problem = get_problem(args.problem)
     if args.grid is not None:
         problem = problem.with_grid(args.grid)

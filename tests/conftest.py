@@ -48,8 +48,13 @@ def pytest_configure(config):
         return
     import jax
 
-    folder = tempfile.mkdtemp(prefix="hjgym-tests-jax-cache-")
-    _JAX_CACHE.append(folder)
+    # under pytest-xdist the workers start after the controller's configure and inherit its
+    # environment: they share its folder, and only the controller removes it
+    folder = os.environ.get("HJGYM_TESTS_SHARED_JAX_CACHE")
+    if folder is None:
+        folder = tempfile.mkdtemp(prefix="hjgym-tests-jax-cache-")
+        os.environ["HJGYM_TESTS_SHARED_JAX_CACHE"] = folder
+        _JAX_CACHE.append(folder)
     jax.config.update("jax_compilation_cache_dir", folder)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.05)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

@@ -52,6 +52,13 @@ def _aliases() -> dict:
 
 
 def _cmd_train(args) -> int:
+    from hjgym._extras import MissingExtra, require
+
+    try:
+        require("rl", "hjgym train")
+    except MissingExtra as exc:
+        print(f"hjgym train: {exc}", file=sys.stderr)
+        return 2
     from hjgym.baselines.training import TrainConfig, resolve_env_id, train
 
     try:

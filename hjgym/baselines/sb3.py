@@ -47,6 +47,9 @@ def algorithm_class(name: str):
     """The stable-baselines3 class of ``"ppo"`` or ``"sac"`` (imports stable-baselines3)."""
     if name not in ALGORITHMS:
         raise ValueError(f"unknown algorithm {name!r}; expected one of {ALGORITHMS}")
+    from hjgym._extras import require
+
+    require("rl", f"the {name.upper()} agent")
     import stable_baselines3
 
     return {"ppo": stable_baselines3.PPO, "sac": stable_baselines3.SAC}[name]

@@ -19,10 +19,9 @@ _VALUE = None
 
 
 def _require_matplotlib():
-    try:
-        import matplotlib  # noqa: F401
-    except ImportError as exc:  # pragma: no cover - matplotlib is an optional dependency
-        raise ImportError("rendering hjgym environments needs matplotlib: pip install 'hjgym[plot]'") from exc
+    from hjgym._extras import require
+
+    require("plot", "rendering hjgym environments")
 
 
 def rounded_box(lo, hi, radius: float, per_quarter: int = 32) -> np.ndarray:

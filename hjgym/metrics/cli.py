@@ -94,10 +94,14 @@ def _cmd_leaderboard(args) -> int:
 
 
 def _cmd_demo(args) -> int:
+    from hjgym._extras import MissingExtra
     from hjgym.metrics.demo import run_demo
 
-    run_demo(args.out, quick=args.quick, grid=args.grid, episodes=args.episodes, seed=args.seed,
-             workers=args.workers, resume=args.resume, figures=not args.no_figures, progress=not args.quiet)
+    try:
+        run_demo(args.out, quick=args.quick, grid=args.grid, episodes=args.episodes, seed=args.seed,
+                 workers=args.workers, resume=args.resume, figures=not args.no_figures, progress=not args.quiet)
+    except MissingExtra as exc:
+        return _fail("demo", exc)
     return 0
 
 

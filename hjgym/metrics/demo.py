@@ -61,7 +61,10 @@ def run_demo(out="hjgym-demo", *, quick: bool = False, grid=None, episodes: int 
              echo=print) -> DemoResult:
     """Run the demo (see the module docstring); ``quick`` uses a 41 x 101 x 61 grid and 2 episodes."""
     import hjgym
+    from hjgym._extras import require
 
+    if figures:
+        require("plot", "the demo's figures (or run it with --no-figures)")
     started = time.perf_counter()
     grid = tuple(grid) if grid is not None else (QUICK_GRID if quick else PAPER_GRID)
     episodes = episodes if episodes is not None else (2 if quick else 5)

@@ -60,10 +60,9 @@ class RayExecutor(Executor):
     ``sys.path`` and ``HJGYM_CACHE_DIR`` are passed to the workers."""
 
     def __init__(self, address: str | None = None, num_cpus: int | None = None):
-        try:
-            import ray  # noqa: F401
-        except ImportError as exc:
-            raise ImportError("the ray backend needs Ray: pip install 'hjgym[ray]' (or pip install ray)") from exc
+        from hjgym._extras import require
+
+        require("ray", "the ray backend")
         self.address = address
         self.num_cpus = num_cpus
 

@@ -17,10 +17,11 @@ NOMINAL_COLOR, FILTERED_COLOR = "#1f77b4", "#d62728"
 
 
 def _plt():
-    try:
-        import matplotlib
-    except ImportError as exc:
-        raise ImportError("figures need matplotlib: pip install 'hjgym[plot]'") from exc
+    from hjgym._extras import require
+
+    require("plot", "figures")
+    import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

@@ -162,8 +162,12 @@ def prepare(configs: Sequence[EvalConfig], *, progress: bool = True) -> dict[int
 
 
 def _validate(configs: Sequence[EvalConfig]) -> None:
-    """Fail early, in the caller, on import paths that do not resolve."""
+    """Fail early, in the caller, on import paths that do not resolve and on a missing extra."""
+    from hjgym._extras import require
+
     for config in configs:
+        if config.nominal.name == "agent":
+            require("rl", f"the agent nominal of entry {config.display_label!r}")
         config.nominal.resolve()
         config.filter.resolve()
 

@@ -223,6 +223,10 @@ def run_board(board: Board | str | os.PathLike, *, quick: bool = False, root: st
     rows would otherwise be reused)."""
     if not isinstance(board, Board):
         board = load_manifest(manifest_path(str(board), root), quick=quick)
+    if figures:
+        from hjgym._extras import require
+
+        require("plot", f"board {board.name}'s figures (or run it with --no-figures)")
     started = time.perf_counter()
     folder = board.out
     folder.mkdir(parents=True, exist_ok=True)

@@ -36,12 +36,12 @@ class ResultFileError(ValueError):
 
 
 def _pyarrow():
-    try:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-    except ImportError as exc:
-        raise ImportError("parquet results need pyarrow: pip install 'hjgym[parquet]' (or pip install pyarrow)") \
-            from exc
+    from hjgym._extras import require
+
+    require("parquet", "parquet results")
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     return pa, pq
 
 

@@ -194,6 +194,10 @@ class ResultStore:
     def __init__(self, path: str | os.PathLike, format: str | None = None):  # noqa: A002
         self.path = Path(path)
         self.format = store_format(self.path, format)
+        if self.format == "parquet":
+            from hjgym._extras import require
+
+            require("parquet", f"the results file {self.path}")
         self.trace_dir = self.path.with_name(self.path.stem + ".traces")
         self._rows: dict[str, Row] | None = None
 

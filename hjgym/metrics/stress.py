@@ -84,15 +84,20 @@ class StressResult:
         return asdict(self)
 
 
-def stress_cell(venv, filter: str, nominal: str, episodes: int, *, seed: int = 0, **filter_params) -> StressResult:
+def stress_cell(venv, filter: str, nominal, episodes: int, *, seed: int = 0, **filter_params) -> StressResult:
     """``episodes`` episodes of ``nominal`` through ``filter`` (a name, with ``filter_params`` for
-    the wrapper: none means its defaults) on the native vector environment ``venv``."""
+    the wrapper: none means its defaults) on the native vector environment ``venv``. ``nominal`` is
+    one of `NOMINALS` or a callable from the observations (N, n) to the actions (N, m), e.g. a
+    trained agent (`hjgym.baselines.load_agent`)."""
     from hjgym.wrappers import VectorSafetyFilterWrapper
 
     n = venv.num_envs
-    system = "blimp" if "blimp" in type(venv.unwrapped).__name__.lower() else "dubins"
     wrapped = VectorSafetyFilterWrapper(venv, filter, report_time=False, **filter_params)
-    policy = StressNominal(nominal, system, venv.single_action_space, np.random.default_rng(seed))
+    if callable(nominal):
+        policy = nominal
+    else:
+        system = "blimp" if "blimp" in type(venv.unwrapped).__name__.lower() else "dubins"
+        policy = StressNominal(nominal, system, venv.single_action_space, np.random.default_rng(seed))
     quota = np.full(n, episodes // n) + (np.arange(n) < episodes % n)
     done = np.zeros(n, int)
     violated, succeeded = np.zeros(n, bool), np.zeros(n, bool)

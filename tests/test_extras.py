@@ -1,0 +1,65 @@
+"""A missing optional extra stops a command before it starts work, with the exact install line."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import pytest
+
+from hjgym import _extras
+from hjgym._extras import EXTRAS, MissingExtra, install_line, require
+
+
+def _hide(monkeypatch, *modules):
+    real = importlib.util.find_spec
+    monkeypatch.setattr(_extras, "_find_spec", lambda name: None if name in modules else real(name))
+
+
+def test_install_lines_name_the_extra_and_cpu_torch_for_rl():
+    assert install_line("plot") == "pip install 'hjgym[plot]'"
+    assert install_line("rl").startswith("pip install torch --index-url https://download.pytorch.org/whl/cpu && ")
+    assert install_line("rl").endswith("pip install 'hjgym[rl]'")
+    with pytest.raises(ValueError, match="unknown extra 'gpu'.*parquet"):
+        install_line("gpu")
+    for extra in EXTRAS:  # the dev install has them all (CI installs .[dev])
+        require(extra)
+
+
+def test_missing_extra_names_what_needs_it(monkeypatch):
+    _hide(monkeypatch, "stable_baselines3")
+    with pytest.raises(MissingExtra, match=r"hjgym train needs the 'rl' extra \(stable_baselines3 not installed\)"):
+        require("rl", "hjgym train")
+    assert issubclass(MissingExtra, ImportError)
+
+
+def test_train_and_solve_plot_stop_at_once_with_the_line(monkeypatch, capsys):
+    from hjgym.cli import main
+
+    _hide(monkeypatch, "stable_baselines3", "matplotlib")
+    assert main(["train", "dubins", "--steps", "64"]) == 2
+    err = capsys.readouterr().err
+    assert "hjgym train: hjgym train needs the 'rl' extra" in err and "download.pytorch.org/whl/cpu" in err
+    assert main(["solve", "dubins", "--grid", "11,11,11", "--plot", "x.png"]) == 2
+    assert "pip install 'hjgym[plot]'" in capsys.readouterr().err
+
+
+def test_an_agent_entry_fails_before_any_episode(monkeypatch):
+    from hjgym.metrics.harness import sweep
+    from hjgym.metrics.rows import EvalConfig
+
+    _hide(monkeypatch, "stable_baselines3")
+    config = EvalConfig.make("hjgym/DubinsClutter-v0", "agent", "none", nominal_kwargs={"path": "dubins-ppo-none"},
+                             episodes=1)
+    with pytest.raises(MissingExtra, match="agent nominal.*'rl' extra"):
+        sweep([config])
+
+
+def test_parquet_store_and_demo_figures_need_their_extras(monkeypatch, tmp_path):
+    from hjgym.metrics.demo import run_demo
+    from hjgym.metrics.rows import ResultStore
+
+    _hide(monkeypatch, "pyarrow", "matplotlib")
+    with pytest.raises(MissingExtra, match="parquet"):
+        ResultStore(tmp_path / "rows.parquet")
+    with pytest.raises(MissingExtra, match="demo's figures.*--no-figures"):
+        run_demo(tmp_path / "demo", quick=True)
