@@ -414,12 +414,19 @@ def test_make_filter_rejects_unknown_names_and_parameters(dubins):
         make_filter("smooth_blending", problem.dynamics, vf, mode="avoid", gamma=1.0)
 
 
-def test_harness_filter_parameters_match_make_filter():
-    """hjgym.metrics.specs keeps its own copy (so a spec needs no jax import); it must not drift."""
-    from hjgym.filters import FILTERS
-    from hjgym.metrics.specs import FILTER_PARAMS
+def test_one_table_of_filter_names_for_make_filter_the_wrapper_and_the_harness(dubins):
+    """The paper's names ("LR", "SB", "pi*") in any case mean the same filter everywhere."""
+    from hjgym.filters import ALIASES, FILTERS, ReachabilityController, SmoothBlending, filter_key
+    from hjgym.metrics.specs import FILTER_ALIASES, FILTER_PARAMS, FilterSpec
 
+    problem, vf = dubins
     assert FILTER_PARAMS == {name: params for name, (_, params) in FILTERS.items()}
+    assert FILTER_ALIASES.items() >= ALIASES.items()
+    assert isinstance(make_filter("SB", problem.dynamics, vf, gamma=2.0), SmoothBlending)
+    assert isinstance(make_filter("pi*", problem.dynamics, vf), ReachabilityController)
+    for name in ("LR", "slr", "Sb", "pi*", "PI_STAR", "reach", "cbf"):
+        assert filter_key(name) == FilterSpec.make(name).name
+    assert filter_key("blend") is None
 
 
 # ---- the CBF baseline --------------------------------------------------------------------------

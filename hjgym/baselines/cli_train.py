@@ -46,7 +46,7 @@ def train_command(config, out: str) -> str:
 
 
 def _aliases() -> dict:
-    from hjgym.baselines.training import ENV_ALIASES
+    from hjgym.envs import ENV_ALIASES
 
     return ENV_ALIASES
 

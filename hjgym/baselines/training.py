@@ -38,17 +38,11 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from hjgym.baselines.sb3 import ALGORITHMS, ObservationScaler, algorithm_class
+from hjgym.envs import resolve_env_id as _resolve
 
-__all__ = ["ALGO_DEFAULTS", "ENV_ALIASES", "SafetyRecorder", "TrainConfig", "TrainResult", "evaluate_policy",
+__all__ = ["ALGO_DEFAULTS", "SafetyRecorder", "TrainConfig", "TrainResult", "evaluate_policy",
            "machine_info", "make_training_env", "resolve_env_id", "train", "training_value_function"]
 
-ENV_ALIASES = {
-    "dubins": "hjgym/DubinsClutter-v0",
-    "dubins_physics": "hjgym/DubinsClutterPhysics-v0",
-    "blimp": "hjgym/Blimp-v0",
-    "blimp_walls": "hjgym/BlimpWalls-v0",
-    "rocket": "hjgym/RocketLanding-v0",
-}
 
 #: per algorithm, the hyperparameters `train` uses unless ``algo_kwargs`` overrides them
 ALGO_DEFAULTS = {
@@ -61,14 +55,8 @@ _NO_VALUE_FUNCTION = ("none", "cbf")
 
 
 def resolve_env_id(name: str) -> str:
-    """A registered hjgym id, or one of the short names in `ENV_ALIASES`."""
-    from hjgym.envs import ENVIRONMENTS
-
-    env_id = ENV_ALIASES.get(name, name)
-    if env_id not in ENVIRONMENTS:
-        raise ValueError(f"unknown environment {name!r}; expected one of {sorted(ENVIRONMENTS)} "
-                         f"or {sorted(ENV_ALIASES)}")
-    return env_id
+    """A registered hjgym id, or one of the short names in `hjgym.envs.ENV_ALIASES`."""
+    return _resolve(name, hjgym_only=True)
 
 
 @dataclass

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import importlib
 
-__all__ = ["ENVIRONMENTS", "BlimpEnv", "BlimpVectorEnv", "BlimpWallsEnv", "BlimpWallsVectorEnv", "DubinsClutterEnv",
-           "DubinsClutterPhysicsEnv", "DubinsClutterPhysicsVectorEnv", "DubinsClutterVectorEnv", "RocketLandingEnv",
-           "RocketLandingVectorEnv", "register_envs"]
+__all__ = ["ENVIRONMENTS", "ENV_ALIASES", "BlimpEnv", "BlimpVectorEnv", "BlimpWallsEnv", "BlimpWallsVectorEnv",
+           "DubinsClutterEnv", "DubinsClutterPhysicsEnv", "DubinsClutterPhysicsVectorEnv", "DubinsClutterVectorEnv",
+           "RocketLandingEnv", "RocketLandingVectorEnv", "register_envs", "resolve_env_id"]
 
 #: id -> (module, single-environment class, vector-environment class)
 ENVIRONMENTS = {
@@ -24,7 +24,26 @@ ENVIRONMENTS = {
     "hjgym/RocketLanding-v0": ("hjgym.envs.rocket", "RocketLandingEnv", "RocketLandingVectorEnv"),
 }
 
+#: the short names the CLI, the boards and training accept for the ids (one per problem of hjgym.problems)
+ENV_ALIASES = {
+    "dubins": "hjgym/DubinsClutter-v0",
+    "dubins_physics": "hjgym/DubinsClutterPhysics-v0",
+    "blimp": "hjgym/Blimp-v0",
+    "blimp_walls": "hjgym/BlimpWalls-v0",
+    "rocket": "hjgym/RocketLanding-v0",
+}
+
 _CLASSES = {name: module for module, *names in ENVIRONMENTS.values() for name in names}
+
+
+def resolve_env_id(name: str, *, hjgym_only: bool = False) -> str:
+    """The id of a short name in `ENV_ALIASES`, else ``name`` itself (any registered Gymnasium id);
+    with ``hjgym_only``, a ValueError unless the result is one of hjgym's `ENVIRONMENTS`."""
+    env_id = ENV_ALIASES.get(name, name)
+    if hjgym_only and env_id not in ENVIRONMENTS:
+        raise ValueError(f"unknown environment {name!r}; expected one of {sorted(ENVIRONMENTS)} "
+                         f"or {sorted(ENV_ALIASES)}")
+    return env_id
 
 
 def register_envs() -> None:

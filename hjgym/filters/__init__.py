@@ -29,6 +29,7 @@ __all__ = [
     "ReachabilityController",
     "SmoothBlending",
     "SmoothLeastRestrictive",
+    "filter_key",
     "make_filter",
     "project_ball",
     "project_box",
@@ -45,8 +46,15 @@ FILTERS = {
     "smooth_blending": (SmoothBlending, ("gamma", "epsilon", "step", "level")),
     "cbf": (ControlBarrierFunction, ("gain", "order")),
 }
+#: other names of the filters (matched without case: "LR", "SB" and "pi*" as the paper writes them)
 ALIASES = {"lr": "least_restrictive", "slr": "smooth_least_restrictive", "sb": "smooth_blending",
-           "pi_star": "reach", "default": "reach"}
+           "pi*": "reach", "pi_star": "reach", "default": "reach"}
+
+
+def filter_key(name: str) -> str | None:
+    """The `FILTERS` key of a filter name or alias (any case), else None."""
+    key = ALIASES.get(name.lower(), name.lower()) if isinstance(name, str) else None
+    return key if key in FILTERS else None
 
 
 def make_filter(name: str, dynamics, value_function=None, *, mode: str = "safety", target=None, **params) -> Filter:
@@ -57,8 +65,8 @@ def make_filter(name: str, dynamics, value_function=None, *, mode: str = "safety
     ``None`` values are dropped, so callers may pass every knob and let each filter pick its own.
     ``step`` (seconds) makes a value filter sampled-data: see `hjgym.filters.filters._ValueFilter`.
     """
-    key = ALIASES.get(name, name)
-    if key not in FILTERS:
+    key = filter_key(name)
+    if key is None:
         raise ValueError(f"unknown filter {name!r}; expected one of {sorted(FILTERS)} (aliases {sorted(ALIASES)})")
     cls, accepted = FILTERS[key]
     params = {k: v for k, v in params.items() if v is not None}

@@ -10,9 +10,6 @@ from hjgym._options import MergeOptions
 
 __all__ = ["add_metrics_parsers"]
 
-_BOARD_ENVS = {"dubins": "hjgym/DubinsClutter-v0", "dubins_physics": "hjgym/DubinsClutterPhysics-v0",
-               "blimp": "hjgym/Blimp-v0", "blimp_walls": "hjgym/BlimpWalls-v0",
-               "rocket": "hjgym/RocketLanding-v0"}
 
 
 def _grid(text: str) -> tuple[int, ...]:
@@ -31,6 +28,7 @@ def _fail(command: str, exc: Exception) -> int:
 
 
 def _cmd_evaluate(args) -> int:
+    from hjgym.envs import resolve_env_id
     from hjgym.metrics.harness import Blocked, sweep
     from hjgym.metrics.rows import EvalConfig, ResultStore
     from hjgym.metrics.specs import SpecError
@@ -48,7 +46,7 @@ def _cmd_evaluate(args) -> int:
         if args.start_states:
             with open(args.start_states) as fh:
                 starts = json.load(fh)
-        config = EvalConfig.make(_BOARD_ENVS.get(args.env, args.env), args.nominal, args.filter,
+        config = EvalConfig.make(resolve_env_id(args.env), args.nominal, args.filter,
                                  filter_params=params, nominal_kwargs=dict(args.nominal_arg),
                                  episodes=None if starts is not None and args.episodes is None else args.episodes,
                                  start_states=starts, seed=args.seed, env_kwargs=env_kwargs,

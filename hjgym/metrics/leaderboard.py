@@ -34,26 +34,21 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from hjgym.envs import resolve_env_id
 from hjgym.metrics.harness import sweep
 from hjgym.metrics.rows import FORMATS, EvalConfig, ResultStore, software_version
 from hjgym.metrics.specs import SpecError
 from hjgym.metrics.tables import markdown_table, summarize
 
-__all__ = ["ENV_ALIASES", "FIGURES", "Board", "Entry", "Group", "board_names", "is_board_manifest", "load_manifest",
+__all__ = ["FIGURES", "Board", "Entry", "Group", "board_names", "is_board_manifest", "load_manifest",
            "manifest_path", "run_board", "write_index"]
 
-ENV_ALIASES = {"dubins": "hjgym/DubinsClutter-v0", "dubins_physics": "hjgym/DubinsClutterPhysics-v0",
-               "blimp": "hjgym/Blimp-v0", "blimp_walls": "hjgym/BlimpWalls-v0",
-               "rocket": "hjgym/RocketLanding-v0"}
 FIGURES = ("trajectories", "controls", "metrics", "gamma_sweep", "timestep")
 _ENTRY_KEYS = {"label", "filter", "params", "nominal", "nominal_kwargs", "env_kwargs", "episodes", "seed", "blocked",
                "max_steps", "note"}
 _GROUP_KEYS = {"name", "title", "description", "env_id", "env_kwargs", "nominal", "nominal_kwargs", "episodes",
                "seed", "figures", "entries", "baseline", "control_names"}
 
-
-def resolve_env_id(name: str) -> str:
-    return ENV_ALIASES.get(name, name)
 
 
 @dataclass(frozen=True)

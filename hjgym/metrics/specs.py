@@ -2,8 +2,9 @@
 import paths (``package.module:attr``), so anyone's controller or filter can enter a board.
 
 Specs are small frozen dataclasses of plain values: they pickle to worker processes, serialise
-to JSON and are fingerprinted into the row keys. Nothing is imported until `NominalSpec.build`
-or `FilterSpec.build` runs (in the worker).
+to JSON and are fingerprinted into the row keys. No import path is imported until
+`NominalSpec.build` or `FilterSpec.build` runs (in the worker); the filter names come from
+`hjgym.filters`, the one table of them.
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
+from hjgym.filters import ALIASES, FILTERS
+
 __all__ = ["FilterSpec", "NominalSpec", "SpecError", "load_object"]
 
 _IMPORT_PATH = re.compile(r"^[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*:[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*$")
@@ -24,17 +27,10 @@ _IMPORT_PATH = re.compile(r"^[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*:[A-Za-z_][\w]*(\.
 #: nominal names the harness knows without hjgym.baselines
 BUILTIN_NOMINALS = ("zero",)
 
-#: the filter names of hjgym.filters.make_filter, their parameters, and the names people write
-FILTER_PARAMS = {
-    "none": (),
-    "reach": ("step",),
-    "least_restrictive": ("epsilon", "step", "level"),
-    "smooth_least_restrictive": ("epsilon", "equality", "step", "level"),
-    "smooth_blending": ("gamma", "epsilon", "step", "level"),
-    "cbf": ("gain", "order"),
-}
-FILTER_ALIASES = {"lr": "least_restrictive", "slr": "smooth_least_restrictive", "sb": "smooth_blending",
-                  "pi*": "reach", "pi_star": "reach", "default": "reach", "mpc": "none", "nominal": "none"}
+#: the filter names of hjgym.filters.make_filter and their parameters (hjgym.filters.FILTERS), and the
+#: names people write: the filters' own aliases, and two of the harness for the unfiltered nominal
+FILTER_PARAMS = {name: params for name, (_, params) in FILTERS.items()}
+FILTER_ALIASES = {**ALIASES, "mpc": "none", "nominal": "none"}
 SHORT_NAMES = {"none": "none", "reach": "pi*", "least_restrictive": "LR", "smooth_least_restrictive": "SLR",
                "smooth_blending": "SB", "cbf": "CBF"}
 _PARAM_SYMBOLS = {"epsilon": "eps", "gamma": "gamma", "gain": "gain", "order": "order", "equality": "eq"}

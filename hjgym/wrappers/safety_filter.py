@@ -12,7 +12,7 @@ import jax
 import numpy as np
 
 from hjgym._jit import shared_jit
-from hjgym.filters import ALIASES, BRANCHES, FILTERS, Filter, make_filter
+from hjgym.filters import BRANCHES, FILTERS, Filter, filter_key, make_filter
 from hjgym.filters.level import cached_safe_level, supports_level
 from hjgym.wrappers.protocol import resolve_source
 
@@ -78,7 +78,7 @@ def _resolve_step(step, env):
 
 def _takes(spec, parameter: str) -> bool:
     """Whether the filter named ``spec`` has ``parameter`` (an unknown name: make_filter says so)."""
-    return isinstance(spec, str) and parameter in FILTERS.get(ALIASES.get(spec, spec), (None, ()))[1]
+    return isinstance(spec, str) and parameter in FILTERS.get(filter_key(spec), (None, ()))[1]
 
 
 def _progress_bar(description: str):
@@ -227,7 +227,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.report_time = report_time
         if not isinstance(env.action_space, gym.spaces.Box):
             raise ValueError(f"SafetyFilterWrapper needs a Box action space; got {env.action_space}")
-        needs_vf = not (isinstance(filter, Filter) or filter in ("cbf", "none"))
+        needs_vf = not (isinstance(filter, Filter) or filter_key(filter) in ("cbf", "none"))
         self.source = resolve_source(env, dynamics=dynamics, value_function=value_function, mode=mode,
                                      state_fn=state_fn, time_fn=time_fn, target=target,
                                      need_value_function=needs_vf)
@@ -294,7 +294,7 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstr
         if not isinstance(space, gym.spaces.Box):
             raise ValueError(f"VectorSafetyFilterWrapper needs a Box action space; got {space}")
         probe = _VectorProbe(env)
-        needs_vf = not (isinstance(filter, Filter) or filter in ("cbf", "none"))
+        needs_vf = not (isinstance(filter, Filter) or filter_key(filter) in ("cbf", "none"))
         self.source = resolve_source(probe, dynamics=dynamics, value_function=value_function, mode=mode,
                                      state_fn=lambda e: None, time_fn=lambda e: 0.0, target=target,
                                      need_value_function=needs_vf)
