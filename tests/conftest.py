@@ -67,8 +67,12 @@ def pytest_unconfigure(config):
 
 @pytest.fixture(scope="session")
 def envs_cache(tmp_path_factory):
-    """The value-function cache folder of the environment tests (a session temporary folder)."""
-    return tmp_path_factory.mktemp("hjgym-envs-cache")
+    """The value-function cache folder of the tests (a session temporary folder, shared by the
+    pytest-xdist workers of a run: what one worker solved, the others load)."""
+    base = tmp_path_factory.getbasetemp()
+    folder = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "hjgym-envs-cache"
+    folder.mkdir(exist_ok=True)
+    return folder
 
 
 @pytest.fixture(scope="session")
@@ -106,3 +110,19 @@ def blimp_walls_vf(envs_cache):
     """The walled blimp's (hjgym/BlimpWalls-v0) value function on the same small grid, clamped."""
     return hjgym.value_function("blimp_walls", grid_shape=SMALL_BLIMP_GRID, progress=False, directory=envs_cache,
                                 out_of_domain="clamp")
+
+
+_SKIPPED: list[str] = []
+
+
+def pytest_runtest_logreport(report):
+    if report.skipped:
+        _SKIPPED.append(report.nodeid)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """With ``HJGYM_TESTS_FORBID_SKIPS=1`` (.ci/run sets it), a skipped test fails the run: CI
+    installs every test dependency, so a skip there means a dependency or a device went missing."""
+    if _SKIPPED and os.environ.get("HJGYM_TESTS_FORBID_SKIPS") == "1" and not hasattr(session.config, "workerinput"):
+        print(f"\n{len(_SKIPPED)} tests skipped, which HJGYM_TESTS_FORBID_SKIPS=1 forbids: {_SKIPPED}")
+        session.exitstatus = 1

@@ -178,6 +178,7 @@ def _primitives(jaxpr) -> list[str]:
     return names
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["blimp", "dubins", "rocket"])
 def test_mppi_with_polynomial_trig_gives_the_same_plan(case):
     import jax
@@ -219,6 +220,7 @@ def test_mppi_update_is_pure_and_improves_on_its_warm_start():
     assert bool(jnp.all(dyn.control_set.contains(new)))
 
 
+@pytest.mark.slow
 def test_mppi_is_deterministic_under_a_seed_and_batches():
     env = gym.make("hjgym/Blimp-v0")
     runs = []

@@ -11,20 +11,11 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
-import hjgym  # noqa: E402
 from hjgym.baselines import SB3Controller, load_agent, make_controller  # noqa: E402
 from hjgym.baselines.training import SafetyRecorder, TrainConfig, make_training_env, train  # noqa: E402
 from hjgym.cli import main  # noqa: E402
 
 SMALL_PPO = {"n_steps": 128, "batch_size": 64, "n_epochs": 2}
-
-
-@pytest.fixture(scope="module")
-def dubins_vf(envs_cache):
-    """The Dubins value function on a 41 x 101 x 61 grid, solved into the test session's temporary
-    cache folder (conftest's ``envs_cache``), never the user's."""
-    return hjgym.value_function("dubins", grid_shape=(41, 101, 61), progress=False, directory=envs_cache,
-                                out_of_domain="clamp")
 
 
 def test_config_validates():
@@ -37,17 +28,18 @@ def test_config_validates():
     assert TrainConfig("blimp", filter="sb").filter == "smooth_blending"
 
 
-def test_training_env_scales_observations_and_reports_the_filter(dubins_vf):
+@pytest.mark.slow
+def test_training_env_scales_observations_and_reports_the_filter(dubins_vf_medium):
     config = TrainConfig("dubins", filter="least_restrictive", epsilon=0.05)
-    env = make_training_env(config, dubins_vf)
+    env = make_training_env(config, dubins_vf_medium)
     obs, _ = env.reset(seed=0)
     assert env.observation_space.contains(obs) and np.all(np.abs(obs) <= 1.0)
     _, _, _, _, info = env.step(env.action_space.sample())
     assert {"cost", "safety_filter"} <= set(info) and "intervened" in info["safety_filter"]
-    unfiltered = make_training_env(config, dubins_vf, filter="none")  # evaluation: the filter's params dropped
+    unfiltered = make_training_env(config, dubins_vf_medium, filter="none")  # evaluation: the filter's params dropped
     assert unfiltered.env.filter.__class__.__name__ == "NoFilter"
     with pytest.raises(ValueError, match="takes parameters"):
-        make_training_env(TrainConfig("dubins", filter="least_restrictive", gamma=2.0), dubins_vf)
+        make_training_env(TrainConfig("dubins", filter="least_restrictive", gamma=2.0), dubins_vf_medium)
 
 
 def test_recorder_counts_violations_and_interventions():
@@ -70,10 +62,11 @@ def test_recorder_counts_violations_and_interventions():
     assert second["cum_violations"] == 1.0 and second["timesteps"] == 4
 
 
-def test_short_ppo_run_under_smooth_blending_has_no_violations(tmp_path, dubins_vf):
+@pytest.mark.slow
+def test_short_ppo_run_under_smooth_blending_has_no_violations(tmp_path, dubins_vf_medium):
     config = TrainConfig("dubins", algo="ppo", filter="smooth_blending", gamma=2.0, epsilon=0.05, steps=1024,
                          n_envs=2, algo_kwargs=SMALL_PPO, eval_episodes=1, value_grid=(41, 101, 61))
-    result = train(config, tmp_path / "agent", progress=False, value_function=dubins_vf)
+    result = train(config, tmp_path / "agent", progress=False, value_function=dubins_vf_medium)
     s = result.summary
     assert s["training"]["timesteps"] >= 1024
     assert s["training"]["violations"] == 0.0
@@ -87,7 +80,7 @@ def test_short_ppo_run_under_smooth_blending_has_no_violations(tmp_path, dubins_
 
     agent = load_agent(tmp_path / "agent")
     assert isinstance(agent, SB3Controller)
-    env = make_training_env(config, dubins_vf).env
+    env = make_training_env(config, dubins_vf_medium).env
     obs, _ = env.reset(seed=0)
     action = agent(obs)  # raw observations in: the controller scales them as in training
     assert env.action_space.contains(action)
@@ -109,6 +102,7 @@ def test_cli_train(tmp_path, capsys):
     assert main(["train", "rocket", "--filter", "bogus", "--quiet"]) == 2
 
 
+@pytest.mark.slow
 def test_sac_trains_and_the_rocket_filter_uses_the_shipped_value_function(tmp_path):
     config = TrainConfig("rocket", algo="sac", steps=200, n_envs=1, eval_episodes=0, env_kwargs={"action_repeat": 20},
                          algo_kwargs={"learning_starts": 100, "batch_size": 32})

@@ -24,6 +24,7 @@ def cache(tmp_path_factory, monkeypatch):
     return folder
 
 
+@pytest.mark.slow
 def test_demo_quick_end_to_end(cache, tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--quick", "--out", str(out), "--quiet"]) == 0

@@ -62,6 +62,7 @@ def test_checkers_on_the_bare_environment(env_id):
     assert env.unwrapped.core.cached_value_function is None, "a checker must not trigger a value-function solve"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env_id", IDS)
 def test_checkers_under_the_filter_wrapper(env_id, dubins_vf, blimp_vf, blimp_walls_vf):
     from stable_baselines3.common.env_checker import check_env as sb3_check_env

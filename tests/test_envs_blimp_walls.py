@@ -81,6 +81,7 @@ def test_checkers_on_the_bare_environment():
     assert env.unwrapped.core.cached_value_function is None, "a checker must not trigger a value-function solve"
 
 
+@pytest.mark.slow
 def test_checkers_under_the_filter_wrapper(walls_vf):
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
@@ -90,6 +91,7 @@ def test_checkers_under_the_filter_wrapper(walls_vf):
                                                level=0))
 
 
+@pytest.mark.slow
 def test_default_filter_refuses_a_grid_without_a_safe_level(walls_vf):
     """On this coarse grid (0.55 m cells) no level up to half the largest V keeps the fallback safe
     from the band's states: the wrapper's default says so, and how to choose, instead of filtering

@@ -130,6 +130,7 @@ def test_both_shells_read_the_filter_protocol_from_one_core_shell():
             make(render_mode="bogus")
 
 
+@pytest.mark.slow
 def test_vector_filter_wrapper_on_the_native_env(dubins_vf):
     n = 4
     native = gym.make_vec("hjgym/DubinsClutter-v0", num_envs=n, vectorization_mode="vector_entry_point",
@@ -151,6 +152,7 @@ def test_vector_filter_wrapper_on_the_native_env(dubins_vf):
         np.testing.assert_allclose(native.unwrapped.states[i], single.unwrapped.state, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_stable_baselines3_trains_under_the_filter(dubins_vf):
     from stable_baselines3 import PPO
 

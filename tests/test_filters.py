@@ -142,6 +142,7 @@ def test_filtered_actions_within_bounds_and_finite(dubins, name, params):
     assert np.all(np.abs(u) <= 0.75 + 1e-6)
 
 
+@pytest.mark.slow
 def test_smooth_blending_tends_to_smooth_lr_as_gamma_grows(dubins):
     problem, vf = dubins
     rng = np.random.default_rng(2)
@@ -167,6 +168,7 @@ def converged_disk():
     return dyn, vf.with_options(out_of_domain="clamp")
 
 
+@pytest.mark.slow
 def test_smooth_blending_gamma_zero_keeps_value_nondecreasing(converged_disk):
     dyn, vf = converged_disk
     assert vf.metadata["stats"]["converged_at"] is not None
@@ -200,6 +202,7 @@ def test_smooth_blending_gamma_zero_keeps_value_nondecreasing(converged_disk):
 
 
 # ---- closed loop: safety -----------------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize("nominal_kind", ["random", "obstacle_seeking"])
 def test_closed_loop_filters_never_enter_obstacles(dubins, nominal_kind):
     """200 safe starts, 10 s at a 0.025 s zero-order hold. The sampled-data filters (step = the
@@ -330,6 +333,7 @@ def test_negative_margin_is_legal_for_liveness(dubins):
         make_filter("cbf", problem.dynamics, target=problem.target, gain=float("inf"))
 
 
+@pytest.mark.slow
 def test_margin_matters_at_the_boundary(converged_disk):
     """Section VII-A on one disk: with epsilon = 0, SLR switches too late and enters the obstacle
     (the paper's simulations), while SB's approach to the boundary only grazes it, within the
@@ -368,6 +372,7 @@ def reach_problem():
     return dyn, target, vf
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sampled", [False, True])
 def test_closed_loop_liveness_reaches_target(reach_problem, sampled):
     """Liveness on a time-varying V: every filter reaches the target from 200 starts inside the
@@ -416,11 +421,13 @@ def test_make_filter_rejects_unknown_names_and_parameters(dubins):
 
 def test_one_table_of_filter_names_for_make_filter_the_wrapper_and_the_harness(dubins):
     """The paper's names ("LR", "SB", "pi*") in any case mean the same filter everywhere."""
-    from hjgym.filters import ALIASES, FILTERS, ReachabilityController, SmoothBlending, filter_key
-    from hjgym.metrics.specs import FILTER_ALIASES, FILTER_PARAMS, FilterSpec
+    from hjgym.filters import ALIASES, FILTER_PARAMS, FILTERS, ReachabilityController, SmoothBlending, filter_key
+    from hjgym.metrics.specs import FILTER_ALIASES, FilterSpec
 
     problem, vf = dubins
     assert FILTER_PARAMS == {name: params for name, (_, params) in FILTERS.items()}
+    assert all(isinstance(make_filter(name, problem.dynamics, vf, target=problem.target), FILTERS[name][0])
+               for name in FILTER_PARAMS)
     assert FILTER_ALIASES.items() >= ALIASES.items()
     assert isinstance(make_filter("SB", problem.dynamics, vf, gamma=2.0), SmoothBlending)
     assert isinstance(make_filter("pi*", problem.dynamics, vf), ReachabilityController)
@@ -430,6 +437,7 @@ def test_one_table_of_filter_names_for_make_filter_the_wrapper_and_the_harness(d
 
 
 # ---- the CBF baseline --------------------------------------------------------------------------
+@pytest.mark.slow
 def test_cbf_baseline_on_one_disk_and_its_singularity():
     """The order-2 CBF on l (Dubins car, one disk, nominal: drive straight) steers around the disk
     from every start off the disk's axis at gain 1, and goes through it head on, where the turn
@@ -465,6 +473,7 @@ def test_cbf_rejects_a_target_with_a_non_finite_gradient():
     assert np.all(np.isfinite(np.asarray(u)))
 
 
+@pytest.mark.slow
 def test_sampled_data_least_restrictive_switches_one_step_early(dubins):
     """With a step, LR keeps the nominal action exactly where V > epsilon and the nominal held
     step ends at V > epsilon, and applies the sampled-data pi* everywhere else."""

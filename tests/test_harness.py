@@ -63,8 +63,8 @@ not_a_controller = 3
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("harness-cache")
+def cache(envs_cache):
+    folder = envs_cache  # the tests' one cache folder (conftest.py)
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("HJGYM_CACHE_DIR", str(folder))  # inherited by spawned workers
         hjgym.value_function("dubins", grid_shape=SMALL["value_grid"], progress=False)
@@ -153,11 +153,13 @@ def in_process(cache):
     return _results(sweep(_configs()[1:], chunk_size=2).rows)
 
 
+@pytest.mark.slow
 def test_process_pool_gives_the_same_rows(cache, in_process):
     pooled = sweep(_configs()[1:], chunk_size=2, workers=2)
     assert _results(pooled.rows) == in_process
 
 
+@pytest.mark.slow
 def test_ray_backend_gives_the_same_rows(cache, in_process):
     ray = pytest.importorskip("ray")
     try:

@@ -317,6 +317,7 @@ def test_cache_dir_follows_the_environment(tmp_path, monkeypatch):
     assert "hjgym" in str(problems.cache_dir())
 
 
+@pytest.mark.slow
 def test_named_dubins_problem_on_a_small_grid(tmp_path, monkeypatch):
     vf = problems.value_function("dubins", grid_shape=(21, 51, 16), directory=tmp_path, progress=False)
     assert vf.grid.shape == (21, 51, 16)

@@ -50,6 +50,7 @@ def test_exact_wall_value_function_needs_almost_no_level(wall):
     assert found.failing_at_zero > 0  # at c = 0 the band reaches below V = 0: those rollouts start unsafe
 
 
+@pytest.mark.slow
 def test_optimistic_value_function_gets_the_turning_radius_as_level(wall):
     """V = l says a car 0.2 m from the wall heading straight at it is safe; it is not (it needs
     R = 0.4 m to turn). The level must cover that: about R, from the rollouts' geometry alone."""
@@ -79,6 +80,7 @@ def test_one_step_certificate_needs_v_to_rise(wind, certified):
         assert found.level is not None and found.level <= found.band_below - 0.1 + 0.03
 
 
+@pytest.mark.slow
 def test_level_is_cached_and_damage_is_recomputed(wall, tmp_path, monkeypatch):
     grid, target, exact, _ = wall
     settings = LevelSettings(horizon=0.5, max_level=0.3, resolution=0.02)

@@ -33,6 +33,7 @@ def test_sincos_matches_numpy():
     np.testing.assert_allclose(c, np.cos(x.astype(np.float64)), atol=3e-7)
 
 
+@pytest.mark.slow
 def test_fused_pass_matches_autodiff():
     net = SineNetwork.init(jax.random.PRNGKey(0), 5, 24, 3)
     z = jax.random.uniform(jax.random.PRNGKey(1), (64, 5), minval=-1, maxval=1)
@@ -50,6 +51,7 @@ def test_fused_pass_matches_autodiff():
         np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-5 * float(jnp.max(jnp.abs(b))))
 
 
+@pytest.mark.slow
 def test_bfloat16_backward_is_close_to_float32():
     """The bfloat16 backward's gradient against autodiff in float32: the width x width products'
     operands rounded to 8 bits, so about 0.3% per leaf, the direction nearly exact; the input
@@ -142,6 +144,7 @@ def test_residual_is_the_variational_inequality(dubins_vf):
     np.testing.assert_allclose(r, jnp.minimum(dv_dt + ham, jax.vmap(problem.target)(x) - v), atol=1e-5)
 
 
+@pytest.mark.slow
 def test_chunked_loss_equals_one_pass(dubins_vf):
     problem, vf = dubins_vf
     cfg = TINY.replace(batch_size=512)
@@ -187,6 +190,7 @@ def test_fingerprint_ignores_speed_settings_only():
         TrainConfig(form="nope")
 
 
+@pytest.mark.slow
 def test_training_resumes_exactly(tmp_path):
     p = dubins_disk()
     straight = train(p, TINY, progress=False)
@@ -387,6 +391,7 @@ def test_auto_value_scale_is_rounded():
     assert s == float(f"{s:.3g}") and 50 < s < 200
 
 
+@pytest.mark.slow
 def test_train_value_cli_passes_speed_and_precision_settings(tmp_path):
     """`hjgym train-value` with --chunk/--streams/--backward-precision: the run uses them, the
     precision is part of the fingerprint, the speed settings are not, and the saved file loads."""
@@ -445,6 +450,7 @@ print(json.dumps(out))
 """
 
 
+@pytest.mark.slow
 def test_batch_split_across_two_cpu_devices(tmp_path):
     """Data-parallel training in a process with two CPU devices: each device's share gives the
     same loss and gradient as one device (float summation order aside), the defaults split a

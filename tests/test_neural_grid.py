@@ -31,6 +31,7 @@ def _trained(problem, width, batch, steps, lr):
     return train(problem, config, progress=False).value_function
 
 
+@pytest.mark.slow
 def test_neural_brt_matches_the_grid(reference):
     problem, gvf = reference
     vf = _trained(problem, 48, 2048, 1500, 5e-4)

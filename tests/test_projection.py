@@ -306,6 +306,7 @@ def box_batches(draw):
     return problems
 
 
+@pytest.mark.slow
 @settings(max_examples=60, deadline=None)
 @given(box_batches())
 def test_box_under_vmap(problems):

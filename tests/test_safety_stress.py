@@ -34,6 +34,7 @@ def test_the_stress_run_catches_the_continuous_filter(dubins_vf_medium):
     assert r.violating > 0 and r.min_signed_distance < 0, r
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("nominal", ["greedy", "seek", "random"])
 @pytest.mark.parametrize("name,params", [("least_restrictive", {}), ("smooth_blending", {"gamma": 4.0})],
                          ids=["lr", "sb4"])
@@ -44,12 +45,14 @@ def test_default_filters_keep_the_blimp_out_in_adversarial_wind(blimp_vf, name, 
     assert r.violating == 0 and r.min_signed_distance > 0, r
 
 
+@pytest.mark.slow
 def test_the_blimp_stress_run_catches_the_continuous_filter(blimp_vf):
     venv = BlimpVectorEnv(num_envs=EPISODES, value_function=blimp_vf, disturbance="adversarial")
     r = stress_cell(venv, "least_restrictive", "seek", EPISODES, step=None, level=0)
     assert r.violating > 0 and r.min_signed_distance < 0, r
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name,params,nominal", [("least_restrictive", {}, "greedy"),
                                                   ("smooth_blending", {"gamma": 4.0}, "seek")], ids=["lr", "sb4"])
 def test_default_filters_keep_the_physics_twin_out(dubins_physics_vf_medium, name, params, nominal):
@@ -62,6 +65,7 @@ def test_default_filters_keep_the_physics_twin_out(dubins_physics_vf_medium, nam
     assert r.intervention_rate > 0.05
 
 
+@pytest.mark.slow
 def test_a_value_function_of_other_dynamics_gets_a_warning(dubins_vf_medium, dubins_physics_vf_medium):
     """The kinematic car's value function on the physics twin: its safe level is checked for a model
     without the body's velocity error, and the wrapper says so; the matching one gets no warning."""

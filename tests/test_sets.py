@@ -85,6 +85,7 @@ def test_ball_support_argmax_vs_samples(ball_rng):
     np.testing.assert_allclose(np.asarray(ball.max_magnitudes()), abs(center) + r, rtol=1e-6)
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(st.one_of(boxes(), balls()))
 def test_project_is_the_nearest_point(set_rng):

@@ -83,6 +83,7 @@ def test_info_reports_what_the_filter_did(problem_vf):
     assert sf["solve_time_s"] > 0 and "signed_distance" in info
 
 
+@pytest.mark.slow
 def test_filter_intervenes_near_an_obstacle_through_a_wrapper_stack(problem_vf):
     problem, vf = problem_vf
     inner = gym.wrappers.TimeLimit(DubinsTestEnv(problem, vf), max_episode_steps=50)
@@ -202,6 +203,7 @@ def test_filtered_episode_stays_safe_where_the_nominal_collides(problem_vf):
     assert not run(SafetyFilterWrapper(DubinsTestEnv(problem, vf), "smooth_blending", gamma=2.0, epsilon=0.05))
 
 
+@pytest.mark.slow
 def test_sampled_data_step_from_the_environment(problem_vf):
     """step="env" builds the sampled-data filter at the environment's control step (single and
     vector); a bad step, or "env" on an environment without ``dt``, is a clear error."""
@@ -231,6 +233,7 @@ def test_sampled_data_step_from_the_environment(problem_vf):
     np.testing.assert_allclose(info["safety_filter"]["action"], np.asarray(u), atol=1e-7)
 
 
+@pytest.mark.slow
 def test_wrappers_share_one_compilation_and_keep_their_own_parameters(problem_vf):
     """Wrappers whose filters differ only in arrays (gamma) share the jitted decision; each still
     decides with its own gamma, and a different static part (the step) gets its own function."""
@@ -287,6 +290,7 @@ def test_defaults_are_sampled_data_at_the_safe_level(problem_vf, tmp_path, monke
         SafetyFilterWrapper(DubinsTestEnv(problem, vf), "lr", level=-0.1)
 
 
+@pytest.mark.slow
 def test_sampled_data_filter_on_the_rocket_network():
     """The sampled-data filter through the wrapper on a neural value function (the shipped rocket
     network, whose domain bounds are arrays of the jitted pytree): it runs and agrees with the

@@ -81,14 +81,16 @@ class TrainConfig:
     threads: int = 1
 
     def __post_init__(self):
-        from hjgym.filters import ALIASES, FILTERS
+        from hjgym.filters import ALIASES, FILTER_PARAMS, filter_key
 
         self.env_id = resolve_env_id(self.env_id)
         if self.algo not in ALGORITHMS:
             raise ValueError(f"unknown algorithm {self.algo!r}; expected one of {ALGORITHMS}")
-        self.filter = ALIASES.get(self.filter, self.filter)
-        if self.filter not in FILTERS:
-            raise ValueError(f"unknown filter {self.filter!r}; expected one of {sorted(FILTERS)}")
+        key = filter_key(self.filter)
+        if key is None:
+            raise ValueError(f"unknown filter {self.filter!r}; expected one of {sorted(FILTER_PARAMS)} "
+                             f"(aliases {sorted(ALIASES)})")
+        self.filter = key
         for name in ("steps", "n_envs", "threads"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")

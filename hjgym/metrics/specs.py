@@ -18,7 +18,7 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
-from hjgym.filters import ALIASES, FILTERS
+from hjgym.filters import ALIASES, FILTER_PARAMS
 
 __all__ = ["FilterSpec", "NominalSpec", "SpecError", "load_object"]
 
@@ -27,9 +27,8 @@ _IMPORT_PATH = re.compile(r"^[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*:[A-Za-z_][\w]*(\.
 #: nominal names the harness knows without hjgym.baselines
 BUILTIN_NOMINALS = ("zero",)
 
-#: the filter names of hjgym.filters.make_filter and their parameters (hjgym.filters.FILTERS), and the
-#: names people write: the filters' own aliases, and two of the harness for the unfiltered nominal
-FILTER_PARAMS = {name: params for name, (_, params) in FILTERS.items()}
+#: the names people write for the filters (hjgym.filters.FILTER_PARAMS): the filters' own aliases, and
+#: two of the harness for the unfiltered nominal
 FILTER_ALIASES = {**ALIASES, "mpc": "none", "nominal": "none"}
 SHORT_NAMES = {"none": "none", "reach": "pi*", "least_restrictive": "LR", "smooth_least_restrictive": "SLR",
                "smooth_blending": "SB", "cbf": "CBF"}

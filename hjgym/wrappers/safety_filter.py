@@ -12,7 +12,7 @@ import jax
 import numpy as np
 
 from hjgym._jit import shared_jit
-from hjgym.filters import BRANCHES, FILTERS, Filter, filter_key, make_filter
+from hjgym.filters import BRANCHES, FILTER_PARAMS, Filter, filter_key, make_filter
 from hjgym.filters.level import cached_safe_level, supports_level
 from hjgym.wrappers.protocol import resolve_source
 
@@ -78,7 +78,7 @@ def _resolve_step(step, env):
 
 def _takes(spec, parameter: str) -> bool:
     """Whether the filter named ``spec`` has ``parameter`` (an unknown name: make_filter says so)."""
-    return isinstance(spec, str) and parameter in FILTERS.get(filter_key(spec), (None, ()))[1]
+    return isinstance(spec, str) and parameter in FILTER_PARAMS.get(filter_key(spec), ())
 
 
 def _progress_bar(description: str):
