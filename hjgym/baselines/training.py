@@ -174,9 +174,9 @@ class SafetyRecorder(BaseCallback):
         self._ret, self._len = np.zeros(n), np.zeros(n, np.int64)
         self._cost, self._int = np.zeros(n), np.zeros(n, np.int64)
         if self.progress:
-            from tqdm.auto import tqdm
+            from hjgym._progress import progress_bar
 
-            self._bar = tqdm(total=self.total_steps, unit="step", desc="training", dynamic_ncols=True)
+            self._bar = progress_bar(total=self.total_steps, unit="step", desc="training", dynamic_ncols=True)
 
     def _on_step(self) -> bool:
         infos, rewards, dones = self.locals["infos"], self.locals["rewards"], self.locals["dones"]

@@ -232,9 +232,9 @@ def sweep(configs: Sequence[EvalConfig], *, store: ResultStore | str | os.PathLi
 
     bar = None
     if progress and tasks:
-        from tqdm.auto import tqdm
+        from hjgym._progress import progress_bar
 
-        bar = tqdm(total=sum(len(t.episodes) for t in tasks), desc="episodes", unit="ep")
+        bar = progress_bar(total=sum(len(t.episodes) for t in tasks), desc="episodes", unit="ep")
     fresh: dict[str, Row] = {}
     executor = executor or make_executor(backend, workers=workers, address=address)
     try:

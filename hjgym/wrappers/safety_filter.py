@@ -88,9 +88,9 @@ def _progress_bar(description: str):
     def update(done, total):
         nonlocal bar
         if bar is None:
-            from tqdm.auto import tqdm
+            from hjgym._progress import progress_bar
 
-            bar = tqdm(total=total, initial=done, desc=description, unit="state", leave=False, mininterval=1.0)
+            bar = progress_bar(total=total, initial=done, desc=description, unit="state", leave=False, mininterval=1.0)
         else:
             bar.update(done - bar.n)
 

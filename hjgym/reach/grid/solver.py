@@ -274,9 +274,9 @@ def solve(
     reference = w  # V at the previous convergence check
     bar = None
     if progress:
-        from tqdm.auto import tqdm
+        from hjgym._progress import progress_bar
 
-        bar = tqdm(total=float(horizon), desc=description, unit="sim s",
+        bar = progress_bar(total=float(horizon), desc=description, unit="sim s",
                    bar_format="{l_bar}{bar}| {n:.3f}/{total:.3f} sim s [{elapsed}<{remaining}{postfix}]")
     try:
         for b in boundaries:
@@ -313,6 +313,10 @@ def solve(
                 snapshots[min(out_taus, key=lambda t: abs(t - tau))] = grid_view(w)
             if is_check and last_change < convergence.tol:
                 converged_at = tau
+                if bar is not None:  # end the bar here, at 100%: an early stop, not a crash
+                    bar.total = tau
+                    bar.set_postfix_str(f"converged, max|dV|={last_change:.2e}")
+                    bar.refresh()
                 break
     finally:
         if bar is not None:

@@ -218,9 +218,10 @@ def train(problem: NeuralProblem, config: TrainConfig | None = None, *, checkpoi
     runners: dict[int, object] = {}
     bar = None
     if progress:
-        from tqdm.auto import tqdm
+        from hjgym._progress import progress_bar
 
-        bar = tqdm(total=config.steps, initial=min(step, config.steps), desc=f"training {problem.name}", unit="step")
+        bar = progress_bar(total=config.steps, initial=min(step, config.steps), desc=f"training {problem.name}",
+                           unit="step")
     rows = [history]
     last_ckpt = step
     try:
