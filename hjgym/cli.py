@@ -29,7 +29,11 @@ def _cmd_solve(args) -> int:
             return 2
     problem = get_problem(args.problem)
     if args.grid is not None:
-        problem = problem.with_grid(args.grid)
+        try:
+            problem = problem.with_grid(args.grid)
+        except ValueError as exc:
+            print(f"hjgym solve: {exc}", file=sys.stderr)
+            return 2
     if args.accuracy is not None:
         problem = problem.with_accuracy(args.accuracy)
     print(f"{problem.name}: {type(problem.dynamics).__name__}, grid {'x'.join(map(str, problem.grid.shape))} "

@@ -106,6 +106,9 @@ class ReachProblem:
     settings: SolverSettings = field(default_factory=SolverSettings)
 
     def with_grid(self, shape) -> ReachProblem:
+        if isinstance(shape, (str, bytes)) or not all(isinstance(s, (int, np.integer)) and s >= 3 for s in shape):
+            raise ValueError(f"{self.name}: a grid shape is {self.grid.ndim} integers >= 3, like "
+                             f"{tuple(self.grid.shape)}; got {shape!r}")
         shape = tuple(int(s) for s in shape)
         if len(shape) != self.grid.ndim:
             raise ValueError(f"{self.name}: grid shape {shape} must have {self.grid.ndim} entries")

@@ -90,12 +90,14 @@ def test_short_ppo_run_under_smooth_blending_has_no_violations(tmp_path, dubins_
 
 def test_cli_train(tmp_path, capsys):
     out = tmp_path / "blimp-ppo"
-    rc = main(["train", "blimp", "--algo", "ppo", "--steps", "256", "--seed", "3", "--n-envs", "2", "--quiet",
+    rc = main(["train", "blimp", "--algo", "ppo", "--steps", "300", "--seed", "3", "--n-envs", "2", "--quiet",
                "--eval-episodes", "1", "--algo-kwargs", json.dumps(SMALL_PPO), "--out", str(out)])
     assert rc == 0
     text = capsys.readouterr().out
     assert "violations" in text and "saved" in text
+    assert "rollouts of 256 steps (2 envs x n_steps), so it trains 512 steps" in text
     config = json.loads((out / "config.json").read_text())
+    assert config["training"]["timesteps"] == 512
     assert config["train"]["env_id"] == "hjgym/Blimp-v0" and config["train"]["seed"] == 3
     assert config["command"].startswith("hjgym train blimp") and "--seed 3" in config["command"]
     assert config["machine"]["cores"] >= 1 and "stable-baselines3" in config["versions"]

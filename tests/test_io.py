@@ -5,6 +5,7 @@ from __future__ import annotations
 import io as _io
 import json
 import math
+import os
 import warnings
 from dataclasses import replace
 
@@ -334,3 +335,20 @@ def test_named_dubins_problem_on_a_small_grid(tmp_path, monkeypatch):
 def test_unknown_problem_lists_names():
     with pytest.raises(ValueError, match=r"unknown problem 'car'.*blimp.*dubins"):
         problems.get_problem("car")
+
+
+def test_written_files_respect_the_umask(tmp_path):
+    """mkstemp makes 0600 files; what the library writes gets a new file's usual permissions."""
+    old = os.umask(0o027)
+    try:
+        io.atomic_write_bytes(tmp_path / "a.bin", b"x")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.bin").stat().st_mode & 0o777 == 0o640
+
+
+def test_a_grid_shape_that_is_not_integers_is_named():
+    with pytest.raises(ValueError, match=r"dubins: a grid shape is 3 integers >= 3.*got '41,101,61'"):
+        problems.get_problem("dubins").with_grid("41,101,61")
+    with pytest.raises(ValueError, match="must have 3 entries"):
+        problems.get_problem("dubins").with_grid((41, 101))

@@ -74,6 +74,14 @@ def _cmd_train(args) -> int:
     command = train_command(config, out)
     print(f"training {config.algo} on {config.env_id} under filter {config.filter!r} for {config.steps:,} steps "
           f"(seed {config.seed}, {config.n_envs} envs) -> {out}")
+    if config.algo == "ppo":  # PPO collects whole rollouts of n_steps per env
+        from hjgym.baselines.training import ALGO_DEFAULTS
+
+        rollout = int({**ALGO_DEFAULTS["ppo"], **(config.algo_kwargs or {})}["n_steps"]) * config.n_envs
+        total = -(-config.steps // rollout) * rollout
+        if total != config.steps:
+            print(f"note: PPO collects rollouts of {rollout:,} steps ({config.n_envs} envs x n_steps), so it "
+                  f"trains {total:,} steps")
     result = train(config, out, progress=not args.quiet, command=command)
     s = result.summary
     t = s["training"]
