@@ -19,7 +19,7 @@ def _grid_shape(text: str) -> tuple[int, ...]:
 
 def _cmd_solve(args) -> int:
     from hjgym._extras import MissingExtra, require
-    from hjgym.problems import brt_slice, cache_dir, get_problem, value_function
+    from hjgym.problems import brt_slice, cache_dir, cache_path, get_problem, value_function
 
     if args.plot:
         try:
@@ -40,8 +40,12 @@ def _cmd_solve(args) -> int:
           f"({problem.grid.size:,} nodes), {problem.settings.scheme} + {problem.settings.integrator}, "
           f"{problem.mode}, horizon up to {problem.horizon} s")
     started = time.perf_counter()
+    path = cache_path(problem, args.cache_dir)
+    before = path.stat().st_mtime_ns if path.exists() else None
     vf = value_function(problem, recompute=args.recompute, directory=args.cache_dir, progress=not args.quiet)
     elapsed = time.perf_counter() - started
+    loaded = before is not None and path.stat().st_mtime_ns == before  # else solved (or a damaged file replaced)
+    print(f"{'loaded from' if loaded else 'solved and cached in'} {path}")
     stats = vf.metadata.get("stats", {})
     solved = stats.get("wall_time_s")
     conv = stats.get("converged_at")

@@ -23,7 +23,7 @@ from hjgym.reach.grid.solver import Convergence, SolverSettings, evaluate_target
 from hjgym.sets import Ball, Complement, Offset, Rectangle, Sphere, TargetFunction, Union
 
 __all__ = ["BLIMP_LAYOUT", "BLIMP_WALL_MARGIN", "brt_slice", "DUBINS_LAYOUT", "DUBINS_PHYSICS_MISMATCH", "PROBLEMS",
-           "BlimpLayout", "DubinsLayout", "ReachProblem", "cache_dir", "get_problem", "value_function"]
+           "BlimpLayout", "DubinsLayout", "ReachProblem", "cache_dir", "cache_path", "get_problem", "value_function"]
 
 log = logging.getLogger(__name__)
 
@@ -214,6 +214,15 @@ def cache_dir() -> Path:
     return Path(platformdirs.user_cache_dir("hjgym"))
 
 
+def cache_path(problem: ReachProblem, directory: str | os.PathLike | None = None,
+               fingerprint: str | None = None) -> Path:
+    """Where `value_function` keeps ``problem``'s value function: ``<name>-<fingerprint[:16]>.npz``
+    in ``directory`` (default `cache_dir`)."""
+    fp = fingerprint or problem.fingerprint()
+    folder = Path(directory) if directory is not None else cache_dir()
+    return folder / f"{problem.name}-{fp[:16]}.npz"
+
+
 def value_function(name_or_problem: str | ReachProblem, *, grid_shape=None, accuracy: str | None = None,
                    recompute: bool = False, progress: bool = True, directory: str | os.PathLike | None = None,
                    **options):
@@ -234,8 +243,7 @@ def value_function(name_or_problem: str | ReachProblem, *, grid_shape=None, accu
     if accuracy is not None:
         problem = problem.with_accuracy(accuracy)
     fp = problem.fingerprint()
-    folder = Path(directory) if directory is not None else cache_dir()
-    path = folder / f"{problem.name}-{fp[:16]}.npz"
+    path = cache_path(problem, directory, fp)
     if path.exists() and not recompute:
         try:
             vf = io.load(path, expected_fingerprint=fp, **options)

@@ -352,3 +352,15 @@ def test_a_grid_shape_that_is_not_integers_is_named():
         problems.get_problem("dubins").with_grid("41,101,61")
     with pytest.raises(ValueError, match="must have 3 entries"):
         problems.get_problem("dubins").with_grid((41, 101))
+
+
+def test_solve_command_says_whether_it_solved_or_loaded(tmp_path, capsys):
+    from hjgym.cli import main
+
+    args = ["solve", "dubins", "--grid", "11,21,11", "--cache-dir", str(tmp_path), "--quiet"]
+    assert main(args) == 0
+    assert "solved and cached in" in capsys.readouterr().out
+    assert main(args) == 0
+    assert "loaded from" in capsys.readouterr().out
+    assert main(["solve", "dubins", "--grid", "11,21", "--cache-dir", str(tmp_path), "--quiet"]) == 2
+    assert "must have 3 entries" in capsys.readouterr().err
