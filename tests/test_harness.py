@@ -213,6 +213,13 @@ def test_import_path_plugins(cache, plugin):
     assert rows[0].config["filter"] == {"name": f"{plugin}:make_filter", "params": {"gamma": 2.0}}
 
 
+def test_an_out_of_bounds_policy_is_an_error_not_clipped(cache, plugin):
+    """A controller past the action space (|u| <= 0.75) stops the entry with the value named, even
+    unfiltered, instead of clipping it and counting an intervention."""
+    with pytest.raises(ValueError, match=r"action array\(\[2\.\].*outside the action space \[\[-0\.75\], \[0\.75\]\]"):
+        evaluate(ENV, f"{plugin}:Turn", "none", nominal_kwargs={"rate": 2.0}, episodes=1, env_kwargs=SMALL)
+
+
 def test_bad_specs_give_clear_errors(cache, plugin):
     with pytest.raises(SpecError, match="unknown filter 'smooth'.*smooth_blending"):
         FilterSpec.make("smooth")

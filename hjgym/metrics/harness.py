@@ -118,7 +118,8 @@ def _run_chunk(chunk: _Chunk) -> list[tuple[Row, Trace | None]]:
     env = _make_env(config)
     if _needs_value_function(config):
         _value_function_of(env, config)  # loads it into the environment, and keeps it for the next chunk
-    filtered = config.filter.wrap(env, clip_actions=True)
+    # an action outside the action space is an error that names it, never clipped in silence
+    filtered = config.filter.wrap(env)
     controller = config.nominal.build(env)
     base = filtered.unwrapped
     first = chunk.episodes[0]
