@@ -50,6 +50,10 @@ def test_import_registers_ids_without_loading_jax_or_pymunk():
     subprocess.run([sys.executable, "-c", code], check=True)
     for env_id in IDS:
         assert gym.spec(env_id).vector_entry_point is not None
+    # without importing hjgym first: Gymnasium's module-prefixed id (the README says so)
+    code = "import gymnasium as gym; env = gym.make('hjgym:hjgym/DubinsClutter-v0'); print(env.action_space.shape)"
+    assert subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.strip() \
+        == "(1,)"
 
 
 @pytest.mark.parametrize("env_id", IDS)
