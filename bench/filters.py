@@ -23,9 +23,7 @@ Every number is printed, then a markdown table.
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
-import subprocess
 import sys
 import time
 from importlib import metadata
@@ -37,6 +35,7 @@ import numpy as np
 import qpsolvers
 
 import hjgym.problems as problems
+from hjgym._machine import cpu_model
 from hjgym.dynamics import Dubins3D
 from hjgym.filters import make_filter
 from hjgym.filters.projection import project_box
@@ -104,15 +103,6 @@ def version(pkg: str) -> str:
         return "not installed"
 
 
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name"):
-                return line.split(":", 1)[1].strip()
-    except (OSError, subprocess.CalledProcessError):
-        pass
-    return platform.processor() or "unknown"
 
 
 # ---- the benchmark ------------------------------------------------------------------------------

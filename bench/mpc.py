@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hjgym._machine import cpu_model
 from hjgym._math import sincos
 from hjgym.baselines import make_cost
 from hjgym.baselines.factory import MPPI_PRESETS, SHOOTING_PRESETS
@@ -187,14 +188,6 @@ def bench_trig(repeats: int, k: int = 4096) -> dict:
     return {"k": k, "jax_us": jax_us, "poly_us": poly_us, "numpy_us": numpy_us}
 
 
-def _cpu() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
 
 
 def report(rows, shooting, trig, args, loads) -> str:
@@ -205,7 +198,7 @@ def report(rows, shooting, trig, args, loads) -> str:
         "## Sampling MPC: JAX MPPI against NumPy (`bench/mpc.py`)",
         "",
         f"Command: `python bench/mpc.py{' --quick' if args.quick else ''} --repeats {args.repeats}`; "
-        f"{datetime.date.today().isoformat()}; CPU: {_cpu()}, {os.cpu_count()} cores (shared); "
+        f"{datetime.date.today().isoformat()}; CPU: {cpu_model()}, {os.cpu_count()} cores (shared); "
         f"JAX backend {jax.default_backend()}; {versions}; Python {platform.python_version()}; "
         f"load average (1 min) {loads[0]:.1f} before, {loads[1]:.1f} after.",
         "",

@@ -27,12 +27,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 from datetime import datetime, timezone
 
 import hjgym  # noqa: F401 - registers the environments
+from hjgym._machine import cpu_model
 from hjgym.envs import BlimpVectorEnv, BlimpWallsVectorEnv, DubinsClutterPhysicsVectorEnv, DubinsClutterVectorEnv
 from hjgym.metrics.stress import NOMINALS, stress_cell
 
@@ -82,15 +82,6 @@ def run_cell(env_name: str, nominal: str, filter_key: str, episodes: int, num_en
             "setup_seconds": time.perf_counter() - started - result.seconds}
 
 
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def table(rows) -> str:

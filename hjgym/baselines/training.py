@@ -26,8 +26,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
-import platform
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -37,6 +35,7 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
+from hjgym._machine import machine_info
 from hjgym.baselines.sb3 import ALGORITHMS, ObservationScaler, algorithm_class
 from hjgym.envs import resolve_env_id as _resolve
 
@@ -242,16 +241,6 @@ def evaluate_policy(controller, env: gym.Env, episodes: int, seed: int = 10_000)
             "mean_interventions": float(np.mean(interventions))}
 
 
-def machine_info() -> dict:
-    model = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": model, "cores": os.cpu_count(), "system": platform.platform(), "python": platform.python_version()}
 
 
 def _versions() -> dict:

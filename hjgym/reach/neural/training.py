@@ -262,22 +262,12 @@ def train(problem: NeuralProblem, config: TrainConfig | None = None, *, checkpoi
         training={"steps": step, "finished": step >= config.steps, "wall_time_s": wall,
                   "final_loss": float(history[-1, 1]) if len(history) else None,
                   "backend": jax.default_backend(), "device": str(jax.devices()[0]),
-                  "machine": _machine(),
+                  "machine": _machine_line(),
                   "cpu_count": _cpu_count(), "jax": jax.__version__,
                   "network": f"{config.depth} x {config.width} sine, {vf.network.num_parameters()} parameters"})
     return TrainResult(vf, step, step >= config.steps, history, wall, ckpt)
 
 
-def _machine() -> str:
-    """The CPU's model name where the OS tells it (Linux), else the architecture."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return f"{line.split(':', 1)[1].strip()} ({platform.machine()})"
-    except OSError:
-        pass
-    return platform.machine() or "unknown"
 
 
 def _cpu_count() -> int:
@@ -301,3 +291,8 @@ def steps_per_second(problem: NeuralProblem, config: TrainConfig, n: int = 5, bl
     return n * block / (time.perf_counter() - t0)
 
 
+def _machine_line() -> str:
+    """The CPU's model name and the architecture, as the run's record states the machine."""
+    from hjgym._machine import cpu_model
+
+    return f"{cpu_model()} ({platform.machine()})"
