@@ -160,3 +160,16 @@ def test_shipped_manifests_are_valid(quick):
     levels = {e.label: e.config.env_kwargs["value_level"] for e in filtered}
     assert {lvl for label, lvl in levels.items() if "verified" not in label} == {"learned"}
     assert {lvl for label, lvl in levels.items() if "verified" in label} == {"verified"}
+
+
+def test_the_example_policy_runs_as_the_readme_says(cache, monkeypatch, capsys):
+    """examples/my_policy.py through hjgym evaluate, with the README's arguments (one short episode)."""
+    examples = Path(__file__).resolve().parents[1] / "examples"
+    monkeypatch.syspath_prepend(str(examples))
+    for nominal in ("my_policy:GoToGoal", "my_policy:wiggle"):
+        args = ["evaluate", "dubins", "--nominal", nominal, "--filter", "lr", "--episodes", "1", "--value-grid",
+                "21,51,31", "--env-arg", "horizon=2.0", "--quiet"]
+        if nominal.endswith("GoToGoal"):
+            args[4:4] = ["--nominal-arg", "gain=2"]
+        assert main(args) == 0, capsys.readouterr().err
+        assert "LR" in capsys.readouterr().out

@@ -116,7 +116,14 @@ def add_metrics_parsers(sub) -> None:
     p = sub.add_parser("evaluate", help="score a nominal controller through a filter on an environment",
                        description="Run episodes of a nominal controller through a safety filter and print the "
                                    "metrics (hjgym.metrics). Controllers and filters are names or import paths "
-                                   "'package.module:attribute'.")
+                                   "'package.module:attribute'.",
+                       epilog="Your own controller: an import path to a class or function taking env= (called "
+                              "with the environment and the --nominal-arg values), another class (called with "
+                              "them), or a function of the observation. It is called with one observation and "
+                              "returns one action inside the action space (outside it is an error, not clipped); "
+                              "its reset(seed=...), if any, runs before every episode. Example: examples/"
+                              "my_policy.py; PYTHONPATH=examples hjgym evaluate dubins --nominal my_policy:GoToGoal "
+                              "--filter lr --param step=0.05 --param level=auto --episodes 3 --value-grid 41,101,61")
     p.add_argument("env", help="an environment id (hjgym/DubinsClutter-v0) or dubins, dubins_physics, blimp, rocket")
     p.add_argument("--nominal", default="mpc", help="mpc (the default nominal), zero, mppi, shooting, agent, ... or "
                                                     "pkg.mod:Policy")
