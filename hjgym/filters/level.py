@@ -255,7 +255,7 @@ def _node_states(grid, flat_index: np.ndarray) -> np.ndarray:
 
 
 def safe_level(dynamics, value_function, target, step: float, settings: LevelSettings | None = None,
-               progress=None) -> SafeLevel:
+               progress=None, *, fingerprint: str | None = None) -> SafeLevel:
     """The smallest level c >= 0 at which the sampled-data fallback keeps the system safe from the
     level's band (the module docstring says what is checked, and under which assumptions).
 
@@ -267,6 +267,7 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
         settings: `LevelSettings`.
         progress: optional ``callback(done, total)`` over the candidate nodes (the search usually
             stops well before ``total``).
+        fingerprint: `level_fingerprint` of these arguments when the caller has it already.
     """
     import time
 
@@ -380,7 +381,7 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
                      min_l=level_min_l, returned_share=returned, domain_share=share,
                      certified_one_step=certified, one_step_cover=float(cover),
                      one_step_shortfall=float(shortfall), lipschitz=tuple(float(v) for v in lips),
-                     fingerprint=level_fingerprint(dynamics, value_function, target, step, settings),
+                     fingerprint=fingerprint or level_fingerprint(dynamics, value_function, target, step, settings),
                      seconds=time.perf_counter() - started)
 
 
@@ -396,7 +397,7 @@ def cached_safe_level(dynamics, value_function, target, step: float, directory, 
             return load_level(path, fp)
         except LevelFileError as exc:
             warnings.warn(f"{exc}; recomputing", RuntimeWarning, stacklevel=2)
-    result = safe_level(dynamics, value_function, target, step, settings, progress)
+    result = safe_level(dynamics, value_function, target, step, settings, progress, fingerprint=fp)
     save_level(result, path)
     return result
 
