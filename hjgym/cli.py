@@ -6,6 +6,21 @@ import argparse
 import sys
 import time
 
+_DESCRIPTION = ("hjgym: Hamilton-Jacobi reachability safety and liveness filters for Gymnasium environments. "
+                "Each command's --help gives its options.")
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Every option's help ends with its default, where it has one the help does not already state."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        default = action.default
+        if (default not in (None, False, argparse.SUPPRESS) and not isinstance(action, argparse._HelpAction)
+                and "default" not in text and action.option_strings):
+            text += " (default: %(default)s)"
+        return text
+
 
 def _grid_shape(text: str) -> tuple[int, ...]:
     try:
@@ -107,12 +122,13 @@ def _plot_slice(vf, problem, path, brt_slice) -> None:
 def build_parser() -> argparse.ArgumentParser:
     from hjgym.problems import PROBLEMS
 
-    parser = argparse.ArgumentParser(prog="hjgym", description=__doc__)
+    parser = argparse.ArgumentParser(prog="hjgym", description=_DESCRIPTION, formatter_class=HelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("solve", help="compute (or load) and cache a named value function")
-    p.add_argument("problem", choices=sorted(PROBLEMS))
+    p.add_argument("problem", choices=sorted(PROBLEMS), help="a named problem of hjgym.problems")
     p.add_argument("--grid", type=_grid_shape, default=None, help="grid shape, e.g. 101,281,181")
-    p.add_argument("--accuracy", choices=["low", "medium", "high", "very_high"], default=None)
+    p.add_argument("--accuracy", choices=["low", "medium", "high", "very_high"], default=None,
+                   help="the solver's scheme preset (default: the problem's own)")
     p.add_argument("--plot", metavar="FILE", default=None, help="save a figure of a BRT slice")
     p.add_argument("--recompute", action="store_true", help="ignore the cache")
     p.add_argument("--cache-dir", default=None, help="cache folder (default: $HJGYM_CACHE_DIR or the user cache)")
@@ -130,6 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_metrics_parsers(sub)
     _add_train_value_parser(sub)
+    for command in sub.choices.values():
+        command.formatter_class = HelpFormatter
     return parser
 
 
@@ -142,11 +160,12 @@ def _cmd_train_value(args) -> int:
 def _add_train_value_parser(sub) -> None:
     """``hjgym train-value NAME``: DeepReach training, resumable (hjgym.reach.neural.command)."""
     p = sub.add_parser("train-value", help="train a neural (DeepReach) value function; run again to resume")
-    p.add_argument("problem", choices=["rocket", "dubins_disk"])
+    p.add_argument("problem", choices=["rocket", "dubins_disk"], help="a named problem of hjgym.reach.neural")
     for flag, kind, text in [("--width", int, "units per sine layer"), ("--depth", int, "sine layers"),
                              ("--batch", int, "states per step"), ("--steps", int, "total steps"),
-                             ("--pretrain-steps", int, None), ("--curriculum-steps", int, None),
-                             ("--lr", float, "Adam learning rate"), ("--seed", int, None),
+                             ("--pretrain-steps", int, "steps on the boundary condition alone, first"),
+                             ("--curriculum-steps", int, "steps over which the time horizon grows"),
+                             ("--lr", float, "Adam learning rate"), ("--seed", int, "the run's random seed"),
                              ("--chunk", int, "batch chunk (speed only)"),
                              ("--streams", int, "chunks computed side by side per device (speed only)"),
                              ("--devices", int, "local devices each batch is split across (speed only; "

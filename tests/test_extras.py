@@ -63,3 +63,22 @@ def test_parquet_store_and_demo_figures_need_their_extras(monkeypatch, tmp_path)
         ResultStore(tmp_path / "rows.parquet")
     with pytest.raises(MissingExtra, match="demo's figures.*--no-figures"):
         run_demo(tmp_path / "demo", quick=True)
+
+
+def test_every_command_option_has_help_and_no_rst():
+    """Each option of each hjgym command says what it is (and its default, where it has one); the
+    help is plain text, not the docstrings' RST."""
+    import argparse
+
+    from hjgym.cli import build_parser
+
+    parser = build_parser()
+    assert "``" not in parser.format_help()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    for name, command in sub.choices.items():
+        bare = [a.dest for a in command._actions if not a.help and not isinstance(a, argparse._HelpAction)]
+        assert not bare, f"hjgym {name}: options without help {bare}"
+        text = command.format_help()
+        assert "``" not in text, name
+    assert "(default: 10)" not in sub.choices["evaluate"].format_help()  # None defaults are not printed
+    assert "where the episodes run (default: local)" in " ".join(sub.choices["evaluate"].format_help().split())

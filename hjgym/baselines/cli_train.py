@@ -102,14 +102,14 @@ def add_train_parser(sub) -> None:
                                    "from the action it proposed; the filter is part of its environment. Violations "
                                    "(info['cost']) and interventions are recorded per episode.")
     p.add_argument("env", help="an hjgym id (hjgym/DubinsClutter-v0) or dubins, dubins_physics, blimp, rocket")
-    p.add_argument("--algo", choices=["ppo", "sac"], default="ppo")
+    p.add_argument("--algo", choices=["ppo", "sac"], default="ppo", help="the stable-baselines3 algorithm")
     p.add_argument("--filter", default="none",
                    help="none, least_restrictive (lr), smooth_least_restrictive (slr), smooth_blending (sb), "
                         "cbf or reach")
     p.add_argument("--gamma", type=float, default=None, help="smooth blending's gamma")
     p.add_argument("--epsilon", type=float, default=None, help="the filter's switching margin epsilon")
     p.add_argument("--steps", type=int, default=50_000, help="environment steps (all envs together)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="the training seed")
     p.add_argument("--n-envs", type=int, default=4, help="environments in SB3's DummyVecEnv")
     p.add_argument("--value-grid", type=_grid, default=None, help="grid of the filter's value function, e.g. 41,101,61")
     p.add_argument("--env-kwargs", action=MergeOptions, metavar="JSON|KEY=VALUE",

@@ -106,7 +106,7 @@ def _cmd_demo(args) -> int:
 def _executor_args(p) -> None:
     p.add_argument("--workers", type=int, default=1, help="local worker processes (1: in this process); with "
                                                             "--backend ray, the CPUs of a local Ray instance")
-    p.add_argument("--backend", choices=["local", "ray"], default="local")
+    p.add_argument("--backend", choices=["local", "ray"], default="local", help="where the episodes run")
     p.add_argument("--address", default=None, help="a Ray cluster's address (ray://host:port or auto)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -132,10 +132,10 @@ def add_metrics_parsers(sub) -> None:
                         "path=FOLDER)")
     p.add_argument("--filter", default="none", help="none, least_restrictive (lr), smooth_least_restrictive (slr), "
                                                     "smooth_blending (sb), cbf, reach (pi*), or pkg.mod:make_filter")
-    p.add_argument("--gamma", type=float, default=None)
-    p.add_argument("--epsilon", type=float, default=None)
-    p.add_argument("--gain", type=float, default=None)
-    p.add_argument("--order", type=int, default=None)
+    p.add_argument("--gamma", type=float, default=None, help="smooth blending's gamma")
+    p.add_argument("--epsilon", type=float, default=None, help="the filter's margin epsilon (on top of its level)")
+    p.add_argument("--gain", type=float, default=None, help="the CBF's class-K gain")
+    p.add_argument("--order", type=int, default=None, help="the CBF's relative degree (1 or 2)")
     p.add_argument("--param", action=MergeOptions, metavar="KEY=VALUE",
                    help="another filter parameter, KEY=VALUE or a JSON object (repeatable)")
     p.add_argument("--episodes", type=int, default=None, help="episodes (default 10, or one per start state)")
@@ -146,13 +146,13 @@ def add_metrics_parsers(sub) -> None:
                         "terminate_on_collision=false")
     p.add_argument("--value-grid", type=lambda t: tuple(int(s) for s in t.replace("x", ",").split(",")),
                    default=None, help="the value function's grid, e.g. 41,101,61")
-    p.add_argument("--max-steps", type=int, default=None)
-    p.add_argument("--label", default=None)
+    p.add_argument("--max-steps", type=int, default=None, help="cut every episode after this many steps")
+    p.add_argument("--label", default=None, help="the entry's name in the table (default: from the filter)")
     p.add_argument("--out", default=None, metavar="FILE", help="keep the rows here and resume from them: JSON lines "
                                                               "(FILE.jsonl) or parquet (FILE.parquet)")
     p.add_argument("--format", choices=["jsonl", "parquet"], default=None,
                    help="the format of --out (default: by its suffix; parquet needs pyarrow, hjgym[parquet])")
-    p.add_argument("--chunk-size", type=int, default=5)
+    p.add_argument("--chunk-size", type=int, default=5, help="consecutive episodes per task")
     p.add_argument("--per-episode", action="store_true", help="print one line per episode")
     _executor_args(p)
     p.set_defaults(func=_cmd_evaluate)
@@ -165,7 +165,7 @@ def add_metrics_parsers(sub) -> None:
                                  "a manifest path")
     p.add_argument("--quick", action="store_true", help="the manifest's reduced settings (coarse grid, few episodes)")
     p.add_argument("--root", default="leaderboards", help="the leaderboards folder (default ./leaderboards)")
-    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--no-figures", action="store_true", help="write no figures (no matplotlib needed)")
     p.add_argument("--format", choices=["jsonl", "parquet"], default="jsonl",
                    help="the board's raw rows: results.jsonl (default) or results.parquet (needs pyarrow)")
     p.add_argument("--recompute", action="store_true",
@@ -181,10 +181,10 @@ def add_metrics_parsers(sub) -> None:
     p.add_argument("--quick", action="store_true", help="a 41 x 101 x 61 grid and 2 episodes per filter (for CI)")
     p.add_argument("--grid", type=_grid, default=None, help="the value function's grid (default 101,281,181)")
     p.add_argument("--episodes", type=int, default=None, help="episodes per filter (default 5; --quick 2)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="episode i resets with seed + i")
     p.add_argument("--out", default="hjgym-demo", help="folder for the figures and rows (default ./hjgym-demo)")
     p.add_argument("--resume", action="store_true", help="reuse the rows already in --out")
-    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--no-figures", action="store_true", help="write no figures (no matplotlib needed)")
     p.add_argument("--workers", type=int, default=1, help="local worker processes (1: in this process)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_demo)
