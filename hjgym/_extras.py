@@ -29,10 +29,15 @@ class MissingExtra(ImportError):
     """An optional extra is not installed; the message says how to install it."""
 
 
-def install_line(extra: str) -> str:
-    """The shell line that installs ``extra`` (for ``rl``: CPU torch first, then the extra)."""
+def _entry(extra: str) -> tuple[tuple[str, ...], str]:
     if extra not in EXTRAS:
         raise ValueError(f"unknown extra {extra!r}; expected one of {sorted(EXTRAS)}")
+    return EXTRAS[extra]
+
+
+def install_line(extra: str) -> str:
+    """The shell line that installs ``extra`` (for ``rl``: CPU torch first, then the extra)."""
+    _entry(extra)
     line = f"pip install 'hjgym[{extra}]'"
     return f"{_CPU_TORCH} && {line}" if extra == "rl" else line
 
@@ -40,9 +45,7 @@ def install_line(extra: str) -> str:
 def require(extra: str, what: str | None = None) -> None:
     """Raise `MissingExtra` naming ``what`` needs it and the install line, unless every module of
     ``extra`` can be imported (found without importing it: checking costs nothing)."""
-    if extra not in EXTRAS:
-        raise ValueError(f"unknown extra {extra!r}; expected one of {sorted(EXTRAS)}")
-    modules, purpose = EXTRAS[extra]
+    modules, purpose = _entry(extra)
     missing = [m for m in modules if _find_spec(m) is None]
     if missing:
         raise MissingExtra(f"{what or purpose} needs the '{extra}' extra ({', '.join(missing)} not installed): "

@@ -96,7 +96,8 @@ def stress_cell(venv, filter: str, nominal, episodes: int, *, seed: int = 0, **f
     if callable(nominal):
         policy = nominal
     else:
-        system = "blimp" if "blimp" in type(venv.unwrapped).__name__.lower() else "dubins"
+        problem = getattr(getattr(venv.unwrapped, "core", None), "problem_name", "")
+        system = "blimp" if problem.startswith("blimp") else "dubins"
         policy = StressNominal(nominal, system, venv.single_action_space, np.random.default_rng(seed))
     quota = np.full(n, episodes // n) + (np.arange(n) < episodes % n)
     done = np.zeros(n, int)

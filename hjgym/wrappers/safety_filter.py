@@ -301,7 +301,7 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstr
         self.filter, self.safe_level = _build_filter(filter, self.source, probe, step=step, level=level, gamma=gamma,
                                                      epsilon=epsilon, gain=gain, order=order, equality=equality)
         self._report = _report(self.filter)
-        self.states_fn = states_fn or _default_states
+        self.states_fn = states_fn or _default_states(env)
         self.times_fn = times_fn or _default_times
         self.clip_actions = clip_actions
         self.action_tolerance = action_tolerance
@@ -369,20 +369,18 @@ class _Attrs:
 
 
 def _default_states(vec_env):
+    """``vec_env -> states (N, n)``, the attribute chosen once: the native vector environment's
+    ``model_states`` or ``states``, else each sub-environment's ``model_state`` or ``state``."""
     base = vec_env.unwrapped
     for name in ("model_states", "states"):  # the filter model's coordinates where they differ
         if hasattr(base, name):
-            return np.asarray(getattr(base, name))
-    first = vec_env.get_attr("model_state") if _has_sub_attr(vec_env, "model_state") else vec_env.get_attr("state")
-    return np.stack([np.asarray(s) for s in first])
-
-
-def _has_sub_attr(vec_env, name) -> bool:
+            return lambda e: np.asarray(getattr(e.unwrapped, name))
     try:
-        vec_env.get_attr(name)
+        vec_env.get_attr("model_state")
+        name = "model_state"
     except AttributeError:
-        return False
-    return True
+        name = "state"
+    return lambda e: np.stack([np.asarray(s) for s in e.get_attr(name)])
 
 
 def _default_times(vec_env):
