@@ -146,12 +146,14 @@ def _float_field(default: float = 0.0):
 
 
 def _step_converter(v):
+    """None, or the step as a float32 array: a data leaf, so filters that differ only in their
+    step share one compilation (None, the continuous-time filter, is another structure)."""
     if v is None:
         return None
     v = float(v)
     if not (v > 0 and v < float("inf")):
         raise ValueError(f"the control step must be a positive number of seconds (or None); got {v}")
-    return v
+    return jnp.asarray(v, jnp.float32)
 
 
 class _ValueFilter(Filter):
@@ -177,7 +179,7 @@ class _ValueFilter(Filter):
     dynamics: ControlAffineDynamics
     value_function: ValueFunction
     mode: str = eqx.field(static=True, default="safety")
-    step: float | None = eqx.field(static=True, default=None, converter=_step_converter)
+    step: jnp.ndarray | None = eqx.field(default=None, converter=_step_converter)
 
     def __check_init__(self):
         mode_sign(self.mode)

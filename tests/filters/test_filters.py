@@ -315,7 +315,7 @@ def test_step_is_validated(dubins_medium):
     for bad in (0.0, -0.1, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="control step must be a positive"):
             SmoothBlending(problem.dynamics, vf, "safety", gamma=1.0, step=bad)
-    assert make_filter("lr", problem.dynamics, vf, epsilon=EPS, step=0.1).step == 0.1
+    assert float(make_filter("lr", problem.dynamics, vf, epsilon=EPS, step=0.1).step) == pytest.approx(0.1)
     with pytest.raises(ValueError, match="takes parameters"):
         make_filter("cbf", problem.dynamics, target=problem.target, gain=1.0, step=0.1)
 

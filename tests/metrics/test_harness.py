@@ -266,12 +266,12 @@ def test_a_spec_builds_the_filter_the_wrapper_builds(cache):
     step, the safe level); step=None gives the paper's continuous-time filter at level 0."""
     env = gym.make(ENV, **SMALL)
     default = FilterSpec.make("lr").wrap(env)
-    assert default.filter.step == pytest.approx(0.05) and default.safe_level is not None
+    assert float(default.filter.step) == pytest.approx(0.05) and default.safe_level is not None
     assert float(default.filter.level) == pytest.approx(default.safe_level.level) and default.safe_level.level > 0
     paper = FilterSpec.make("lr", step=None).wrap(gym.make(ENV, **SMALL))
     assert paper.filter.step is None and float(paper.filter.level) == 0.0 and paper.safe_level is None
     sampled_at_zero = FilterSpec.make("sb", gamma=2.0, step="env", level=0).wrap(gym.make(ENV, **SMALL))
-    assert sampled_at_zero.filter.step == pytest.approx(0.05) and float(sampled_at_zero.filter.level) == 0.0
+    assert float(sampled_at_zero.filter.step) == pytest.approx(0.05) and float(sampled_at_zero.filter.level) == 0.0
 
 
 class _RocketWithoutValueFunction(RocketLandingEnv):

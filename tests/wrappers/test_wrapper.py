@@ -210,11 +210,13 @@ def test_sampled_data_step_from_the_environment(problem_vf):
     vector); a bad step, or "env" on an environment without ``dt``, is a clear error."""
     problem, vf = problem_vf
     env = SafetyFilterWrapper(DubinsTestEnv(problem, vf, dt=0.05), "least_restrictive", epsilon=0.05, step="env")
-    assert env.filter.step == pytest.approx(0.05)
-    assert SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=2.0, step=0.01, level=0).filter.step == 0.01
+    assert float(env.filter.step) == pytest.approx(0.05)
+    short = SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=2.0, step=0.01, level=0)
+    assert float(short.filter.step) == pytest.approx(0.01)
     assert SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=2.0, step=None).filter.step is None
     vec = gym.vector.SyncVectorEnv([lambda: DubinsTestEnv(problem, vf, dt=0.02) for _ in range(2)])
-    assert VectorSafetyFilterWrapper(vec, "sb", gamma=2.0, step="env", level=0).filter.step == pytest.approx(0.02)
+    vec_wrapper = VectorSafetyFilterWrapper(vec, "sb", gamma=2.0, step="env", level=0)
+    assert float(vec_wrapper.filter.step) == pytest.approx(0.02)
     with pytest.raises(ValueError, match="step must be None, a number of seconds, 'env' or 'auto'; got 'every'"):
         SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=2.0, step="every")
     # without a dt, the default is continuous time (and level 0): reported, not an error
@@ -237,7 +239,7 @@ def test_sampled_data_step_from_the_environment(problem_vf):
 @pytest.mark.slow
 def test_wrappers_share_one_compilation_and_keep_their_own_parameters(problem_vf):
     """Wrappers whose filters differ only in arrays (gamma) share the jitted decision; each still
-    decides with its own gamma, and a different static part (the step) gets its own function."""
+    decides with its own gamma; so do filters that differ only in their control step."""
     from hjgym import _jit
 
     problem, vf = problem_vf
@@ -259,8 +261,24 @@ def test_wrappers_share_one_compilation_and_keep_their_own_parameters(problem_vf
         np.testing.assert_allclose(info["safety_filter"]["action"], np.asarray(direct), atol=1e-7)
         actions.append(info["safety_filter"]["action"])
     assert abs(float(actions[0][0]) - float(actions[1][0])) > 1e-3  # the gammas did matter here
-    stepped = SafetyFilterWrapper(DubinsTestEnv(problem, vf), "sb", gamma=0.2, step=0.05, level=0)
-    assert eqx.partition(stepped.filter, eqx.is_array)[1] != statics[0]
+    # the step is data too: held steps of 0.05 s and 0.2 s share one function (the continuous
+    # filter, step=None, is another structure) and each predicts with its own step
+    stepped = [SafetyFilterWrapper(DubinsTestEnv(problem, vf, dt=h), "sb", gamma=0.2, step=h, level=0)
+               for h in (0.05, 0.2)]
+    assert all(eqx.partition(w.filter, eqx.is_array)[1] == statics[0] for w in stepped)
+    u_short, _ = SmoothBlending(problem.dynamics, vf, "safety", gamma=0.2, step=0.05)(xs, np.tile(nominal, (2000, 1)))
+    u_long, _ = SmoothBlending(problem.dynamics, vf, "safety", gamma=0.2, step=0.2)(xs, np.tile(nominal, (2000, 1)))
+    state = xs[np.argmax(np.abs(np.asarray(u_short) - np.asarray(u_long))[:, 0])]  # where the steps differ
+    held = []
+    for w, h in zip(stepped, (0.05, 0.2), strict=True):
+        w.reset(options={"state": state})
+        _, _, _, _, info = w.step(nominal)
+        direct, _ = SmoothBlending(problem.dynamics, vf, "safety", gamma=0.2, step=h)(state, nominal)
+        np.testing.assert_allclose(info["safety_filter"]["action"], np.asarray(direct), atol=1e-7)
+        assert info["safety_filter"]["step"] == pytest.approx(h)
+        held.append(float(info["safety_filter"]["action"][0]))
+    assert abs(held[0] - held[1]) > 1e-4  # the steps did matter here
+    assert _jit._COMPILED[("filter", statics[0])]._cache_size() == 2  # continuous and sampled-data
 
 
 def test_defaults_are_sampled_data_at_the_safe_level(problem_vf, tmp_path, monkeypatch):
@@ -274,7 +292,7 @@ def test_defaults_are_sampled_data_at_the_safe_level(problem_vf, tmp_path, monke
     env = SafetyFilterWrapper(DubinsTestEnv(problem, vf), "least_restrictive")
     expected = cached_safe_level(problem.dynamics, vf, problem.target, 0.05, tmp_path)
     assert len(list(tmp_path.glob("safe-level-*.json"))) == 1  # the wrapper wrote it; this call read it
-    assert env.filter.step == pytest.approx(0.05) and expected.level is not None and expected.level > 0
+    assert float(env.filter.step) == pytest.approx(0.05) and expected.level is not None and expected.level > 0
     assert float(env.filter.level) == pytest.approx(expected.level) and env.safe_level == expected
     env.reset(seed=0)
     _, _, _, _, info = env.step(np.array([0.0], np.float32))
@@ -282,7 +300,7 @@ def test_defaults_are_sampled_data_at_the_safe_level(problem_vf, tmp_path, monke
     assert info["safety_filter"]["level"] == pytest.approx(expected.level)
     vec = gym.vector.SyncVectorEnv([lambda: DubinsTestEnv(problem, vf) for _ in range(2)])
     venv = VectorSafetyFilterWrapper(vec, "sb", gamma=2.0)
-    assert float(venv.filter.level) == pytest.approx(expected.level) and venv.filter.step == pytest.approx(0.05)
+    assert float(venv.filter.level) == pytest.approx(expected.level) and float(venv.filter.step) == pytest.approx(0.05)
     paper = SafetyFilterWrapper(DubinsTestEnv(problem, vf), "least_restrictive", step=None)
     assert paper.filter.step is None and float(paper.filter.level) == 0.0
     with pytest.raises(ValueError, match="filter 'reach' has no level"):
@@ -297,7 +315,7 @@ def test_sampled_data_filter_on_the_rocket_network():
     network, whose domain bounds are arrays of the jitted pytree): it runs and agrees with the
     filter called directly."""
     env = SafetyFilterWrapper(gym.make("hjgym/RocketLanding-v0", action_repeat=200), "least_restrictive", step="env")
-    assert env.filter.step == pytest.approx(0.1)
+    assert float(env.filter.step) == pytest.approx(0.1)
     env.reset(seed=0)
     x = np.asarray(env.unwrapped.state, np.float32)
     _, _, _, _, info = env.step(np.zeros(2, np.float32))
