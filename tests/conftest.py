@@ -45,8 +45,10 @@ def pytest_configure(config):
     tracing still runs). The cache lives in a temporary folder removed at the end of the session,
     so no executable outlives the code that compiled it.
     """
-    if os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.environ.get("HJGYM_TESTS_JAX_CACHE") == "0":
+    if os.environ.get("HJGYM_TESTS_JAX_CACHE") == "0":
         return
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR") and not os.environ.get("HJGYM_TESTS_SHARED_JAX_CACHE"):
+        return  # the user's own cache
     import jax
 
     # under pytest-xdist the workers start after the controller's configure and inherit its
@@ -59,6 +61,11 @@ def pytest_configure(config):
     jax.config.update("jax_compilation_cache_dir", folder)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.05)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    # the processes the tests start (CLI commands, process pools, Ray workers) read JAX's
+    # settings from the environment: they share the cache too
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = folder
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.05"
+    os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
 
 
 def _short(value) -> str:
