@@ -90,14 +90,20 @@ def slice_picture(sl: dict) -> str:
 def rocket_report(vf, n_samples: int, seed: int = 0) -> dict:
     """Verification of a rocket value function (module docstring): a JSON-able dict."""
     from hjgym.dynamics import Rocket6D
-    from hjgym.reach.neural.verification import certify, sample_scenarios
+    from hjgym.reach.neural.presets import get_neural_problem
+    from hjgym.reach.neural.verification import certify, impossible_values, sample_scenarios
 
     dynamics = Rocket6D()
-    scenarios = sample_scenarios(vf, dynamics, n_samples, dt=DT, seed=seed)
+    box = get_neural_problem("rocket").verification_box
+    scenarios = sample_scenarios(vf, dynamics, n_samples, dt=DT, seed=seed, box=box)
     out = {"verification": [certify(scenarios, eps, BETA).to_dict() for eps in EPSILONS],
            "errors": _error_analysis(scenarios), "scenario_wall_time_s": scenarios.wall_time_s,
+           "boxes": {"training": [np.asarray(vf.lo).tolist(), np.asarray(vf.hi).tolist()],
+                     "verification": [list(box[0]), list(box[1])]},
+           "impossible_values": impossible_values(vf, COMPARE_N, seed=seed),
            "verification_command": (f"hjgym.reach.neural.verification.sample_scenarios(vf, Rocket6D(), {n_samples}, "
-                                    f"dt={DT}, seed={seed}) then certify(eps, beta={BETA:g})")}
+                                    f"dt={DT}, seed={seed}, box=get_neural_problem('rocket').verification_box) "
+                                    f"then certify(eps, beta={BETA:g})")}
     if n_samples > COMPARE_N:
         small = _subset(scenarios, COMPARE_N)
         out[f"verification_n{COMPARE_N}"] = [certify(small, eps, BETA).to_dict() for eps in EPSILONS]
@@ -135,6 +141,34 @@ def _comparison(previous: dict, record: dict) -> str:
         lines.append(f"| epsilon = {o['epsilon']:g}: delta, verified share | {o['delta']:.2f}, "
                      f"{100 * o['verified_fraction']:.2f}% | {n['delta']:.2f}, {100 * n['verified_fraction']:.2f}% |")
     return "\n".join(lines)
+
+
+def _box_text(lo, hi) -> str:
+    names = ("y", "z", "theta", "y'", "z'", "theta'")
+    return ", ".join(f"{n} in [{a:.4g}, {b:.4g}]" for n, a, b in zip(names, lo, hi, strict=True))
+
+
+def _boxes_and_checks(record: dict) -> list[str]:
+    """Which box the network was trained on and which one verified, and the values no value
+    function of l can have (records written before these were kept have neither)."""
+    out = []
+    boxes = record.get("boxes")
+    if boxes:
+        same = boxes["training"] == boxes["verification"]
+        out += ["## Boxes", "",
+                f"- Training box (states sampled for the loss, network inputs normalised by it): "
+                f"{_box_text(*boxes['training'])}.",
+                "- Verification box (the start states, where scenarios are drawn): "
+                + ("the same box." if same else f"{_box_text(*boxes['verification'])}."), ""]
+    iv = record.get("impossible_values")
+    if iv:
+        out += ["## Impossible values", "",
+                f"Every value function of this l has min l <= V <= l. Of {iv['n_samples']:,} uniform states of the "
+                f"training box at t = {iv['t']:g}, {100 * iv['below_min_l']:.1f}% have V < min l = {iv['min_l']:.2f} "
+                f"({100 * iv['learned_below_min_l']:.1f}% of the learned set) and {100 * iv['above_l']:.1f}% have "
+                "V > l: a convergence check with no rollout (`hjgym.reach.neural.verification.impossible_values`; "
+                "training logs it every log block).", ""]
+    return out
 
 
 def markdown(record: dict, previous: dict | None = None) -> str:
@@ -189,6 +223,7 @@ def markdown(record: dict, previous: dict | None = None) -> str:
         f"`hjgym/reach/neural/weights/checkpoints/rocket-{record['fingerprint'][:16]}.ckpt.npz` |",
         "",
     ]
+    parts += _boxes_and_checks(record)
     if comparison:
         parts += ["## Against the previously shipped network (N = 50,000, the same states)", "", comparison, ""]
     parts += [

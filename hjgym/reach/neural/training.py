@@ -32,11 +32,16 @@ from hjgym.reach.neural.loss import loss_and_grad
 from hjgym.reach.neural.network import SineNetwork
 from hjgym.reach.neural.problem import NeuralProblem
 from hjgym.reach.neural.value_function import NeuralValueFunction
+from hjgym.reach.neural.verification import impossible_values
 
 __all__ = ["TrainResult", "checkpoint_path", "fingerprint", "initial_value_function", "load_checkpoint",
            "resolve_config", "train"]
 
 CHECKPOINT_KIND = "neural-checkpoint"
+
+
+#: states of the training box at which each log block checks for impossible values
+_CHECK_SAMPLES = 4096
 
 
 @dataclass
@@ -49,6 +54,9 @@ class TrainResult:
     history: np.ndarray = field(repr=False)  # rows (step, loss, earliest sampled t)
     wall_time_s: float = 0.0  # over all sessions of this run
     checkpoint: Path | None = None
+    #: rows (step, share of the box with V < min l, share with V > l) at t = 0, logged with the
+    #: loss: values no value function of this l can have (`verification.impossible_values`)
+    checks: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)), repr=False)
 
 
 def resolve_config(problem: NeuralProblem, config: TrainConfig) -> TrainConfig:
@@ -160,12 +168,13 @@ def _make_steps(problem: NeuralProblem, config: TrainConfig, n_steps: int):
 
 
 # ---- checkpoints ---------------------------------------------------------------------------------
-def _write_checkpoint(path: Path, fp: str, problem, config, network, opt_state, step, history, wall):
+def _write_checkpoint(path: Path, fp: str, problem, config, network, opt_state, step, history, wall, checks):
     net_leaves = [np.asarray(a) for a in jax.tree.leaves(network)]
     opt_leaves = [np.asarray(a) for a in jax.tree.leaves(opt_state)]
     arrays = {f"net_{i}": a for i, a in enumerate(net_leaves)}
     arrays.update({f"opt_{i}": a for i, a in enumerate(opt_leaves)})
     arrays["history"] = np.asarray(history, np.float64).reshape(-1, 3)
+    arrays["checks"] = np.asarray(checks, np.float64).reshape(-1, 3)
     header = {"format": io.FORMAT_VERSION, "kind": CHECKPOINT_KIND, "fingerprint": fp, "problem": problem.name,
               "config": config.describe(), "step": int(step), "wall_time_s": float(wall),
               "n_net": len(net_leaves), "n_opt": len(opt_leaves)}
@@ -173,8 +182,9 @@ def _write_checkpoint(path: Path, fp: str, problem, config, network, opt_state, 
 
 
 def load_checkpoint(path, problem: NeuralProblem, config: TrainConfig):
-    """(value function, optimizer state, step, history, wall time) from a checkpoint of this
-    problem and config; raises `ValueFunctionFileError` if it is corrupted or for another one."""
+    """(value function, optimizer state, step, history, wall time, checks) from a checkpoint of
+    this problem and config (checks: empty for checkpoints written before they were logged);
+    raises `ValueFunctionFileError` if it is corrupted or for another one."""
     path = Path(path)
     config = resolve_config(problem, config)
     fp = fingerprint(problem, config)
@@ -190,7 +200,9 @@ def load_checkpoint(path, problem: NeuralProblem, config: TrainConfig):
         raise io.ValueFunctionFileError(f"checkpoint {path} does not match the network's structure")
     net = jax.tree.unflatten(net_def, [jnp.asarray(arrays[f"net_{i}"]) for i in range(len(net_leaves))])
     opt_state = jax.tree.unflatten(opt_def, [jnp.asarray(arrays[f"opt_{i}"]) for i in range(len(opt_leaves))])
-    return vf.with_network(net), opt_state, int(header["step"]), arrays["history"], float(header["wall_time_s"])
+    checks = arrays["checks"] if "checks" in arrays else np.zeros((0, 3))
+    return (vf.with_network(net), opt_state, int(header["step"]), arrays["history"], float(header["wall_time_s"]),
+            checks)
 
 
 # ---- the loop ------------------------------------------------------------------------------------
@@ -210,9 +222,9 @@ def train(problem: NeuralProblem, config: TrainConfig | None = None, *, checkpoi
     ckpt = None if checkpoint_dir is None else checkpoint_path(checkpoint_dir, problem, config)
     vf = initial_value_function(problem, config)
     opt_state = _optimizer(config).init(vf.network)
-    step, history, wall_before = 0, np.zeros((0, 3)), 0.0
+    step, history, wall_before, checks = 0, np.zeros((0, 3)), 0.0, np.zeros((0, 3))
     if ckpt is not None and resume and ckpt.exists():
-        vf, opt_state, step, history, wall_before = load_checkpoint(ckpt, problem, config)
+        vf, opt_state, step, history, wall_before, checks = load_checkpoint(ckpt, problem, config)
     started = time.perf_counter()
     block = max(1, min(config.log_every, config.checkpoint_every))
     runners: dict[int, object] = {}
@@ -222,7 +234,7 @@ def train(problem: NeuralProblem, config: TrainConfig | None = None, *, checkpoi
 
         bar = progress_bar(total=config.steps, initial=min(step, config.steps), desc=f"training {problem.name}",
                            unit="step")
-    rows = [history]
+    rows, check_rows = [history], [checks]
     last_ckpt = step
     try:
         while step < config.steps:
@@ -237,13 +249,15 @@ def train(problem: NeuralProblem, config: TrainConfig | None = None, *, checkpoi
             step += n
             t_min = problem.horizon - float(curriculum_width(step - 1, config, problem.horizon))
             rows.append(np.array([[step, float(losses[-1]), t_min]]))
+            check = impossible_values(vf, _CHECK_SAMPLES, seed=config.seed)
+            check_rows.append(np.array([[step, check["below_min_l"], check["above_l"]]]))
             if bar is not None:
                 bar.update(n)
-                bar.set_postfix_str(f"loss={losses[-1]:.4g} t>={t_min:.3f}")
+                bar.set_postfix_str(f"loss={losses[-1]:.4g} t>={t_min:.3f} V<min l {100 * check['below_min_l']:.1f}%")
             elapsed = time.perf_counter() - started
             if ckpt is not None and (step - last_ckpt >= config.checkpoint_every or step >= config.steps):
                 _write_checkpoint(ckpt, fp, problem, config, vf.network, opt_state, step,
-                                  np.concatenate(rows), wall_before + elapsed)
+                                  np.concatenate(rows), wall_before + elapsed, np.concatenate(check_rows))
                 last_ckpt = step
             if time_limit is not None and elapsed >= time_limit and step < config.steps:
                 break
@@ -251,21 +265,22 @@ def train(problem: NeuralProblem, config: TrainConfig | None = None, *, checkpoi
         if bar is not None:
             bar.close()
     wall = wall_before + time.perf_counter() - started
-    history = np.concatenate(rows)
+    history, checks = np.concatenate(rows), np.concatenate(check_rows)
     # trained across several devices the weights are replicated on all of them; the value
     # function goes back to the default device, where the filters and environments run
     vf = jax.device_put(vf, jax.local_devices()[0])
     if ckpt is not None and last_ckpt != step:
-        _write_checkpoint(ckpt, fp, problem, config, vf.network, opt_state, step, history, wall)
+        _write_checkpoint(ckpt, fp, problem, config, vf.network, opt_state, step, history, wall, checks)
     vf = vf.with_metadata(
         problem=problem.name, fingerprint=fp, config=config.describe(),
         training={"steps": step, "finished": step >= config.steps, "wall_time_s": wall,
                   "final_loss": float(history[-1, 1]) if len(history) else None,
+                  "impossible_values": impossible_values(vf, _CHECK_SAMPLES, seed=config.seed),
                   "backend": jax.default_backend(), "device": str(jax.devices()[0]),
                   "machine": _machine_line(),
                   "cpu_count": _cpu_count(), "jax": jax.__version__,
                   "network": f"{config.depth} x {config.width} sine, {vf.network.num_parameters()} parameters"})
-    return TrainResult(vf, step, step >= config.steps, history, wall, ckpt)
+    return TrainResult(vf, step, step >= config.steps, history, wall, ckpt, checks)
 
 
 

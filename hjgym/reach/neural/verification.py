@@ -1,7 +1,8 @@
 """Scenario verification of a learned value function (Lin and Bansal, "Generating formal safety
 assurances for high-dimensional reachability", the method DeepReach's verification uses).
 
-Sample N states uniformly in the domain at time t0 and roll each out to T under the policy the
+Sample N states uniformly in the verification box (the problem's ``verification_box``, by
+default the box the network was trained on) at time t0 and roll each out to T under the policy the
 learned value induces (the optimal control of grad V, and the optimal disturbance of grad V
 where the system has one), with RK4 and the inputs held over each step dt. A rollout's cost is
 the smallest l(x) along it. A sample *violates* the learned value function when
@@ -36,8 +37,8 @@ import numpy as np
 from hjgym.dynamics.base import ControlAffineDynamics, rk4_step
 from hjgym.reach.neural.value_function import NeuralValueFunction
 
-__all__ = ["Scenarios", "VerificationReport", "certify", "max_violations", "rollout_costs", "sample_scenarios",
-           "verify"]
+__all__ = ["Scenarios", "VerificationReport", "certify", "impossible_values", "max_violations", "rollout_costs",
+           "sample_scenarios", "verify"]
 
 
 @dataclass(frozen=True)
@@ -62,6 +63,8 @@ class VerificationReport:
     dt: float
     seed: int
     wall_time_s: float
+    box_lo: tuple[float, ...] = ()  # the verification box the samples were drawn in
+    box_hi: tuple[float, ...] = ()
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -154,21 +157,38 @@ class Scenarios:
     seed: int
     domain_volume: float
     wall_time_s: float
+    box_lo: tuple[float, ...] = ()
+    box_hi: tuple[float, ...] = ()
+
+
+def _box(vf: NeuralValueFunction, box) -> tuple[np.ndarray, np.ndarray]:
+    """The sampling box: ``box`` = (lo, hi), or the network's training box; it must lie inside the
+    training box (outside it the network extrapolates)."""
+    t_lo, t_hi = np.asarray(vf.lo, np.float64), np.asarray(vf.hi, np.float64)
+    if box is None:
+        return t_lo, t_hi
+    lo, hi = (np.asarray(b, np.float64).reshape(-1) for b in box)
+    if lo.shape != t_lo.shape or hi.shape != t_hi.shape or not (
+            np.all(t_lo <= lo + 1e-9) and np.all(lo < hi) and np.all(hi <= t_hi + 1e-9)):
+        raise ValueError(f"the verification box lo={lo.tolist()}, hi={hi.tolist()} must be a nonempty box inside "
+                         f"the network's training box lo={t_lo.tolist()}, hi={t_hi.tolist()}")
+    return lo, hi
 
 
 def sample_scenarios(vf: NeuralValueFunction, dynamics: ControlAffineDynamics, n_samples: int, *, t0: float = 0.0,
-                     dt: float | None = None, seed: int = 0, batch_size: int = 8192) -> Scenarios:
-    """Sample ``n_samples`` states uniformly in the domain and roll them out (module docstring)."""
+                     dt: float | None = None, seed: int = 0, batch_size: int = 8192, box=None) -> Scenarios:
+    """Sample ``n_samples`` states uniformly in ``box`` = (lo, hi) (None: the network's training
+    box; pass the problem's ``verification_box``) and roll them out (module docstring)."""
     started = time.perf_counter()
     base = vf.with_level(0.0)
     rng = np.random.default_rng(seed)
-    lo, hi = np.asarray(vf.lo, np.float64), np.asarray(vf.hi, np.float64)
+    lo, hi = _box(vf, box)
     x0 = (lo + (hi - lo) * rng.uniform(size=(n_samples, vf.state_dim))).astype(np.float32)
     values = np.asarray(base.value(x0, jnp.float32(t0)))
     costs = rollout_costs(base, dynamics, x0, t0, dt, batch_size)
     _, dt_used = _steps(vf.horizon - t0, vf.horizon / 500 if dt is None else dt)
     return Scenarios(x0, values, costs, vf.mode, float(t0), float(dt_used), seed, float(np.prod(hi - lo)),
-                     time.perf_counter() - started)
+                     time.perf_counter() - started, tuple(lo.tolist()), tuple(hi.tolist()))
 
 
 def certify(scenarios: Scenarios, epsilon: float = 1e-3, beta: float = 1e-10) -> VerificationReport:
@@ -207,12 +227,12 @@ def certify(scenarios: Scenarios, epsilon: float = 1e-3, beta: float = 1e-10) ->
         learned_fraction=float(np.mean(learned)), verified_fraction=float(np.mean(in_set)),
         rollout_success_fraction=float(np.mean(~fails)), domain_volume=volume,
         verified_volume=float(np.mean(in_set)) * volume, t0=scenarios.t0, dt=scenarios.dt, seed=scenarios.seed,
-        wall_time_s=scenarios.wall_time_s)
+        wall_time_s=scenarios.wall_time_s, box_lo=tuple(scenarios.box_lo), box_hi=tuple(scenarios.box_hi))
 
 
 def verify(vf: NeuralValueFunction, dynamics: ControlAffineDynamics, n_samples: int = 100_000, *,
            beta: float = 1e-10, epsilon: float = 1e-3, t0: float = 0.0, dt: float | None = None, seed: int = 0,
-           batch_size: int = 8192) -> VerificationReport:
+           batch_size: int = 8192, box=None) -> VerificationReport:
     """Verify the learned value function at time ``t0``: `sample_scenarios` then `certify`.
 
     Raises ValueError when ``n_samples`` is too small for (epsilon, beta) to be certified with
@@ -221,5 +241,39 @@ def verify(vf: NeuralValueFunction, dynamics: ControlAffineDynamics, n_samples: 
     if max_violations(n_samples, epsilon, beta) < 0:
         need = math.ceil(math.log(beta) / math.log(1 - epsilon))
         raise ValueError(f"{n_samples} samples cannot certify epsilon={epsilon}, beta={beta}: need at least {need}")
-    return certify(sample_scenarios(vf, dynamics, n_samples, t0=t0, dt=dt, seed=seed, batch_size=batch_size),
-                   epsilon, beta)
+    return certify(sample_scenarios(vf, dynamics, n_samples, t0=t0, dt=dt, seed=seed, batch_size=batch_size,
+                                    box=box), epsilon, beta)
+
+
+def impossible_values(vf: NeuralValueFunction, n_samples: int = 65536, *, t: float = 0.0, seed: int = 0,
+                      batch_size: int = 16384) -> dict:
+    """How much of the training box has a learned value that no value function of this l can have.
+
+    Both modes' V(x, t) is an optimal min over tau of l(x(tau)) (`hjgym.dynamics.base`), so
+    min l <= V(x, t) <= l(x) everywhere: a learned V below the smallest l (estimated as the
+    smallest l at the ``n_samples`` uniform states of the training box, an upper bound of the
+    true minimum, exact when it lies in the box) or above l(x) is wrong whatever the rollouts say.
+    A free convergence check, with no rollout. Values within ``tolerance`` = 1e-4 x (the sampled
+    range of l) of a bound count as on it.
+
+    Returns the shares of the sampled box (``below_min_l``, ``above_l``), the share of the
+    learned set ({V <= 0} for liveness, {V > 0} for safety) below min l
+    (``learned_below_min_l``), ``min_l`` and ``n_samples``.
+    """
+    base = vf.with_level(0.0)
+    rng = np.random.default_rng(seed)
+    lo, hi = np.asarray(vf.lo, np.float64), np.asarray(vf.hi, np.float64)
+    x = (lo + (hi - lo) * rng.uniform(size=(n_samples, vf.state_dim))).astype(np.float32)
+    values, targets = [], []
+    for start in range(0, n_samples, batch_size):
+        chunk = jnp.asarray(x[start:start + batch_size])
+        values.append(np.asarray(base.value(chunk, jnp.float32(t)), np.float64))
+        targets.append(np.asarray(jax.vmap(vf.target)(chunk), np.float64))
+    v, lx = np.concatenate(values), np.concatenate(targets)
+    min_l = float(lx.min())
+    tol = 1e-4 * max(float(lx.max()) - min_l, 1e-12)
+    below, above = v < min_l - tol, v > lx + tol
+    learned = v <= 0.0 if vf.mode == "liveness" else v > 0.0
+    return {"below_min_l": float(np.mean(below)), "above_l": float(np.mean(above)),
+            "learned_below_min_l": float(np.sum(below & learned) / max(int(np.sum(learned)), 1)),
+            "min_l": min_l, "n_samples": int(n_samples), "t": float(t)}

@@ -497,3 +497,84 @@ def test_out_of_domain_policies_of_the_neural_value_function():
         jax.block_until_ready(strict.value(below))
     with pytest.raises(ValueError, match="unknown out_of_domain policy 'wrap'"):
         vf.with_options(out_of_domain="wrap")
+
+
+def _constant_offset(vf, offset):
+    """The value function V = l + offset (the exact form at t = 0: the network outputs the
+    constant offset / (T s))."""
+    import equinox as eqx
+
+    net = vf.network
+    weights = net.weights[:-1] + (jnp.zeros_like(net.weights[-1]),)
+    biases = net.biases[:-1] + (jnp.full_like(net.biases[-1], offset / (vf.horizon * vf.value_scale)),)
+    return vf.with_network(eqx.tree_at(lambda n: (n.weights, n.biases), net, (weights, biases)))
+
+
+def test_impossible_values_are_values_no_value_function_of_l_can_have():
+    """min l <= V <= l for every value function of l: V = l passes, V = l + 0.1 lies above l
+    everywhere, and V = l - (the range of l) lies below min l wherever l is below its mean."""
+    from hjgym.reach.neural.verification import impossible_values
+
+    p = dubins_disk()
+    vf = initial_value_function(p, TINY)
+    exact = impossible_values(_constant_offset(vf, 0.0), 4096)
+    assert exact["below_min_l"] == 0.0 and exact["above_l"] == 0.0
+    assert -0.25 <= exact["min_l"] < -0.2  # sampled: an upper bound of min l = -0.25, which lies in the box
+    above = impossible_values(_constant_offset(vf, 0.1), 4096)
+    assert above["above_l"] == 1.0 and above["below_min_l"] == 0.0
+    # V = l - 1: below min l = -0.25 exactly where l < 0.75, i.e. |(x, y)| < 1: pi / 4 of the box
+    below = impossible_values(_constant_offset(vf, -1.0), 20000)
+    assert below["below_min_l"] == pytest.approx(math.pi / 4, abs=0.02) and below["above_l"] == 0.0
+    assert below["learned_below_min_l"] == 0.0  # safety's learned set {V > 0}: l > 1, never below min l
+
+
+def test_training_logs_the_impossible_values_and_records_them():
+    result = train(dubins_disk(), TINY.replace(log_every=2), progress=False)
+    assert result.checks[:, 0].tolist() == [2, 4, 6]
+    assert np.all((result.checks[:, 1:] >= 0) & (result.checks[:, 1:] <= 1))
+    record = result.value_function.metadata["training"]["impossible_values"]
+    assert record["below_min_l"] == pytest.approx(result.checks[-1, 1])
+    assert record["above_l"] == pytest.approx(result.checks[-1, 2])
+
+
+def test_verification_samples_the_verification_box_inside_the_training_box():
+    """A problem trained on a larger box than the one it is verified on: verification draws its
+    states in the verification box, and the fingerprint of a problem without one is unchanged."""
+    from hjgym.reach.neural.verification import sample_scenarios
+
+    base = dubins_disk()
+    assert "verify_lo" not in base.describe()  # the shipped dubins_disk files keep their fingerprints
+    p = NeuralProblem(base.name, base.dynamics, base.target, lo=(-1.5, -1.5, -math.pi), hi=(1.5, 1.5, math.pi),
+                      horizon=base.horizon, mode=base.mode, verify_lo=base.lo, verify_hi=base.hi)
+    assert p.verification_box == (base.lo, base.hi) and tr.fingerprint(p, TINY) != tr.fingerprint(base, TINY)
+    vf = initial_value_function(p, TINY)
+    assert np.allclose(np.asarray(vf.lo), p.lo)  # the network is normalised by the training box
+    sc = sample_scenarios(vf, p.dynamics, 500, dt=0.05, box=p.verification_box)
+    assert np.all(np.abs(sc.states[:, :2]) <= 1.0) and np.abs(sc.states[:, :2]).max() > 0.9
+    assert sc.box_lo == base.lo and sc.domain_volume == pytest.approx(base.volume())
+    assert np.abs(sample_scenarios(vf, p.dynamics, 500, dt=0.05).states[:, :2]).max() > 1.1  # the training box
+    with pytest.raises(ValueError, match="inside the network's training box"):
+        sample_scenarios(vf, p.dynamics, 10, box=((-2.0, -1.0, -math.pi), (1.0, 1.0, math.pi)))
+    with pytest.raises(ValueError, match="inside the training box"):
+        NeuralProblem("bad", base.dynamics, base.target, lo=base.lo, hi=base.hi, horizon=1.0, mode="safety",
+                      verify_lo=(-2.0, -1.0, -math.pi), verify_hi=base.hi)
+    with pytest.raises(ValueError, match="both verify_lo and verify_hi"):
+        NeuralProblem("bad", base.dynamics, base.target, lo=base.lo, hi=base.hi, horizon=1.0, mode="safety",
+                      verify_lo=base.lo)
+
+
+def test_rocket_report_says_which_box_is_which_and_the_impossible_values():
+    from hjgym.reach.neural.report import _boxes_and_checks
+
+    train_box = [[-150.0, -100.0, -3.1416, -200.0, -200.0, -10.0], [150.0, 150.0, 3.1416, 200.0, 200.0, 10.0]]
+    verify_box = [[-150.0, 10.0, -3.1416, -200.0, -200.0, -10.0], train_box[1]]
+    record = {"boxes": {"training": train_box, "verification": verify_box},
+              "impossible_values": {"n_samples": 50000, "t": 0.0, "below_min_l": 0.275, "min_l": -9.98,
+                                    "learned_below_min_l": 0.66, "above_l": 0.075}}
+    text = "\n".join(_boxes_and_checks(record))
+    assert "Training box" in text and "z in [-100, 150]" in text and "z in [10, 150]" in text
+    assert "27.5% have V < min l = -9.98 (66.0% of the learned set) and 7.5% have V > l" in text
+    record["boxes"]["verification"] = train_box
+    assert "Verification box (the start states, where scenarios are drawn): the same box." in "\n".join(
+        _boxes_and_checks(record))
+    assert _boxes_and_checks({}) == []  # records written before these were kept
