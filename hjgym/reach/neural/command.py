@@ -75,6 +75,9 @@ def run(args) -> int:
     print(f"step {result.step}/{config.steps} ({'finished' if result.finished else 'not finished: run again'}); "
           f"this session {session:.0f} s with compilation; training time over all sessions {result.wall_time_s:.0f} s"
           + (f"; loss {last[1]:.4g}" if last is not None else ""))
+    if len(result.checks):
+        print(f"impossible values at t = 0: V < min l on {100 * result.checks[-1, 1]:.1f}% of the training box, "
+              f"V > l on {100 * result.checks[-1, 2]:.1f}% (no value function of l has either)")
     record = {"problem": problem.name, "fingerprint": fp, "config": config.describe(), "step": result.step,
               "finished": result.finished, "wall_time_s": result.wall_time_s,
               "training": result.value_function.metadata.get("training")}
@@ -85,7 +88,8 @@ def run(args) -> int:
         print(f"saved {out}")
         record["saved"] = str(out)
     if args.verify:
-        report = verify(vf, problem.dynamics, args.verify, beta=args.beta, epsilon=args.epsilon)
+        report = verify(vf, problem.dynamics, args.verify, beta=args.beta, epsilon=args.epsilon,
+                        box=problem.verification_box)
         print(report.summary())
         record["verification"] = report.to_dict()
     if args.report:
