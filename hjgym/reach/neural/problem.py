@@ -97,9 +97,9 @@ class NeuralProblem:
         return float(np.prod(np.subtract(self.hi, self.lo)))
 
     def describe(self) -> dict:
-        """A JSON-able description for fingerprints: every number that changes the problem (the
-        verification box only when it is set, so problems without one keep their fingerprints)."""
-        out = {
+        """A JSON-able description for fingerprints: every number that changes what training
+        computes (not the verification box: verifying elsewhere does not change the network)."""
+        return {
             "dynamics": io.describe_pytree(self.dynamics),
             "target": io.describe_pytree(self.target),
             "lo": list(self.lo),
@@ -108,6 +108,3 @@ class NeuralProblem:
             "mode": self.mode,
             "angle_dims": list(self.angle_dims),
         }
-        if self.verify_lo is not None:
-            out["verify_lo"], out["verify_hi"] = list(self.verify_lo), list(self.verify_hi)
-        return out

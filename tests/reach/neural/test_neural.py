@@ -539,14 +539,15 @@ def test_training_logs_the_impossible_values_and_records_them():
 
 def test_verification_samples_the_verification_box_inside_the_training_box():
     """A problem trained on a larger box than the one it is verified on: verification draws its
-    states in the verification box, and the fingerprint of a problem without one is unchanged."""
+    states in the verification box; the box is not part of the network's fingerprint."""
     from hjgym.reach.neural.verification import sample_scenarios
 
     base = dubins_disk()
-    assert "verify_lo" not in base.describe()  # the shipped dubins_disk files keep their fingerprints
     p = NeuralProblem(base.name, base.dynamics, base.target, lo=(-1.5, -1.5, -math.pi), hi=(1.5, 1.5, math.pi),
                       horizon=base.horizon, mode=base.mode, verify_lo=base.lo, verify_hi=base.hi)
-    assert p.verification_box == (base.lo, base.hi) and tr.fingerprint(p, TINY) != tr.fingerprint(base, TINY)
+    assert p.verification_box == (base.lo, base.hi) and base.verification_box == (base.lo, base.hi)
+    elsewhere = NeuralProblem(p.name, p.dynamics, p.target, lo=p.lo, hi=p.hi, horizon=p.horizon, mode=p.mode)
+    assert tr.fingerprint(p, TINY) == tr.fingerprint(elsewhere, TINY) != tr.fingerprint(base, TINY)
     vf = initial_value_function(p, TINY)
     assert np.allclose(np.asarray(vf.lo), p.lo)  # the network is normalised by the training box
     sc = sample_scenarios(vf, p.dynamics, 500, dt=0.05, box=p.verification_box)
