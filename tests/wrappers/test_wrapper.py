@@ -269,16 +269,18 @@ def test_wrappers_share_one_compilation_and_keep_their_own_parameters(problem_vf
     u_short, _ = SmoothBlending(problem.dynamics, vf, "safety", gamma=0.2, step=0.05)(xs, np.tile(nominal, (2000, 1)))
     u_long, _ = SmoothBlending(problem.dynamics, vf, "safety", gamma=0.2, step=0.2)(xs, np.tile(nominal, (2000, 1)))
     state = xs[np.argmax(np.abs(np.asarray(u_short) - np.asarray(u_long))[:, 0])]  # where the steps differ
-    held = []
+    decide = _jit._COMPILED[("filter", statics[0])]
+    held, compiled = [], []
     for w, h in zip(stepped, (0.05, 0.2), strict=True):
         w.reset(options={"state": state})
         _, _, _, _, info = w.step(nominal)
+        compiled.append(decide._cache_size())
         direct, _ = SmoothBlending(problem.dynamics, vf, "safety", gamma=0.2, step=h)(state, nominal)
         np.testing.assert_allclose(info["safety_filter"]["action"], np.asarray(direct), atol=1e-7)
         assert info["safety_filter"]["step"] == pytest.approx(h)
         held.append(float(info["safety_filter"]["action"][0]))
     assert abs(held[0] - held[1]) > 1e-4  # the steps did matter here
-    assert _jit._COMPILED[("filter", statics[0])]._cache_size() == 2  # continuous and sampled-data
+    assert compiled[1] == compiled[0]  # the second step compiled nothing new
 
 
 def test_defaults_are_sampled_data_at_the_safe_level(problem_vf, tmp_path, monkeypatch):
