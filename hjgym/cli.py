@@ -147,9 +147,10 @@ def _add_train_value_parser(sub) -> None:
                              ("--time-limit", float, "stop after this many seconds with a checkpoint"),
                              ("--verify", int, "then verify with this many scenario samples")]:
         p.add_argument(flag, type=kind, default=None, help=text)
-    p.add_argument("--backward-precision", choices=["float32", "bfloat16"], default=None,
+    p.add_argument("--backward-precision", choices=["float32", "bfloat16", "auto"], default=None,
                    help="operands of the backward pass's width x width matmuls (bfloat16: faster on AMX CPUs "
-                        "and tensor-core GPUs; part of the run's fingerprint)")
+                        "and tensor-core GPUs; auto: bfloat16 there, else float32; part of the run's "
+                        "fingerprint). Default: the rocket preset's (bfloat16, the shipped run), auto otherwise")
     p.add_argument("--epsilon", type=float, default=1e-3, help="verification violation rate")
     p.add_argument("--beta", type=float, default=1e-10, help="verification confidence 1 - beta")
     p.add_argument("--checkpoint-dir", default=None, help="default: <cache>/neural")

@@ -16,7 +16,7 @@ def _config(args):
 
     base = ROCKET_CONFIG if args.problem == "rocket" else TrainConfig(width=64, depth=3, batch_size=4096, steps=3000,
                                                                         pretrain_steps=100, curriculum_steps=2000,
-                                                                        learning_rate=1e-4)
+                                                                        learning_rate=1e-4, backward_precision="auto")
     changes = {k: v for k, v in {"width": args.width, "depth": args.depth, "batch_size": args.batch,
                                  "steps": args.steps, "pretrain_steps": args.pretrain_steps,
                                  "curriculum_steps": args.curriculum_steps, "learning_rate": args.lr,
@@ -67,6 +67,13 @@ def run(args) -> int:
           f"across {config.resolved_devices()} device(s), chunks of {config.resolved_chunk()}, "
           f"{config.resolved_streams()} at a time")
     print(f"fingerprint {fp[:16]}; checkpoints in {ckpt_dir}")
+    from hjgym.reach.neural.config import preferred_backward_precision
+
+    preferred = preferred_backward_precision()
+    if config.backward_precision != preferred:
+        print(f"note: the backward pass runs in {config.backward_precision}, but this machine is faster in "
+              f"{preferred} (bfloat16 needs AMX or a GPU); --backward-precision auto chooses it (a run of its own "
+              "fingerprint)")
     started = time.perf_counter()
     result = train(problem, config, checkpoint_dir=ckpt_dir, resume=not args.no_resume, progress=not args.quiet,
                    time_limit=args.time_limit)

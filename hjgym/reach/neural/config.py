@@ -11,7 +11,8 @@ import numpy as np
 from hjgym.reach.neural.network import PRECISIONS
 from hjgym.reach.neural.value_function import FORMS
 
-__all__ = ["CPU_CHUNK", "CPU_DEVICE_CHUNK_ACTIVATIONS", "CPU_STREAMS", "TrainConfig", "auto_value_scale"]
+__all__ = ["CPU_CHUNK", "CPU_DEVICE_CHUNK_ACTIVATIONS", "CPU_STREAMS", "TrainConfig", "auto_value_scale",
+           "preferred_backward_precision"]
 
 #: the default chunk size and number of concurrent chunks on a single CPU device (bench/RESULTS.md:
 #: measured on a 2-core AVX-512/AMX machine, 3 x 128 network, batch 16,384)
@@ -87,8 +88,9 @@ class TrainConfig:
     def __post_init__(self):
         if self.form not in FORMS:
             raise ValueError(f"unknown form {self.form!r}; expected one of {FORMS}")
-        if self.backward_precision not in PRECISIONS:
-            raise ValueError(f"unknown backward precision {self.backward_precision!r}; expected one of {PRECISIONS}")
+        if self.backward_precision not in (*PRECISIONS, "auto"):
+            raise ValueError(f"unknown backward precision {self.backward_precision!r}; expected one of "
+                             f"{(*PRECISIONS, 'auto')}")
         for name in ("streams", "devices", "chunk_size"):
             if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1 or None; got {getattr(self, name)}")
@@ -162,6 +164,21 @@ def _largest_divisor(n: int, want) -> int:
     while n % want:
         want -= 1
     return want
+
+
+def preferred_backward_precision() -> str:
+    """What ``backward_precision="auto"`` resolves to: ``"bfloat16"`` where the hardware has
+    bfloat16 matrix units (a GPU or TPU backend; a CPU with AMX), else ``"float32"``.
+
+    Measured with bench/neural.py (3 x 256, batch 16,384, bench/RESULTS.md): on a Sapphire Rapids
+    (AMX) the bfloat16 backward trains as well and faster; on an AMD EPYC without AMX it is
+    slower than float32 (663 against 597 ms per step).
+    """
+    from hjgym._machine import cpu_flags
+
+    if jax.default_backend() != "cpu":
+        return "bfloat16"
+    return "bfloat16" if "amx_bf16" in cpu_flags() else "float32"
 
 
 def auto_value_scale(problem, n: int = 4096, seed: int = 12345) -> float:

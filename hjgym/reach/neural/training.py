@@ -27,7 +27,7 @@ import optax
 
 from hjgym.reach import io
 from hjgym.reach.io import read_archive, write_archive
-from hjgym.reach.neural.config import TrainConfig, auto_value_scale
+from hjgym.reach.neural.config import TrainConfig, auto_value_scale, preferred_backward_precision
 from hjgym.reach.neural.loss import loss_and_grad
 from hjgym.reach.neural.network import SineNetwork
 from hjgym.reach.neural.problem import NeuralProblem
@@ -60,9 +60,13 @@ class TrainResult:
 
 
 def resolve_config(problem: NeuralProblem, config: TrainConfig) -> TrainConfig:
-    """The config with ``value_scale`` filled in (`auto_value_scale` when None)."""
+    """The config with ``value_scale`` filled in (`auto_value_scale` when None) and
+    ``backward_precision="auto"`` resolved for this machine (`preferred_backward_precision`):
+    what is fingerprinted and recorded is the precision that runs."""
     if config.value_scale is None:
         config = config.replace(value_scale=auto_value_scale(problem))
+    if config.backward_precision == "auto":
+        config = config.replace(backward_precision=preferred_backward_precision())
     return config
 
 

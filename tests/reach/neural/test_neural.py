@@ -579,3 +579,20 @@ def test_rocket_report_says_which_box_is_which_and_the_impossible_values():
     assert "Verification box (the start states, where scenarios are drawn): the same box." in "\n".join(
         _boxes_and_checks(record))
     assert _boxes_and_checks({}) == []  # records written before these were kept
+
+
+def test_auto_backward_precision_is_chosen_by_the_hardware(monkeypatch):
+    """"auto" is bfloat16 with AMX (or a GPU), float32 without; it is resolved before the run is
+    fingerprinted, so an auto run is the same run as one that names the precision it got."""
+    import hjgym._machine as machine
+    from hjgym.reach.neural import config as cfg
+
+    p = dubins_disk()
+    auto = TINY.replace(backward_precision="auto")
+    for flags, want in [(("avx2",), "float32"), (("avx2", "avx512f", "amx_bf16", "amx_tile"), "bfloat16")]:
+        monkeypatch.setattr(machine, "cpu_flags", lambda flags=flags: flags)
+        assert cfg.preferred_backward_precision() == want
+        assert tr.resolve_config(p, auto).backward_precision == want
+        assert tr.fingerprint(p, auto) == tr.fingerprint(p, TINY.replace(backward_precision=want))
+    with pytest.raises(ValueError, match="unknown backward precision 'half'"):
+        TrainConfig(backward_precision="half")
