@@ -9,9 +9,11 @@ import importlib
 
 __version__ = "0.1.0"
 
-__all__ = ["__version__", "dynamics", "envs", "problems", "reach", "sets", "value_function"]
+__all__ = ["__version__", "baselines", "dynamics", "envs", "filters", "metrics", "problems", "reach", "sets",
+           "value_function", "wrappers"]
 
-_SUBMODULES = {"dynamics", "envs", "problems", "reach", "sets"}
+#: loaded on first access (``hjgym.filters``), so ``import hjgym`` starts neither JAX nor pymunk
+_SUBMODULES = {"baselines", "dynamics", "envs", "filters", "metrics", "problems", "reach", "sets", "wrappers"}
 
 
 def value_function(name, **kwargs):

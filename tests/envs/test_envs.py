@@ -50,6 +50,11 @@ def test_import_registers_ids_without_loading_jax_or_pymunk():
     subprocess.run([sys.executable, "-c", code], check=True)
     for env_id in IDS:
         assert gym.spec(env_id).vector_entry_point is not None
+    # every layer is an attribute of the package, loaded on first access; the filters need no QP solver
+    code = ("import sys, hjgym; assert 'jax' not in sys.modules; "
+            "assert callable(hjgym.filters.make_filter) and hjgym.wrappers.SafetyFilterWrapper and hjgym.metrics; "
+            "assert 'qpsolvers' not in sys.modules and 'scipy' not in sys.modules, 'the filters loaded a QP stack'")
+    subprocess.run([sys.executable, "-c", code], check=True)
     # without importing hjgym first: Gymnasium's module-prefixed id (the README says so)
     code = "import gymnasium as gym; env = gym.make('hjgym:hjgym/DubinsClutter-v0'); print(env.action_space.shape)"
     assert subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.strip() \
