@@ -91,7 +91,7 @@ def rocket_report(vf, n_samples: int, seed: int = 0) -> dict:
     """Verification of a rocket value function (module docstring): a JSON-able dict."""
     from hjgym.dynamics import Rocket6D
     from hjgym.reach.neural.presets import get_neural_problem
-    from hjgym.reach.neural.verification import certify, impossible_values, sample_scenarios
+    from hjgym.reach.neural.verification import certify, conditional_certificate, impossible_values, sample_scenarios
 
     dynamics = Rocket6D()
     box = get_neural_problem("rocket").verification_box
@@ -101,6 +101,8 @@ def rocket_report(vf, n_samples: int, seed: int = 0) -> dict:
            "boxes": {"training": [np.asarray(vf.lo).tolist(), np.asarray(vf.hi).tolist()],
                      "verification": [list(box[0]), list(box[1])]},
            "impossible_values": impossible_values(vf, COMPARE_N, seed=seed),
+           "conditional": conditional_certificate(vf, dynamics, epsilon=1e-3, beta=1e-16, dt=DT, seed=seed,
+                                                  box=box).to_dict(),
            "verification_command": (f"hjgym.reach.neural.verification.sample_scenarios(vf, Rocket6D(), {n_samples}, "
                                     f"dt={DT}, seed={seed}, box=get_neural_problem('rocket').verification_box) "
                                     f"then certify(eps, beta={BETA:g})")}
@@ -168,6 +170,21 @@ def _boxes_and_checks(record: dict) -> list[str]:
                 f"({100 * iv['learned_below_min_l']:.1f}% of the learned set) and {100 * iv['above_l']:.1f}% have "
                 "V > l: a convergence check with no rollout (`hjgym.reach.neural.verification.impossible_values`; "
                 "training logs it every log block).", ""]
+    cc = record.get("conditional")
+    if cc:
+        v = record["verification"][0]
+        got = ("no set certified" if cc["delta"] is None else
+               f"delta = {cc['delta']:.3f}, the set holds {100 * cc['set_fraction']:.2f}% of the box")
+        out += ["## Two certificates side by side", "",
+                "| certificate | statement | result |", "|---|---|---|",
+                f"| hjgym's (domain-wide, `certify`) | with confidence 1 - {v['beta']:g}, at most a fraction "
+                f"{v['epsilon']:g} of the verification box lies in the set and violates (N = {v['n_samples']:,}, "
+                f"k = {v['max_violations']}) | delta = {v['delta']:.3f}, the set holds "
+                f"{100 * v['verified_fraction']:.2f}% of the box |",
+                f"| the verification code's (conditional, `conditional_certificate`) | with confidence 1 - "
+                f"{cc['beta']:g}, a state drawn in the set violates with probability at most {cc['epsilon']:g} "
+                f"(N = {cc['n_samples']:,} drawn inside the set, no violation allowed; {cc['rounds']} round(s), "
+                f"violations {list(cc['violations_per_round'])}) | {got} |", ""]
     return out
 
 

@@ -37,8 +37,8 @@ import numpy as np
 from hjgym.dynamics.base import ControlAffineDynamics, rk4_step
 from hjgym.reach.neural.value_function import NeuralValueFunction
 
-__all__ = ["Scenarios", "VerificationReport", "certify", "impossible_values", "max_violations", "rollout_costs",
-           "sample_scenarios", "verify"]
+__all__ = ["ConditionalCertificate", "Scenarios", "VerificationReport", "certify", "conditional_certificate",
+           "impossible_values", "max_violations", "rollout_costs", "sample_scenarios", "verify"]
 
 
 @dataclass(frozen=True)
@@ -277,3 +277,83 @@ def impossible_values(vf: NeuralValueFunction, n_samples: int = 65536, *, t: flo
     return {"below_min_l": float(np.mean(below)), "above_l": float(np.mean(above)),
             "learned_below_min_l": float(np.sum(below & learned) / max(int(np.sum(learned)), 1)),
             "min_l": min_l, "n_samples": int(n_samples), "t": float(t)}
+
+
+@dataclass(frozen=True)
+class ConditionalCertificate:
+    """What `conditional_certificate` found: with confidence 1 - ``beta``, a state drawn uniformly
+    from the set ({V <= delta} for liveness, {V > delta} for safety) inside the box violates with
+    probability at most ``epsilon`` (conditional on lying in the set, unlike `certify`'s
+    fraction of the whole box). ``delta`` is None when no set was certified within
+    ``max_rounds``; ``set_fraction`` is the box's share in the final set (from the rejection
+    sampling's acceptance rate)."""
+
+    mode: str
+    delta: float | None
+    epsilon: float
+    beta: float
+    n_samples: int  # per round: ceil(log(beta) / log(1 - epsilon)), zero violations allowed
+    rounds: int
+    set_fraction: float
+    violations_per_round: tuple[int, ...]
+    box_lo: tuple[float, ...]
+    box_hi: tuple[float, ...]
+    seed: int
+    wall_time_s: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def conditional_certificate(vf: NeuralValueFunction, dynamics: ControlAffineDynamics, *, delta: float = 0.0,
+                            epsilon: float = 1e-3, beta: float = 1e-16, t0: float = 0.0, dt: float | None = None,
+                            seed: int = 0, box=None, max_rounds: int = 20, batch_size: int = 8192,
+                            max_draws: int = 50_000_000) -> ConditionalCertificate:
+    """The certificate of the DeepReach verification code (Lin and Bansal): draw
+    N = ceil(log(beta) / log(1 - epsilon)) states uniformly inside the set at level ``delta``
+    (rejection sampling in ``box``, by default the training box), roll each out under the
+    induced policy and allow no violation. If some violate, the level moves past the worst
+    violating value (liveness: just below the smallest violating V; safety: to the largest) and
+    a fresh sample is drawn, up to ``max_rounds`` rounds. This is a statement conditional on the
+    set (P[violation | x in set] <= epsilon), where `certify` bounds the box-wide share of
+    violating states in the set; the two are reported side by side."""
+    started = time.perf_counter()
+    if not (0 < epsilon < 1 and 0 < beta < 1):
+        raise ValueError(f"need 0 < epsilon, beta < 1; got epsilon={epsilon}, beta={beta}")
+    n_req = math.ceil(math.log(beta) / math.log(1 - epsilon))
+    base = vf.with_level(0.0)
+    lo, hi = _box(vf, box)
+    rng = np.random.default_rng(seed)
+    liveness = vf.mode == "liveness"
+    level, counts, fraction = float(delta), [], 0.0
+
+    def inside(values):
+        return values <= level if liveness else values > level
+
+    for _ in range(max_rounds):
+        kept, drawn, accepted = [], 0, 0
+        while accepted < n_req:
+            if drawn >= max_draws:  # the set is (nearly) empty
+                return ConditionalCertificate(vf.mode, None, epsilon, beta, n_req, len(counts),
+                                              accepted / max(drawn, 1), tuple(counts), tuple(lo.tolist()),
+                                              tuple(hi.tolist()), seed, time.perf_counter() - started)
+            x = (lo + (hi - lo) * rng.uniform(size=(batch_size, vf.state_dim))).astype(np.float32)
+            ok = inside(np.asarray(base.value(jnp.asarray(x), jnp.float32(t0))))
+            drawn += batch_size
+            accepted += int(ok.sum())
+            kept.append(x[ok])
+        fraction = accepted / drawn
+        states = np.concatenate(kept)[:n_req]
+        values = np.asarray(base.value(jnp.asarray(states), jnp.float32(t0)), np.float64)
+        costs = rollout_costs(base, dynamics, states, t0, dt, batch_size)
+        fails = costs > 0.0 if liveness else costs <= 0.0
+        counts.append(int(fails.sum()))
+        if not fails.any():
+            return ConditionalCertificate(vf.mode, level, epsilon, beta, n_req, len(counts), fraction, tuple(counts),
+                                          tuple(lo.tolist()), tuple(hi.tolist()), seed, time.perf_counter() - started)
+        if liveness:
+            level = float(np.nextafter(np.float32(values[fails].min()), np.float32(-np.inf)))
+        else:
+            level = float(values[fails].max())
+    return ConditionalCertificate(vf.mode, None, epsilon, beta, n_req, len(counts), fraction, tuple(counts),
+                                  tuple(lo.tolist()), tuple(hi.tolist()), seed, time.perf_counter() - started)

@@ -579,6 +579,14 @@ def test_rocket_report_says_which_box_is_which_and_the_impossible_values():
     assert "Verification box (the start states, where scenarios are drawn): the same box." in "\n".join(
         _boxes_and_checks(record))
     assert _boxes_and_checks({}) == []  # records written before these were kept
+    record = {"verification": [{"beta": 1e-10, "epsilon": 1e-3, "n_samples": 100000, "max_violations": 55,
+                                "delta": -2.5, "verified_fraction": 0.0014}],
+              "conditional": {"delta": -4.25, "set_fraction": 0.0009, "beta": 1e-16, "epsilon": 1e-3,
+                              "n_samples": 36825, "rounds": 3, "violations_per_round": [40, 2, 0]}}
+    text = "\n".join(_boxes_and_checks(record))
+    assert "| delta = -2.500, the set holds 0.14% of the box |" in text
+    assert "N = 36,825 drawn inside the set, no violation allowed; 3 round(s), violations [40, 2, 0]) | " \
+           "delta = -4.250, the set holds 0.09% of the box |" in text
 
 
 def test_auto_backward_precision_is_chosen_by_the_hardware(monkeypatch):
@@ -596,3 +604,22 @@ def test_auto_backward_precision_is_chosen_by_the_hardware(monkeypatch):
         assert tr.fingerprint(p, auto) == tr.fingerprint(p, TINY.replace(backward_precision=want))
     with pytest.raises(ValueError, match="unknown backward precision 'half'"):
         TrainConfig(backward_precision="half")
+
+
+def test_conditional_certificate_draws_inside_the_set_and_allows_no_violation(disk_reach_problem):
+    """The verification code's certificate: N = ceil(log beta / log(1 - eps)) states drawn inside
+    the set, zero violations. An optimistic reach set (claims |x| <= 1.4, the truth is 1.2) is
+    shrunk until a fresh sample has no violation; a conservative one is certified as it is."""
+    from hjgym.reach.neural.verification import conditional_certificate
+
+    dyn = disk_reach_problem.dynamics
+    optimistic = conditional_certificate(_constant_rate_vf(disk_reach_problem, 1.2), dyn, epsilon=1e-2, beta=1e-3,
+                                         dt=0.01, batch_size=4096)
+    assert optimistic.n_samples == math.ceil(math.log(1e-3) / math.log(1 - 1e-2)) == 688
+    assert optimistic.violations_per_round[0] > 0 and optimistic.violations_per_round[-1] == 0
+    assert optimistic.rounds >= 2 and -0.2 - 1e-3 < optimistic.delta < -0.15  # back to about {|x| <= 1.2}
+    assert optimistic.set_fraction == pytest.approx(math.pi * 1.2 ** 2 / 16, abs=0.03)
+    conservative = conditional_certificate(_constant_rate_vf(disk_reach_problem, 0.9), dyn, epsilon=1e-2, beta=1e-3,
+                                           dt=0.01, batch_size=4096)
+    assert conservative.delta == 0.0 and conservative.rounds == 1 and conservative.violations_per_round == (0,)
+    json.dumps(conservative.to_dict())
