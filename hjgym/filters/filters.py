@@ -38,6 +38,7 @@ from collections.abc import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from hjgym.dynamics.base import ControlAffineDynamics, mode_sign, rk4_step
 from hjgym.filters.projection import solve_projection
@@ -180,6 +181,12 @@ class _ValueFilter(Filter):
     value_function: ValueFunction
     mode: str = eqx.field(static=True, default="safety")
     step: jnp.ndarray | None = eqx.field(default=None, converter=_step_converter)
+
+    @property
+    def control_step(self) -> float | None:
+        """The step in seconds as a plain float (the float32 value's shortest decimal, 0.05 for a
+        step of 0.05), or None for the continuous-time filter: for reports and records."""
+        return None if self.step is None else float(str(np.float32(self.step)))
 
     def __check_init__(self):
         mode_sign(self.mode)

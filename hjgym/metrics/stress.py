@@ -123,8 +123,8 @@ def stress_cell(venv, filter: str, nominal, episodes: int, *, seed: int = 0, **f
         done += ended
         violated[ended] = succeeded[ended] = False
         pending = term | trunc
-    level = getattr(wrapped.filter, "level", None)
+    report = info["safety_filter"]  # the wrapper's step and level, as plain floats (or None)
     return StressResult(episodes=int(quota.sum()), violating=n_viol, min_signed_distance=min_sd,
-                        step=getattr(wrapped.filter, "step", None), level=None if level is None else float(level),
+                        step=report["step"], level=report["level"],
                         intervention_rate=interventions / max(1, steps), success_rate=n_succ / max(1, int(quota.sum())),
                         steps=steps, seconds=time.perf_counter() - started)

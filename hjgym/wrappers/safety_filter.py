@@ -165,9 +165,8 @@ def _build_filter(spec, source, probe, *, step, level, **params):
 
 def _report(flt: Filter) -> dict[str, Any]:
     """The filter's control step and level, for ``info["safety_filter"]``."""
-    step = getattr(flt, "step", None)
     level = getattr(flt, "level", None)
-    return {"step": None if step is None else float(step), "level": None if level is None else float(level)}
+    return {"step": getattr(flt, "control_step", None), "level": None if level is None else float(level)}
 
 
 def _compiled(flt: Filter):

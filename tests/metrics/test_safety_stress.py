@@ -24,6 +24,7 @@ def test_default_filters_keep_the_dubins_car_out(dubins_vf_medium, name, params,
     venv = DubinsClutterVectorEnv(num_envs=EPISODES, value_function=dubins_vf_medium, horizon=10.0)
     r = stress_cell(venv, name, nominal, EPISODES, **params)
     assert r.step == pytest.approx(0.05) and r.level is not None and r.level > 0
+    assert type(r.step) is float and type(r.level) is float  # plain numbers: the rows are written as JSON
     assert r.violating == 0 and r.min_signed_distance > 0, r
     assert r.intervention_rate > 0.05  # the nominal did push: the filter had work to do
 
