@@ -238,7 +238,7 @@ def train(problem: NeuralProblem, config: TrainConfig | None = None, *, checkpoi
 
         bar = progress_bar(total=config.steps, initial=min(step, config.steps), desc=f"training {problem.name}",
                            unit="step")
-    rows, check_rows = [history], [checks]
+    rows, check_rows, check = [history], [checks], None
     last_ckpt = step
     try:
         while step < config.steps:
@@ -279,7 +279,7 @@ def train(problem: NeuralProblem, config: TrainConfig | None = None, *, checkpoi
         problem=problem.name, fingerprint=fp, config=config.describe(),
         training={"steps": step, "finished": step >= config.steps, "wall_time_s": wall,
                   "final_loss": float(history[-1, 1]) if len(history) else None,
-                  "impossible_values": impossible_values(vf, _CHECK_SAMPLES, seed=config.seed),
+                  "impossible_values": check or impossible_values(vf, _CHECK_SAMPLES, seed=config.seed),
                   "backend": jax.default_backend(), "device": str(jax.devices()[0]),
                   "machine": _machine_line(),
                   "cpu_count": _cpu_count(), "jax": jax.__version__,

@@ -327,33 +327,32 @@ def conditional_certificate(vf: NeuralValueFunction, dynamics: ControlAffineDyna
     liveness = vf.mode == "liveness"
     level, counts, fraction = float(delta), [], 0.0
 
-    def inside(values):
-        return values <= level if liveness else values > level
+    def result(certified: float | None) -> ConditionalCertificate:
+        return ConditionalCertificate(vf.mode, certified, epsilon, beta, n_req, len(counts), fraction, tuple(counts),
+                                      tuple(lo.tolist()), tuple(hi.tolist()), seed, time.perf_counter() - started)
 
     for _ in range(max_rounds):
-        kept, drawn, accepted = [], 0, 0
+        kept, kept_values, drawn, accepted = [], [], 0, 0
         while accepted < n_req:
             if drawn >= max_draws:  # the set is (nearly) empty
-                return ConditionalCertificate(vf.mode, None, epsilon, beta, n_req, len(counts),
-                                              accepted / max(drawn, 1), tuple(counts), tuple(lo.tolist()),
-                                              tuple(hi.tolist()), seed, time.perf_counter() - started)
+                fraction = accepted / max(drawn, 1)
+                return result(None)
             x = (lo + (hi - lo) * rng.uniform(size=(batch_size, vf.state_dim))).astype(np.float32)
-            ok = inside(np.asarray(base.value(jnp.asarray(x), jnp.float32(t0))))
+            v = np.asarray(base.value(jnp.asarray(x), jnp.float32(t0)), np.float64)
+            ok = v <= level if liveness else v > level
             drawn += batch_size
             accepted += int(ok.sum())
             kept.append(x[ok])
+            kept_values.append(v[ok])
         fraction = accepted / drawn
-        states = np.concatenate(kept)[:n_req]
-        values = np.asarray(base.value(jnp.asarray(states), jnp.float32(t0)), np.float64)
+        states, values = np.concatenate(kept)[:n_req], np.concatenate(kept_values)[:n_req]
         costs = rollout_costs(base, dynamics, states, t0, dt, batch_size)
         fails = costs > 0.0 if liveness else costs <= 0.0
         counts.append(int(fails.sum()))
         if not fails.any():
-            return ConditionalCertificate(vf.mode, level, epsilon, beta, n_req, len(counts), fraction, tuple(counts),
-                                          tuple(lo.tolist()), tuple(hi.tolist()), seed, time.perf_counter() - started)
+            return result(level)
         if liveness:
             level = float(np.nextafter(np.float32(values[fails].min()), np.float32(-np.inf)))
         else:
             level = float(values[fails].max())
-    return ConditionalCertificate(vf.mode, None, epsilon, beta, n_req, len(counts), fraction, tuple(counts),
-                                  tuple(lo.tolist()), tuple(hi.tolist()), seed, time.perf_counter() - started)
+    return result(None)
