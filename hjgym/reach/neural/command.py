@@ -20,6 +20,7 @@ def _config(args):
     changes = {k: v for k, v in {"width": args.width, "depth": args.depth, "batch_size": args.batch,
                                  "steps": args.steps, "pretrain_steps": args.pretrain_steps,
                                  "curriculum_steps": args.curriculum_steps, "learning_rate": args.lr,
+                                 "lr_half_life": args.lr_half_life,
                                  "seed": args.seed, "chunk_size": args.chunk, "streams": args.streams,
                                  "devices": args.devices,
                                  "backward_precision": args.backward_precision}.items() if v is not None}

@@ -28,7 +28,7 @@ CPU_DEVICE_CHUNK_ACTIVATIONS = 131072
 _NOT_FINGERPRINTED = ("steps", "chunk_size", "streams", "devices", "checkpoint_every", "log_every")
 #: fields added after weights were shipped: fingerprinted only away from their default, so
 #: existing files and checkpoints keep their fingerprints
-_LATER_FIELDS = {"backward_precision": "float32"}
+_LATER_FIELDS = {"backward_precision": "float32", "lr_half_life": None}
 
 
 @dataclass(frozen=True)
@@ -44,7 +44,9 @@ class TrainConfig:
     over ``curriculum_steps``, then T. ``boundary_fraction`` of every batch sits at t = T
     (DeepReach's source samples).
 
-    Optimisation: optax Adam, ``learning_rate``, optional global-norm ``grad_clip``;
+    Optimisation: optax Adam, ``learning_rate``, halved every ``lr_half_life`` steps (None: held
+    constant; a schedule in steps taken, not in ``steps``, so a run resumed with more steps goes
+    on down the same curve), optional global-norm ``grad_clip``;
     ``backward_precision`` ``"bfloat16"`` runs the backward pass's matmuls on bfloat16 operands
     (float32 accumulation; loss and forward pass float32), faster where the hardware has bfloat16
     matrix units (this CPU's AMX; GPU tensor cores); ``steps``
@@ -72,6 +74,7 @@ class TrainConfig:
     batch_size: int = 16384
     learning_rate: float = 2e-5
     grad_clip: float | None = None
+    lr_half_life: int | None = None
     backward_precision: str = "float32"
     pretrain_steps: int = 1000
     curriculum_steps: int = 10000
@@ -103,6 +106,8 @@ class TrainConfig:
             raise ValueError(f"boundary_fraction must be in [0, 1); got {self.boundary_fraction}")
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate must be > 0; got {self.learning_rate}")
+        if self.lr_half_life is not None and self.lr_half_life < 1:
+            raise ValueError(f"lr_half_life must be >= 1 or None; got {self.lr_half_life}")
         if self.value_scale is not None and not self.value_scale > 0:
             raise ValueError(f"value_scale must be > 0; got {self.value_scale}")
 

@@ -98,7 +98,10 @@ def initial_value_function(problem: NeuralProblem, config: TrainConfig) -> Neura
 
 
 def _optimizer(config: TrainConfig):
-    adam = optax.adam(config.learning_rate)
+    rate = config.learning_rate
+    if config.lr_half_life is not None:
+        rate = optax.exponential_decay(rate, transition_steps=config.lr_half_life, decay_rate=0.5)
+    adam = optax.adam(rate)
     return adam if config.grad_clip is None else optax.chain(optax.clip_by_global_norm(config.grad_clip), adam)
 
 

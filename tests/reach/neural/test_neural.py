@@ -187,8 +187,32 @@ def test_fingerprint_ignores_speed_settings_only():
     assert tr.fingerprint(p, TINY.replace(seed=1)) != f
     assert tr.fingerprint(p, TINY.replace(width=32)) != f
     assert tr.fingerprint(dubins_disk(radius=0.3), TINY) != f
+    assert tr.fingerprint(p, TINY.replace(lr_half_life=None)) == f  # a later field, at its default: left out
+    assert tr.fingerprint(p, TINY.replace(lr_half_life=100)) != f
     with pytest.raises(ValueError, match="form"):
         TrainConfig(form="nope")
+    with pytest.raises(ValueError, match="lr_half_life must be >= 1 or None; got 0"):
+        TrainConfig(lr_half_life=0)
+
+
+def test_learning_rate_halves_every_half_life_of_steps_taken():
+    """Adam's step is the rate times a unit-scale direction: with a constant gradient its first
+    update has size rate (per parameter), and one half-life later half of it."""
+    opt = tr._optimizer(TINY.replace(learning_rate=1e-2, lr_half_life=10))
+    params = {"w": jnp.ones(3)}
+    state = opt.init(params)
+    sizes = []
+    for _ in range(21):
+        updates, state = opt.update({"w": jnp.full(3, 0.5)}, state, params)
+        sizes.append(float(jnp.abs(updates["w"][0])))
+    np.testing.assert_allclose(sizes[0], 1e-2, rtol=1e-3)
+    np.testing.assert_allclose(sizes[10], 0.5e-2, rtol=1e-3)
+    np.testing.assert_allclose(sizes[20], 0.25e-2, rtol=1e-3)
+    constant = tr._optimizer(TINY.replace(learning_rate=1e-2))
+    state = constant.init(params)
+    for _ in range(11):
+        u, state = constant.update({"w": jnp.full(3, 0.5)}, state, params)
+    np.testing.assert_allclose(float(jnp.abs(u["w"][0])), 1e-2, rtol=1e-3)  # no half-life: held
 
 
 @pytest.mark.slow
