@@ -139,7 +139,8 @@ def _add_train_value_parser(sub) -> None:
                              ("--pretrain-steps", int, "steps on the boundary condition alone, first"),
                              ("--curriculum-steps", int, "steps over which the time horizon grows"),
                              ("--lr", float, "Adam learning rate"),
-                             ("--lr-half-life", int, "halve the learning rate every this many steps"), ("--seed", int, "the run's random seed"),
+                             ("--lr-half-life", int, "halve the learning rate every this many steps"),
+                             ("--seed", int, "the run's random seed"),
                              ("--chunk", int, "batch chunk (speed only)"),
                              ("--streams", int, "chunks computed side by side per device (speed only)"),
                              ("--devices", int, "local devices each batch is split across (speed only; "
