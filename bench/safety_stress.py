@@ -1,7 +1,7 @@
 """Safety stress test: many filtered episodes under nominals that try to make the filter fail.
 
 For each environment x nominal x filter cell it runs ``--episodes`` episodes on a native vector
-environment of ``--num-envs`` copies with `hjgym.metrics.stress.stress_cell` and reports, per cell:
+environment of ``--num-envs`` copies with `hjgym.harness.stress.stress_cell` and reports, per cell:
 violating episodes (an episode with any step of cost > 0, i.e. l <= 0 at a step's end, pymunk's
 clearance on the Dubins cars), the smallest signed distance seen, the level the filter used, the
 intervention rate (steps where the applied action differs from the nominal one) and the success
@@ -34,7 +34,7 @@ from datetime import datetime, timezone
 import hjgym  # noqa: F401 - registers the environments
 from hjgym._machine import cpu_model
 from hjgym.envs import BlimpVectorEnv, BlimpWallsVectorEnv, DubinsClutterPhysicsVectorEnv, DubinsClutterVectorEnv
-from hjgym.metrics.stress import NOMINALS, stress_cell
+from hjgym.harness.stress import NOMINALS, stress_cell
 
 ENVS = {
     "dubins": (DubinsClutterVectorEnv, {}),

@@ -1,6 +1,6 @@
 """A nominal controller of your own, for `hjgym evaluate`, the boards and the wrappers.
 
-The controller protocol (hjgym.metrics.specs.NominalSpec): a controller is called with one
+The controller protocol (hjgym.harness.specs.NominalSpec): a controller is called with one
 observation and returns one action inside the environment's action space (an action outside it is
 an error, not clipped). ``reset(seed=...)``, if the controller has it, runs before every episode.
 An import path ``module:attribute`` may name

@@ -9,11 +9,13 @@ import importlib
 
 __version__ = "0.1.0"
 
-__all__ = ["__version__", "baselines", "dynamics", "envs", "filters", "metrics", "problems", "reach", "sets",
+__all__ = ["__version__", "baselines", "boards", "dynamics", "envs", "filters", "harness", "metrics", "problems",
+           "reach", "sets",
            "value_function", "wrappers"]
 
 #: loaded on first access (``hjgym.filters``), so ``import hjgym`` starts neither JAX nor pymunk
-_SUBMODULES = {"baselines", "dynamics", "envs", "filters", "metrics", "problems", "reach", "sets", "wrappers"}
+_SUBMODULES = {"baselines", "boards", "dynamics", "envs", "filters", "harness", "metrics", "problems", "reach", "sets",
+               "wrappers"}
 
 
 def value_function(name, **kwargs):

@@ -17,8 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
+from hjgym import _files as io
 from hjgym.dynamics import Blimp4D, ControlAffineDynamics, Dubins3D
-from hjgym.reach import io
+from hjgym.reach.grid import io as grid_io
 from hjgym.reach.grid.grid import Grid
 from hjgym.reach.grid.solver import Convergence, SolverSettings, evaluate_target, solve
 from hjgym.sets import Ball, Complement, Offset, Rectangle, Sphere, TargetFunction, Union
@@ -265,14 +266,14 @@ def load_or_solve(problem: ReachProblem, *, recompute: bool = False, progress: b
     path = cache_path(problem, directory, fp)
     if path.exists() and not recompute:
         try:
-            vf = io.load(path, expected_fingerprint=fp, expected_grid=problem.grid, **options)
+            vf = grid_io.load(path, expected_fingerprint=fp, expected_grid=problem.grid, **options)
             log.info("loaded %s from %s", problem.name, path)
             return vf, True
         except io.ValueFunctionFileError as exc:
             warnings.warn(f"{exc}; recomputing", RuntimeWarning, stacklevel=3)
     vf = problem.solve(progress=progress)
     try:
-        io.save(vf, path, fingerprint=fp)
+        grid_io.save(vf, path, fingerprint=fp)
     except OSError as exc:  # a read-only or full cache folder: the solve is not thrown away
         warnings.warn(f"the value function of {problem.name} could not be cached at {path} ({exc}); it is "
                       "returned uncached and will be solved again next time", RuntimeWarning, stacklevel=3)

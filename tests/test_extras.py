@@ -44,8 +44,8 @@ def test_train_and_solve_plot_stop_at_once_with_the_line(monkeypatch, capsys):
 
 
 def test_an_agent_entry_fails_before_any_episode(monkeypatch):
-    from hjgym.metrics.harness import sweep
-    from hjgym.metrics.rows import EvalConfig
+    from hjgym.harness.rows import EvalConfig
+    from hjgym.harness.sweep import sweep
 
     _hide(monkeypatch, "stable_baselines3")
     config = EvalConfig.make("hjgym/DubinsClutter-v0", "agent", "none", nominal_kwargs={"path": "dubins-ppo-none"},
@@ -55,8 +55,8 @@ def test_an_agent_entry_fails_before_any_episode(monkeypatch):
 
 
 def test_parquet_store_and_demo_figures_need_their_extras(monkeypatch, tmp_path):
-    from hjgym.metrics.demo import run_demo
-    from hjgym.metrics.rows import ResultStore
+    from hjgym.boards.demo import run_demo
+    from hjgym.harness.rows import ResultStore
 
     _hide(monkeypatch, "pyarrow", "matplotlib")
     with pytest.raises(MissingExtra, match="parquet"):

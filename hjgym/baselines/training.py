@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shlex
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -37,10 +38,11 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from hjgym._machine import machine_info
 from hjgym.baselines.sb3 import ALGORITHMS, ObservationScaler, algorithm_class
+from hjgym.envs import ENV_ALIASES
 from hjgym.envs import resolve_env_id as _resolve
 
 __all__ = ["ALGO_DEFAULTS", "SafetyRecorder", "TrainConfig", "TrainResult", "evaluate_policy",
-           "machine_info", "make_training_env", "resolve_env_id", "train", "training_value_function"]
+           "machine_info", "make_training_env", "resolve_env_id", "train", "train_command", "training_value_function"]
 
 
 #: per algorithm, the hyperparameters `train` uses unless ``algo_kwargs`` overrides them
@@ -253,6 +255,31 @@ def _versions() -> dict:
         except md.PackageNotFoundError:
             pass
     return out
+
+
+def train_command(config, out: str) -> str:
+    """The ``hjgym train`` command line that reproduces a `TrainConfig` (non-default options only)."""
+    short = {v: k for k, v in ENV_ALIASES.items()}.get(config.env_id, config.env_id)
+    parts = ["hjgym", "train", short]
+    for flag, value, default in (("--algo", config.algo, "ppo"), ("--filter", config.filter, "none"),
+                                 ("--gamma", config.gamma, None), ("--epsilon", config.epsilon, None),
+                                 ("--steps", config.steps, None), ("--seed", config.seed, None),
+                                 ("--n-envs", config.n_envs, 4), ("--eval-episodes", config.eval_episodes, 10),
+                                 ("--threads", config.threads, 1), ("--out", out, None)):
+        if value != default or flag in ("--steps", "--seed"):
+            parts += [flag, str(value)]
+    if config.value_grid is not None:
+        parts += ["--value-grid", ",".join(map(str, config.value_grid))]
+    for flag, value in (("--env-kwargs", config.env_kwargs), ("--algo-kwargs", config.algo_kwargs)):
+        if value:
+            parts += [flag, json.dumps(value, separators=(",", ":"))]
+    return " ".join(shlex.quote(str(p)) for p in parts)
+
+
+def _aliases() -> dict:
+    from hjgym.envs import ENV_ALIASES
+
+    return ENV_ALIASES
 
 
 def train(config: TrainConfig, out_dir, *, progress: bool = True, command: str | None = None,

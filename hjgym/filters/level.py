@@ -54,8 +54,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hjgym import _files as io
 from hjgym.dynamics.base import rk4_step
-from hjgym.reach import io
 
 __all__ = ["LevelFileError", "LevelSettings", "SafeLevel", "cached_safe_level", "safe_level", "supports_level"]
 
@@ -141,7 +141,7 @@ class SafeLevel:
 
 def supports_level(value_function, mode: str) -> bool:
     """Whether `safe_level` applies: a time-invariant grid value function of a safety problem."""
-    from hjgym.reach.value_function import GridValueFunction
+    from hjgym.reach.grid.value_function import GridValueFunction
 
     return mode == "safety" and isinstance(value_function, GridValueFunction) and value_function.is_time_invariant
 
@@ -271,7 +271,7 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
     """
     import time
 
-    from hjgym.reach.value_function import GridValueFunction
+    from hjgym.reach.grid.value_function import GridValueFunction
 
     settings = settings or LevelSettings()
     if not isinstance(value_function, GridValueFunction) or not value_function.is_time_invariant:

@@ -1,9 +1,11 @@
 """Value functions: the grid level-set solver and the ValueFunction interface."""
 
+from hjgym._files import ValueFunctionFileError
 from hjgym.reach.grid.grid import Grid
+from hjgym.reach.grid.io import load, save
 from hjgym.reach.grid.solver import ACCURACY, Convergence, SolverSettings, solve
-from hjgym.reach.io import ValueFunctionFileError, load, save
-from hjgym.reach.value_function import GridValueFunction, ValueFunction
+from hjgym.reach.grid.value_function import GridValueFunction
+from hjgym.reach.value_function import ValueFunction
 
 __all__ = ["ACCURACY", "Convergence", "Grid", "GridValueFunction", "NeuralValueFunction", "SolverSettings",
            "ValueFunction", "ValueFunctionFileError", "load", "neural", "save", "solve"]

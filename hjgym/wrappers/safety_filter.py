@@ -127,8 +127,8 @@ def _resolve_level(level, spec, source, step, env):
         warnings.warn("the environment gives no target function l(x), so the safe level cannot be checked; the "
                       "filter runs at level 0 (pass target=... or level=...)", RuntimeWarning, stacklevel=4)
         return 0.0, None
+    from hjgym._files import dynamics_fingerprint
     from hjgym.problems import cache_dir
-    from hjgym.reach.io import dynamics_fingerprint
 
     found = cached_safe_level(source.dynamics, source.value_function, source.target, step, cache_dir(),
                               progress=_progress_bar(f"safe level at step {step:g} s (once, then cached)"))

@@ -118,7 +118,7 @@ def test_sac_trains_and_the_rocket_filter_uses_the_shipped_value_function(tmp_pa
 
 
 def test_experiment_runs_resumes_and_summarizes(tmp_path):
-    from hjgym.baselines.experiment import load_manifest, run, summarize
+    from hjgym.boards.training import load_manifest, run, summarize
 
     manifest_path = tmp_path / "exp" / "manifest.json"
     manifest_path.parent.mkdir()

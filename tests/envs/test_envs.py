@@ -267,7 +267,7 @@ def test_bad_construction_and_start_values_are_named():
         gym.make("hjgym/Blimp-v0", horizon=float("inf"))
     with pytest.raises(ValueError, match="dt must be a positive finite number of seconds; got '0.05'"):
         gym.make("hjgym/DubinsClutter-v0", dt="0.05")
-    from hjgym.metrics import EvalConfig
+    from hjgym.harness import EvalConfig
 
     with pytest.raises(ValueError, match="seed must be an integer >= 0"):
         EvalConfig.make("hjgym/DubinsClutter-v0", seed=-1)

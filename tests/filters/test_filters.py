@@ -440,7 +440,7 @@ def test_make_filter_rejects_unknown_names_and_parameters(dubins_medium):
 def test_one_table_of_filter_names_for_make_filter_the_wrapper_and_the_harness(dubins_medium):
     """The paper's names ("LR", "SB", "pi*") in any case mean the same filter everywhere."""
     from hjgym.filters import ALIASES, FILTER_PARAMS, FILTERS, ReachabilityController, SmoothBlending, filter_key
-    from hjgym.metrics.specs import FILTER_ALIASES, FilterSpec
+    from hjgym.harness.specs import FILTER_ALIASES, FilterSpec
 
     problem, vf = dubins_medium
     assert FILTER_PARAMS == {name: params for name, (_, params) in FILTERS.items()}

@@ -24,7 +24,7 @@ from hjgym.filters import LeastRestrictive, SmoothBlending
 from hjgym.filters import level as level_module
 from hjgym.filters.level import LevelFileError, LevelSettings, cached_safe_level, load_level, safe_level
 from hjgym.reach import Grid
-from hjgym.reach.value_function import GridValueFunction
+from hjgym.reach.grid.value_function import GridValueFunction
 from hjgym.sets import Ball, Complement, Rectangle, Sphere
 
 RADIUS = 0.3 / 0.75  # Dubins3D(): speed 0.3 m/s, turn rate 0.75 rad/s

@@ -105,7 +105,7 @@ def test_bad_inputs_are_named(bad, match):
 
 
 def test_pure_layer_imports_no_gymnasium_jax_or_torch():
-    code = ("import sys; import hjgym.metrics.metrics, hjgym.metrics.specs, hjgym.metrics.rows; "
+    code = ("import sys; import hjgym.metrics.metrics, hjgym.harness.specs, hjgym.harness.rows; "
             "bad = [m for m in ('jax', 'torch', 'matplotlib', 'ray') if m in sys.modules]; print(bad)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"

@@ -12,11 +12,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hjgym import problems
+from hjgym import _files, problems
+from hjgym._files import ValueFunctionFileError
 from hjgym.dynamics import Dubins3D
 from hjgym.problems import ReachProblem
-from hjgym.reach import Convergence, Grid, GridValueFunction, SolverSettings, io
-from hjgym.reach.io import ValueFunctionFileError
+from hjgym.reach import Convergence, Grid, GridValueFunction, SolverSettings
+from hjgym.reach.grid import io
 from hjgym.sets import Sphere
 
 GRID = Grid((0.0, -1.0), (1.0, 2.0), (5, 6))
@@ -228,7 +229,7 @@ def test_fingerprint_is_deterministic_and_sensitive():
     for name, other in fingerprints.items():
         assert other != fp, name
     assert len(set(fingerprints.values())) == len(fingerprints)
-    assert io.fingerprint({"a": 1, "b": [1, 2]}) == io.fingerprint({"b": [1, 2], "a": 1})
+    assert _files.fingerprint({"a": 1, "b": [1, 2]}) == _files.fingerprint({"b": [1, 2], "a": 1})
 
 
 def test_with_accuracy_keeps_the_other_settings():
@@ -363,7 +364,7 @@ def test_written_files_respect_the_umask(tmp_path):
     """mkstemp makes 0600 files; what the library writes gets a new file's usual permissions."""
     old = os.umask(0o027)
     try:
-        io.atomic_write_bytes(tmp_path / "a.bin", b"x")
+        _files.atomic_write_bytes(tmp_path / "a.bin", b"x")
     finally:
         os.umask(old)
     assert (tmp_path / "a.bin").stat().st_mode & 0o777 == 0o640
@@ -394,7 +395,7 @@ def test_a_failed_cache_write_returns_the_solve_with_a_warning(tmp_path, monkeyp
     def refuse(*args, **kwargs):
         raise PermissionError(13, "Permission denied")
 
-    monkeypatch.setattr(io, "atomic_write_bytes", refuse)
+    monkeypatch.setattr(_files, "atomic_write_bytes", refuse)
     with pytest.warns(RuntimeWarning, match="could not be cached"):
         vf = problems.value_function(small_problem(), directory=tmp_path, progress=False)
     assert vf.values.shape[1:] == small_problem().grid.shape and not list(tmp_path.iterdir())

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from hjgym.reach import Grid, GridValueFunction
-from hjgym.reach.value_function import node_gradients
+from hjgym.reach.grid.value_function import node_gradients
 
 GRID2 = Grid((-1.0, 0.0), (1.0, 3.0), (11, 16))
 

@@ -21,8 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hjgym import _files as io
 from hjgym.dynamics.base import ControlAffineDynamics, mode_sign
-from hjgym.reach import io
 from hjgym.reach.grid import schemes
 from hjgym.reach.grid.coefficients import sample_dynamics
 from hjgym.reach.grid.grid import Grid
@@ -197,7 +197,7 @@ def solve(
         settings / accuracy: numerical settings, or an accuracy preset name (``ACCURACY``).
         progress: show a tqdm bar with simulated time and the largest change of V.
     """
-    from hjgym.reach.value_function import GridValueFunction
+    from hjgym.reach.grid.value_function import GridValueFunction
 
     sign = mode_sign(mode)
     if settings is None:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from hjgym.reach.grid.value_function import GridValueFunction
 from hjgym.reach.neural.value_function import NeuralValueFunction
-from hjgym.reach.value_function import GridValueFunction
 
 __all__ = ["compare_with_grid"]
 

@@ -3,12 +3,12 @@
 One ``.npz`` archive: the network's weights and biases and a JSON header (the network's shape,
 the form, value scale, domain, horizon, mode, level, the training metadata, the fingerprint of
 the problem and config that produced it, and SHA-256s of the arrays and of the header itself). Written atomically
-(`hjgym.reach.io.atomic_write_bytes`). `load` needs the `NeuralProblem` (it supplies l(x), which
+(`hjgym._files.atomic_write_bytes`). `load` needs the `NeuralProblem` (it supplies l(x), which
 is code, not data); it checks the checksum, that the file was trained for this problem (the
 fingerprint recomputed from the problem and the stored config), and optionally an expected
 fingerprint. Any mismatch raises `ValueFunctionFileError`.
 
-The container is `hjgym.reach.io`'s `write_archive` / `read_archive`, the one archive format of
+The container is `hjgym._files`'s `write_archive` / `read_archive`, the one archive format of
 grid value functions, neural ones and training checkpoints.
 """
 
@@ -21,7 +21,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from hjgym.reach import io
+from hjgym import _files as io
 from hjgym.reach.neural.network import SineNetwork
 from hjgym.reach.neural.problem import NeuralProblem
 from hjgym.reach.neural.value_function import NeuralValueFunction

@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hjgym import _files as io
 from hjgym.dynamics.base import MODES, ControlAffineDynamics
-from hjgym.reach import io
 from hjgym.sets import TargetFunction
 
 __all__ = ["NeuralProblem"]

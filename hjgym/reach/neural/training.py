@@ -3,7 +3,7 @@ resumable, atomically written checkpoints.
 
 ``train(problem, config)`` runs until ``config.steps`` (or a time limit), writing a checkpoint
 every ``config.checkpoint_every`` steps to ``<checkpoint_dir>/<name>-<fingerprint>.ckpt.npz``
-(`hjgym.reach.io.atomic_write_bytes`: a reader sees the old file or the whole new one). Called
+(`hjgym._files.atomic_write_bytes`: a reader sees the old file or the whole new one). Called
 again with the same problem and config it continues from the last checkpoint; batch i always
 uses the key ``fold_in(data_key, i)``, so an interrupted and resumed run computes the same steps
 as an uninterrupted one. Runs on jax's default backend (a GPU when jax has one), each batch split
@@ -25,8 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from hjgym.reach import io
-from hjgym.reach.io import read_archive, write_archive
+from hjgym import _files as io
+from hjgym._files import read_archive, write_archive
 from hjgym.reach.neural.config import TrainConfig, auto_value_scale, preferred_backward_precision
 from hjgym.reach.neural.loss import loss_and_grad
 from hjgym.reach.neural.network import SineNetwork

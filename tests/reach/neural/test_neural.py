@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from _systems import SimpleMotion
 
+from hjgym import _files as rio
+from hjgym._files import ValueFunctionFileError
 from hjgym._math import sincos
-from hjgym.reach import io as rio
-from hjgym.reach.io import ValueFunctionFileError
 from hjgym.reach.neural import NeuralProblem, SineNetwork, TrainConfig, initial_value_function, train
 from hjgym.reach.neural import io as nio
 from hjgym.reach.neural import training as tr
@@ -299,7 +299,7 @@ def test_archive_checks_kind_and_both_checksums(tmp_path):
 
 
 def test_rocket_report_error_analysis_and_slice_picture():
-    from hjgym.reach.neural.report import _error_analysis, slice_picture
+    from hjgym.boards.rocket import _error_analysis, slice_picture
     from hjgym.reach.neural.verification import Scenarios
 
     x = np.zeros((5, 6), np.float32)
@@ -589,7 +589,7 @@ def test_verification_samples_the_verification_box_inside_the_training_box():
 
 
 def test_rocket_report_says_which_box_is_which_and_the_impossible_values():
-    from hjgym.reach.neural.report import _boxes_and_checks
+    from hjgym.boards.rocket import _boxes_and_checks
 
     train_box = [[-150.0, -100.0, -3.1416, -200.0, -200.0, -10.0], [150.0, 150.0, 3.1416, 200.0, 200.0, 10.0]]
     verify_box = [[-150.0, 10.0, -3.1416, -200.0, -200.0, -10.0], train_box[1]]

@@ -1,5 +1,5 @@
 """Safety stress runs: many filtered episodes on a vector environment under nominals that try to
-make the filter fail, and what came of them (bench/safety_stress.py, tests/metrics/test_safety_stress.py).
+make the filter fail, and what came of them (bench/safety_stress.py, tests/harness/test_safety_stress.py).
 
 `stress_cell` runs ``episodes`` episodes on a native vector environment (next-step autoreset;
 copy ``i`` runs its share of them) through `hjgym.wrappers.VectorSafetyFilterWrapper` and returns

@@ -8,11 +8,11 @@ from pathlib import Path
 
 import pytest
 
+from hjgym.boards.demo import DEMO_FILTERS
+from hjgym.boards.leaderboard import board_names, load_manifest
+from hjgym.boards.tables import TERMINAL_COLUMNS
 from hjgym.cli import main
-from hjgym.metrics import ResultStore
-from hjgym.metrics.demo import DEMO_FILTERS
-from hjgym.metrics.leaderboard import board_names, load_manifest
-from hjgym.metrics.tables import TERMINAL_COLUMNS
+from hjgym.harness import ResultStore
 
 LEADERBOARDS = Path(__file__).resolve().parents[2] / "leaderboards"
 

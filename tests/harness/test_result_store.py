@@ -8,11 +8,11 @@ import textwrap
 
 import pytest
 
-from hjgym.metrics import ResultStore
+from hjgym.harness import ResultStore
 
 WRITER = textwrap.dedent('''
     import sys
-    from hjgym.metrics import EvalConfig, ResultStore, Row
+    from hjgym.harness import EvalConfig, ResultStore, Row
     from hjgym.metrics.metrics import episode_metrics
 
     path, seed, count = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])

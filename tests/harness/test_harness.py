@@ -12,19 +12,19 @@ import pytest
 
 import hjgym
 from hjgym.envs.rocket import RocketLandingEnv
-from hjgym.metrics import (
+from hjgym.harness import (
     Blocked,
     EvalConfig,
     FilterSpec,
     NominalSpec,
     ResultStore,
     SpecError,
-    control_energy,
     evaluate,
     load_object,
     sweep,
 )
-from hjgym.metrics.rows import TIMING_FIELDS
+from hjgym.harness.rows import TIMING_FIELDS
+from hjgym.metrics import control_energy
 
 ENV = "hjgym/DubinsClutter-v0"
 # a short episode on a coarse grid: 3 s (60 steps) from near the start, which the zero action
@@ -300,7 +300,7 @@ def test_environment_variable_is_restored(cache):
 
 def test_rocket_value_level_switch_reaches_the_filters():
     """``value_level`` picks the level of the shipped network, and the harness keeps the two apart."""
-    from hjgym.metrics.harness import _VALUE_FUNCTIONS, _env_key, _make_env, _value_function_of
+    from hjgym.harness.sweep import _VALUE_FUNCTIONS, _env_key, _make_env, _value_function_of
 
     learned, verified = (RocketLandingEnv(value_level=level) for level in ("learned", "verified"))
     assert float(learned.value_function().level) == 0.0
@@ -326,7 +326,7 @@ def test_an_unreachable_ray_address_fails_fast_and_names_it(cache, capsys):
     import time
 
     from hjgym.cli import main
-    from hjgym.metrics.executors import _check_reachable
+    from hjgym.harness.executors import _check_reachable
 
     with pytest.raises(ValueError, match="'bogus' is not host:port"):
         _check_reachable("bogus")

@@ -1,57 +1,19 @@
 """``hjgym train``: a stable-baselines3 agent trained under a safety filter (see `hjgym.baselines.training`).
 
-Kept apart from ``hjgym/cli.py`` so that parsing the command line loads neither torch nor
-stable-baselines3; they load when the command runs.
+Parsing the command line loads neither torch nor stable-baselines3; they load when it runs.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import shlex
 import sys
 
 from hjgym._options import MergeOptions
+from hjgym.cli._common import grid_shape
 
-__all__ = ["add_train_parser", "train_command"]
-
-
-def _grid(text: str) -> tuple[int, ...]:
-    try:
-        shape = tuple(int(s) for s in text.lower().replace("x", ",").split(",") if s.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"grid must be integers like 41,101,61; got {text!r}") from None
-    if not shape or any(s < 3 for s in shape):
-        raise argparse.ArgumentTypeError(f"grid needs >= 3 nodes per dimension; got {text!r}")
-    return shape
+__all__ = ["add_parser", "run"]
 
 
-def train_command(config, out: str) -> str:
-    """The ``hjgym train`` command line that reproduces a `TrainConfig` (non-default options only)."""
-    short = {v: k for k, v in _aliases().items()}.get(config.env_id, config.env_id)
-    parts = ["hjgym", "train", short]
-    for flag, value, default in (("--algo", config.algo, "ppo"), ("--filter", config.filter, "none"),
-                                 ("--gamma", config.gamma, None), ("--epsilon", config.epsilon, None),
-                                 ("--steps", config.steps, None), ("--seed", config.seed, None),
-                                 ("--n-envs", config.n_envs, 4), ("--eval-episodes", config.eval_episodes, 10),
-                                 ("--threads", config.threads, 1), ("--out", out, None)):
-        if value != default or flag in ("--steps", "--seed"):
-            parts += [flag, str(value)]
-    if config.value_grid is not None:
-        parts += ["--value-grid", ",".join(map(str, config.value_grid))]
-    for flag, value in (("--env-kwargs", config.env_kwargs), ("--algo-kwargs", config.algo_kwargs)):
-        if value:
-            parts += [flag, json.dumps(value, separators=(",", ":"))]
-    return " ".join(shlex.quote(str(p)) for p in parts)
-
-
-def _aliases() -> dict:
-    from hjgym.envs import ENV_ALIASES
-
-    return ENV_ALIASES
-
-
-def _cmd_train(args) -> int:
+def run(args) -> int:
     from hjgym._extras import MissingExtra, require
 
     try:
@@ -59,7 +21,7 @@ def _cmd_train(args) -> int:
     except MissingExtra as exc:
         print(f"hjgym train: {exc}", file=sys.stderr)
         return 2
-    from hjgym.baselines.training import TrainConfig, resolve_env_id, train
+    from hjgym.baselines.training import TrainConfig, resolve_env_id, train, train_command
 
     try:
         config = TrainConfig(env_id=args.env, algo=args.algo, filter=args.filter, gamma=args.gamma,
@@ -95,7 +57,7 @@ def _cmd_train(args) -> int:
     return 0
 
 
-def add_train_parser(sub) -> None:
+def add_parser(sub) -> None:
     """Add the ``train`` subcommand to ``hjgym``'s subparsers."""
     p = sub.add_parser("train", help="train a stable-baselines3 agent (PPO or SAC), optionally under a safety filter",
                        description="Train a stable-baselines3 agent inside SafetyFilterWrapper. The agent learns "
@@ -111,7 +73,8 @@ def add_train_parser(sub) -> None:
     p.add_argument("--steps", type=int, default=50_000, help="environment steps (all envs together)")
     p.add_argument("--seed", type=int, default=0, help="the training seed")
     p.add_argument("--n-envs", type=int, default=4, help="environments in SB3's DummyVecEnv")
-    p.add_argument("--value-grid", type=_grid, default=None, help="grid of the filter's value function, e.g. 41,101,61")
+    p.add_argument("--value-grid", type=grid_shape, default=None,
+                   help="grid of the filter's value function, e.g. 41,101,61")
     p.add_argument("--env-kwargs", action=MergeOptions, metavar="JSON|KEY=VALUE",
                    help="keyword arguments for gym.make: a JSON object or KEY=VALUE (repeatable, merged)")
     p.add_argument("--algo-kwargs", action=MergeOptions, metavar="JSON|KEY=VALUE",
@@ -120,4 +83,4 @@ def add_train_parser(sub) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--out", default=None, help="output folder (default runs/<env>-<algo>-<filter>-s<seed>)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cmd_train)
+    p.set_defaults(func=run)

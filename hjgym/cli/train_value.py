@@ -1,5 +1,5 @@
 """``hjgym train-value NAME``: train (or resume) a named neural value function, save it, and
-optionally verify it. The parser is in `hjgym.cli` (argparse only); the work is here."""
+optionally verify it (JAX loads when the command runs, not for --help)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,40 @@ import json
 import time
 from pathlib import Path
 
-__all__ = ["run"]
+__all__ = ["add_parser", "run"]
+
+
+def add_parser(sub) -> None:
+    """``hjgym train-value NAME``: DeepReach training, resumable (hjgym.cli.train_value)."""
+    p = sub.add_parser("train-value", help="train a neural (DeepReach) value function; run again to resume")
+    p.add_argument("problem", choices=["rocket", "dubins_disk"], help="a named problem of hjgym.reach.neural")
+    for flag, kind, text in [("--width", int, "units per sine layer"), ("--depth", int, "sine layers"),
+                             ("--batch", int, "states per step"), ("--steps", int, "total steps"),
+                             ("--pretrain-steps", int, "steps on the boundary condition alone, first"),
+                             ("--curriculum-steps", int, "steps over which the time horizon grows"),
+                             ("--lr", float, "Adam learning rate"),
+                             ("--lr-half-life", int, "halve the learning rate every this many steps"),
+                             ("--seed", int, "the run's random seed"),
+                             ("--chunk", int, "batch chunk (speed only)"),
+                             ("--streams", int, "chunks computed side by side per device (speed only)"),
+                             ("--devices", int, "local devices each batch is split across (speed only; "
+                                                "default all, on a CPU at most one per 2048 states)"),
+                             ("--cpu-devices", int, "CPU devices to create (default: one per core)"),
+                             ("--time-limit", float, "stop after this many seconds with a checkpoint"),
+                             ("--verify", int, "then verify with this many scenario samples")]:
+        p.add_argument(flag, type=kind, default=None, help=text)
+    p.add_argument("--backward-precision", choices=["float32", "bfloat16", "auto"], default=None,
+                   help="operands of the backward pass's width x width matmuls (bfloat16: faster on AMX CPUs "
+                        "and tensor-core GPUs; auto: bfloat16 there, else float32; part of the run's "
+                        "fingerprint). Default: the rocket preset's (bfloat16, the shipped run), auto otherwise")
+    p.add_argument("--epsilon", type=float, default=1e-3, help="verification violation rate")
+    p.add_argument("--beta", type=float, default=1e-10, help="verification confidence 1 - beta")
+    p.add_argument("--checkpoint-dir", default=None, help="default: <cache>/neural")
+    p.add_argument("--no-resume", action="store_true", help="start over even if a checkpoint exists")
+    p.add_argument("--out", default=None, help="where to save the trained value function (.npz)")
+    p.add_argument("--report", default=None, help="write the run's record (JSON) here")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
 
 
 def _config(args):

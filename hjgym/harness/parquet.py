@@ -94,8 +94,8 @@ def _table(records: list[dict], pa):
 
 def write_records(path: str | os.PathLike, records: list[dict], version: str, row_schema: int) -> None:
     """Write the flat row dicts ``records`` (`Row.to_dict`) to ``path`` atomically (a temporary
-    file in the same folder, fsync, rename: `hjgym.reach.io.atomic_write_bytes`)."""
-    from hjgym.reach.io import atomic_write_bytes
+    file in the same folder, fsync, rename: `hjgym._files.atomic_write_bytes`)."""
+    from hjgym._files import atomic_write_bytes
 
     pa, pq = _pyarrow()
     table = _table(records, pa)

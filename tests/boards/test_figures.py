@@ -8,9 +8,9 @@ import pytest
 
 pytest.importorskip("matplotlib")
 
-from hjgym.metrics import figures  # noqa: E402
+from hjgym.boards import figures  # noqa: E402
+from hjgym.boards.tables import Summary  # noqa: E402
 from hjgym.metrics.episode import Trace  # noqa: E402
-from hjgym.metrics.tables import Summary  # noqa: E402
 from hjgym.reach import Grid  # noqa: E402
 
 

@@ -13,7 +13,7 @@ pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
 
 import hjgym  # noqa: E402
-from hjgym.metrics import EvalConfig, ResultFileError, ResultStore, Row, store_format, sweep  # noqa: E402
+from hjgym.harness import EvalConfig, ResultFileError, ResultStore, Row, store_format, sweep  # noqa: E402
 from hjgym.metrics.metrics import episode_metrics  # noqa: E402
 
 ENV = "hjgym/DubinsClutter-v0"
@@ -99,7 +99,7 @@ def _rewrite(path, table):
 
 
 def _column_index(name):
-    from hjgym.metrics.parquet import _columns
+    from hjgym.harness.parquet import _columns
 
     return [n for n, _ in _columns(pa)].index(name)
 

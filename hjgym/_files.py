@@ -1,13 +1,13 @@
-"""Fingerprints, atomic saving and verified loading of value functions.
+"""The files hjgym writes: fingerprints, atomic writes and the one archive format.
 
 One archive format for every file hjgym writes with arrays (`write_archive`, `read_archive`): an
 ``.npz`` of the arrays and a JSON header carrying the format, the kind, the arrays' SHA-256 and the
 header's own SHA-256. It is written to a temporary file in the same folder, flushed to disk and
-renamed into place, so a reader sees either the old file or the whole new one, and read without
-pickle. A grid value-function file is one of kind ``"grid"``: values, times, and a header with the
-grid, the solve's metadata and the fingerprint of the problem that produced it. `load` checks
-both checksums and, when asked, the fingerprint and the grid; any mismatch raises
-`ValueFunctionFileError`.
+renamed into place (`atomic_write_bytes`, which every other file hjgym writes goes through too), so
+a reader sees either the old file or the whole new one, and read without pickle; any mismatch
+raises `ValueFunctionFileError`. Each kind's own layout lives with its owner: grid value functions
+in `hjgym.reach.grid.io`, neural ones in `hjgym.reach.neural.io`, training checkpoints in
+`hjgym.reach.neural.training`.
 """
 
 from __future__ import annotations
@@ -22,17 +22,16 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from hjgym.reach.grid.grid import Grid
-
-__all__ = ["FORMAT_VERSION", "ValueFunctionFileError", "atomic_write_bytes", "describe_pytree", "dynamics_fingerprint",
-           "fingerprint", "header_digest", "load", "read_archive", "save", "write_archive"]
+__all__ = ["FORMAT_VERSION", "ValueFunctionFileError", "array_digest", "atomic_write_bytes", "describe_pytree",
+           "dynamics_fingerprint", "fingerprint", "header_digest", "read_archive", "write_archive"]
 
 #: bump when the file layout or the solver's numerics change, so old caches are not reused
 FORMAT_VERSION = 1
 
 
 class ValueFunctionFileError(ValueError):
-    """A value-function file is missing, corrupted, or was produced by another problem."""
+    """A file hjgym reads (a value function, a checkpoint) is missing, corrupted, or was produced by
+    another problem."""
 
 
 def describe_pytree(tree) -> dict:
@@ -149,45 +148,3 @@ def read_archive(path: str | os.PathLike, kind: str, what: str, require_header_d
             or (has_digest and header_digest(header) != header["header_sha256"])):
         raise ValueFunctionFileError(f"{what} {path} is corrupted: its checksum does not match")
     return header, arrays
-
-
-def save(vf, path: str | os.PathLike, fingerprint: str | None = None) -> Path:
-    """Save a `GridValueFunction` to ``path`` atomically (`write_archive`); returns the path."""
-    header = {
-        "format": FORMAT_VERSION,
-        "kind": "grid",
-        "fingerprint": fingerprint,
-        "grid": vf.grid.describe(),
-        "time_invariant": vf.time_invariant,
-        "metadata": vf.metadata,
-    }
-    arrays = {"values": np.asarray(vf.values, dtype=np.float32), "times": np.asarray(vf.times, dtype=np.float32)}
-    return write_archive(path, header, arrays)
-
-
-def load(path: str | os.PathLike, expected_fingerprint: str | None = None, expected_grid: Grid | None = None,
-         **options):
-    """Load a `GridValueFunction`, verifying the file (`read_archive`: the arrays' and the header's
-    SHA-256, so an edited grid or metadata is caught like an edited value), and when asked its
-    fingerprint and its grid; ``options`` go to its constructor."""
-    from hjgym.reach.value_function import GridValueFunction
-
-    header, arrays = read_archive(path, "grid", "value-function file")
-    if expected_fingerprint is not None and header.get("fingerprint") != expected_fingerprint:
-        raise ValueFunctionFileError(
-            f"value-function file {path} was computed for another problem (fingerprint "
-            f"{str(header.get('fingerprint'))[:12]}..., expected {expected_fingerprint[:12]}...)")
-    try:
-        g = header["grid"]
-        grid = Grid(g["lo"], g["hi"], tuple(g["shape"]), tuple(g["periodic_dims"]))
-        time_invariant, metadata = header["time_invariant"], header["metadata"]
-        values, times = arrays["values"], arrays["times"]
-    except (KeyError, TypeError, ValueError, AttributeError) as exc:
-        raise ValueFunctionFileError(f"value-function file {path} has a malformed header: {exc!r}") from exc
-    if expected_grid is not None and grid.describe() != expected_grid.describe():
-        raise ValueFunctionFileError(f"value-function file {path} holds the grid {grid.describe()}, not the "
-                                     f"problem's {expected_grid.describe()}")
-    if values.shape[1:] != tuple(grid.shape):
-        raise ValueFunctionFileError(f"value-function file {path}: values of shape {values.shape[1:]} on a grid of "
-                                     f"shape {tuple(grid.shape)}")
-    return GridValueFunction(grid, values, times, time_invariant, metadata, **options)

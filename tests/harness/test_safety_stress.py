@@ -1,5 +1,5 @@
 """The filters at their defaults against nominals that try to make them fail, at small size: 100
-episodes per cell on the native vector environments (hjgym.metrics.stress, the engine of
+episodes per cell on the native vector environments (hjgym.harness.stress, the engine of
 bench/safety_stress.py, which runs 1,000 per cell at the paper's grids).
 
 Each default cell must show 0 violating episodes and a positive smallest signed distance; the
@@ -11,7 +11,7 @@ from __future__ import annotations
 import pytest
 
 from hjgym.envs import BlimpVectorEnv, DubinsClutterPhysicsVectorEnv, DubinsClutterVectorEnv
-from hjgym.metrics.stress import stress_cell
+from hjgym.harness.stress import stress_cell
 
 EPISODES = 100
 

@@ -2,10 +2,10 @@
 at several violation rates, the error analysis of its learned set, the paper's (y, z) slice, and
 ``leaderboards/rocket/verification.{md,json}``; optionally the weights shipped with the package.
 
-    python -m hjgym.reach.neural.report VF.npz --samples 100000 \\
+    python -m hjgym.boards.rocket VF.npz --samples 100000 \\
         --command "hjgym train-value rocket ..." --machine "2-core Intel Xeon ..." \\
         --previous old_verification.json --ship          # writes the leaderboard files too
-    python -m hjgym.reach.neural.report VF.npz --record /tmp/verification.json ... --ship  # reuse a run
+    python -m hjgym.boards.rocket VF.npz --record /tmp/verification.json ... --ship  # reuse a run
 
 ``VF.npz`` is a file saved by ``hjgym train-value rocket`` (`hjgym.reach.neural.io.save`). The
 scenarios are N states uniform in the domain at t = 0 (seed 0) rolled out with RK4 at dt = 0.002
@@ -210,7 +210,7 @@ def markdown(record: dict, previous: dict | None = None) -> str:
         "optimisation. The shipped network is `hjgym/reach/neural/weights/rocket.npz`\n"
         "(`hjgym.reach.neural.shipped.shipped_value_function(\"rocket\")`); the raw numbers are in\n"
         "[verification.json](verification.json). This file is written by\n"
-        "`python -m hjgym.reach.neural.report` (`hjgym/reach/neural/report.py`).",
+        "`python -m hjgym.boards.rocket` (`hjgym/boards/rocket.py`).",
         "",
         f"**Status: a small network, far from the paper's.** Its policy lands "
         f"{100 * first['rollout_success_fraction']:.1f}% of uniformly drawn states and its learned\n"
@@ -294,7 +294,7 @@ def markdown(record: dict, previous: dict | None = None) -> str:
 
 
 def main(argv=None) -> int:
-    from hjgym.reach.io import atomic_write_bytes
+    from hjgym._files import atomic_write_bytes
     from hjgym.reach.neural import io as nio
     from hjgym.reach.neural.presets import rocket
     from hjgym.reach.neural.shipped import WEIGHTS_DIR

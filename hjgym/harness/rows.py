@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hjgym.harness.specs import FilterSpec, NominalSpec, SpecError, _plain
 from hjgym.metrics.metrics import EpisodeMetrics
-from hjgym.metrics.specs import FilterSpec, NominalSpec, SpecError, _plain
 
 __all__ = ["FORMATS", "TIMING_FIELDS", "EvalConfig", "ResultStore", "Row", "fingerprint", "software_version",
            "store_format"]
@@ -179,11 +179,11 @@ def store_format(path: str | os.PathLike, format: str | None = None) -> str:  # 
 
 class ResultStore:
     """Rows in a results file, rewritten atomically -- a temporary file, fsync, then a rename
-    (`hjgym.reach.io.atomic_write_bytes`) -- after every completed chunk, so an interrupted sweep
+    (`hjgym._files.atomic_write_bytes`) -- after every completed chunk, so an interrupted sweep
     leaves a valid file holding every finished chunk, and the next run resumes from it.
 
     Two formats (`store_format`: by suffix, or ``format=``): JSON lines (one row a line) or
-    parquet (`hjgym.metrics.parquet`: typed columns, the version and a checksum in its metadata;
+    parquet (`hjgym.harness.parquet`: typed columns, the version and a checksum in its metadata;
     needs pyarrow). Both hold the same rows and both resume the same way: neither format appends,
     the whole file is rewritten per chunk. On load, rows whose key does not match their
     configuration and rows of another hjgym version are skipped (with a warning) and dropped at
@@ -205,10 +205,10 @@ class ResultStore:
     def _records(self) -> tuple[list, int]:
         """The stored row dicts (or, for JSON lines, their lines) and how many lines did not parse."""
         if self.format == "parquet":
-            from hjgym.metrics.parquet import read_records
+            from hjgym.harness.parquet import read_records
 
             return read_records(self.path)[0], 0
-        from hjgym.metrics.parquet import ResultFileError
+        from hjgym.harness.parquet import ResultFileError
 
         records, bad = [], 0
         try:
@@ -300,11 +300,11 @@ class ResultStore:
     def _write(self, rows) -> None:
         records = [row.to_dict() for row in rows]
         if self.format == "parquet":
-            from hjgym.metrics.parquet import write_records
+            from hjgym.harness.parquet import write_records
 
             write_records(self.path, records, software_version(), ROW_SCHEMA)
             return
-        from hjgym.reach.io import atomic_write_bytes
+        from hjgym._files import atomic_write_bytes
 
         text = "".join(json.dumps(r, sort_keys=False, allow_nan=True) + "\n" for r in records)
         atomic_write_bytes(self.path, text.encode("utf-8"))

@@ -17,9 +17,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hjgym.metrics.harness import remember_value_function, sweep
-from hjgym.metrics.rows import EvalConfig, ResultStore
-from hjgym.metrics.tables import Summary, summarize, text_table
+from hjgym.boards.tables import Summary, summarize, text_table
+from hjgym.harness.rows import EvalConfig, ResultStore
+from hjgym.harness.sweep import remember_value_function, sweep
 
 __all__ = ["DEMO_ENV", "DEMO_FILTERS", "QUICK_GRID", "DemoResult", "demo_configs", "run_demo"]
 
@@ -110,7 +110,7 @@ def run_demo(out="hjgym-demo", *, quick: bool = False, grid=None, episodes: int 
 
 
 def _figures(result, configs, summaries, out, episodes, vf) -> list[Path]:
-    from hjgym.metrics import figures as fig
+    from hjgym.boards import figures as fig
     from hjgym.problems import get_problem
 
     traces = {c.label: result.traces[c.key(0)] for c in configs if c.key(0) in result.traces}

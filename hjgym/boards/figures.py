@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hjgym.boards.tables import Summary
 from hjgym.metrics.episode import Trace
-from hjgym.metrics.tables import Summary
 
 __all__ = ["grid_slice", "plot_controls", "plot_gamma_sweep", "plot_metrics", "plot_timestep", "plot_trajectories",
            "plot_value_slice", "value_slice"]

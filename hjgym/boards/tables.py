@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hjgym.metrics.rows import Row
+from hjgym.harness.rows import Row
 
 __all__ = ["COLUMNS", "TERMINAL_COLUMNS", "Summary", "markdown_table", "summarize", "text_table"]
 

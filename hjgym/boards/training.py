@@ -9,8 +9,8 @@ in the package) as nominal controllers; `summarize` writes ``results.json``, ``R
 table) and ``training.png`` (cumulative violations and episode return against training steps, mean
 and range over seeds).
 
-    python -m hjgym.baselines.experiment leaderboards/training_under_filter/manifest.json [--only dubins]
-    python -m hjgym.baselines.experiment leaderboards/training_under_filter/manifest.json --summarize
+    python -m hjgym.boards.training leaderboards/training_under_filter/manifest.json [--only dubins]
+    python -m hjgym.boards.training leaderboards/training_under_filter/manifest.json --summarize
 """
 
 from __future__ import annotations
@@ -77,8 +77,7 @@ def _run_dir(manifest: Manifest, env: str, arm: str, seed: int) -> Path:
 def run(manifest: Manifest, only: list[str] | None = None, seeds: list[int] | None = None,
         progress: bool = True, root: Path = Path(".")) -> None:
     """Train what is missing (see the module docstring)."""
-    from hjgym.baselines.cli_train import train_command
-    from hjgym.baselines.training import train, training_value_function
+    from hjgym.baselines.training import train, train_command, training_value_function
 
     for env in manifest.envs:
         if only and env not in only:
@@ -253,7 +252,7 @@ def _table(manifest: Manifest, results: dict) -> str:
     m = results.get("machine") or {}
     lines += ["", f"Machine: {m.get('cpu', '?')}, {m.get('cores', '?')} cores (shared), one torch thread per run; "
               f"versions: {results.get('versions')}.", "",
-              "Reproduce: `python -m hjgym.baselines.experiment " + str(manifest.path) + "` (resumes; "
+              "Reproduce: `python -m hjgym.boards.training " + str(manifest.path) + "` (resumes; "
               "`--summarize` rebuilds this page). Each run's `hjgym train` command is in `results.json` "
               "and in `runs/*/config.json`.", ""]
     return "\n".join(lines)

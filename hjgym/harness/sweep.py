@@ -17,10 +17,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from hjgym.harness.executors import Executor, make_executor
+from hjgym.harness.rows import EvalConfig, ResultStore, Row, software_version
+from hjgym.harness.specs import FilterSpec, NominalSpec, SpecError
 from hjgym.metrics.episode import Trace
-from hjgym.metrics.executors import Executor, make_executor
-from hjgym.metrics.rows import EvalConfig, ResultStore, Row, software_version
-from hjgym.metrics.specs import FilterSpec, NominalSpec, SpecError
 
 __all__ = ["Blocked", "SweepResult", "evaluate", "prepare", "remember_value_function", "sweep"]
 
@@ -131,7 +131,7 @@ def _run_chunk(chunk: _Chunk) -> list[tuple[Row, Trace | None]]:
                                               start_state=None if starts is None else starts[episode],
                                               max_steps=config.max_steps, record=record)
         row_config = config.row_config(episode, chunk.version)
-        from hjgym.metrics.rows import fingerprint
+        from hjgym.harness.rows import fingerprint
 
         out.append((Row(fingerprint(row_config), row_config, getattr(base, "reach_mode", "safety"), float(base.dt),
                         outcome, metrics, config.display_label), trace))

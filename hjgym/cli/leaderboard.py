@@ -1,0 +1,51 @@
+"""``hjgym leaderboard BOARD``: a board under leaderboards/ from its manifest."""
+
+from __future__ import annotations
+
+from hjgym.cli._common import executor_args, fail
+
+__all__ = ["add_parser", "run"]
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("leaderboard", help="regenerate a leaderboard from its manifest",
+                       description="Run a board's manifest (leaderboards/BOARD/manifest.json) through the harness, "
+                                   "resuming from its results.jsonl, and write its README.md, figures and the index "
+                                   "leaderboards/README.md.")
+    p.add_argument("board", help="dubins, blimp, rocket, several joined by commas, all, index (only the index), or "
+                                 "a manifest path")
+    p.add_argument("--quick", action="store_true", help="the manifest's reduced settings (coarse grid, few episodes)")
+    p.add_argument("--root", default="leaderboards", help="the leaderboards folder (default ./leaderboards)")
+    p.add_argument("--no-figures", action="store_true", help="write no figures (no matplotlib needed)")
+    p.add_argument("--format", choices=["jsonl", "parquet"], default="jsonl",
+                   help="the board's raw rows: results.jsonl (default) or results.parquet (needs pyarrow)")
+    p.add_argument("--recompute", action="store_true",
+                   help="ignore the stored rows and run every episode again (for instance after a value "
+                        "function was retrained: rows are keyed by configuration and hjgym version, not by weights)")
+    p.add_argument("--allow-code", action="append", default=[], metavar="MODULE",
+                   help="let the manifest's import paths into MODULE run (repeatable): a manifest's "
+                        "'module:attribute' nominals and filters are code, refused unless allowed")
+    executor_args(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from hjgym.boards.leaderboard import board_names, manifest_path, run_board, write_index
+    from hjgym.harness.specs import SpecError
+    from hjgym.harness.sweep import Blocked
+
+    try:
+        if args.board == "index":
+            print(f"wrote {write_index(args.root)}")
+            return 0
+        boards = args.board.split(",")
+        if boards == ["all"]:
+            boards = board_names(args.root)
+        for board in boards:
+            run_board(manifest_path(board, args.root), quick=args.quick, root=args.root, workers=args.workers,
+                      backend=args.backend, address=args.address, figures=not args.no_figures,
+                      progress=not args.quiet, format=args.format, recompute=args.recompute,
+                      allow_code=args.allow_code)
+    except (SpecError, Blocked, OSError, ValueError, ImportError) as exc:
+        return fail("leaderboard", exc)
+    return 0
