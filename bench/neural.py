@@ -48,9 +48,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from hjgym.problems.neural import rocket  # noqa: E402
 from hjgym.reach.neural import TrainConfig, initial_value_function  # noqa: E402
 from hjgym.reach.neural import training as tr  # noqa: E402
-from hjgym.reach.neural.presets import rocket  # noqa: E402
 
 VARIANTS = ("hjgym", "hjgym-bf16", "hjgym-1device", "fused-unchunked", "autodiff-fastsin", "autodiff", "torch",
             "torch-1t", "torch-bf16")
@@ -226,10 +226,10 @@ def check_same_loss(problem, config, torch_variant) -> tuple[float, float]:
 
 def grid_comparison(args) -> str:
     """Train on the Dubins-avoid-a-disk problem and compare with a 101^3 WENO5 grid solution."""
+    from hjgym.problems.neural import dubins_disk
     from hjgym.reach import Grid, solve
     from hjgym.reach.neural import train
     from hjgym.reach.neural.compare import compare_with_grid
-    from hjgym.reach.neural.presets import dubins_disk
 
     problem = dubins_disk()
     n = args.grid_nodes

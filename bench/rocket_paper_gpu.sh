@@ -16,7 +16,7 @@
 #       timeout_s=570)
 # then `bench/rocket_paper_gpu.sh collect <files_at>` and commit runs/rocket-paper/. Once the run
 # has finished, ship it: `hjgym train-value rocket <same flags> --checkpoint-dir runs/rocket-paper
-# --out hjgym/reach/neural/weights/rocket.npz` (loads the finished checkpoint, trains nothing).
+# --out hjgym/problems/weights/rocket.npz` (loads the finished checkpoint, trains nothing).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 dir=runs/rocket-paper

@@ -116,9 +116,9 @@ def training_value_function(config: TrainConfig, progress: bool = True):
     probe = gym.make(config.env_id, **config.env_kwargs)
     try:
         problem = getattr(probe.unwrapped.core, "problem_name", "")
-        from hjgym.problems import PROBLEMS
+        from hjgym.problems import KIND
 
-        if problem in PROBLEMS:  # a grid value function, on the requested grid
+        if KIND.get(problem) == "grid":  # a grid value function, on the requested grid
             import hjgym
 
             return hjgym.value_function(problem, grid_shape=config.value_grid, out_of_domain="clamp",
@@ -274,12 +274,6 @@ def train_command(config, out: str) -> str:
         if value:
             parts += [flag, json.dumps(value, separators=(",", ":"))]
     return " ".join(shlex.quote(str(p)) for p in parts)
-
-
-def _aliases() -> dict:
-    from hjgym.envs import ENV_ALIASES
-
-    return ENV_ALIASES
 
 
 def train(config: TrainConfig, out_dir, *, progress: bool = True, command: str | None = None,

@@ -83,10 +83,11 @@ def _scene(ax, env_id: str) -> tuple[int, int]:
         ax.set_ylabel("y [m]")
         return 0, 1
     if "Rocket" in env_id:
-        from hjgym.envs.rocket import PAD
+        from hjgym.problems import ROCKET_LAYOUT as pad
 
         ax.axhspan(-10, 0, color="0.85", zorder=0)
-        ax.add_patch(Rectangle((-PAD[0], 0), 2 * PAD[0], PAD[1], color=GOAL_COLOR, zorder=1))
+        ax.add_patch(Rectangle((-pad.pad_half_width, 0), 2 * pad.pad_half_width, pad.pad_height, color=GOAL_COLOR,
+                               zorder=1))
         ax.set_xlim(-150, 150)
         ax.set_ylim(-10, 150)
         ax.set_xlabel("y [m]")

@@ -13,7 +13,7 @@ s (`sample_scenarios`); every epsilon is certified from the same rollouts (`cert
 exceeds 50,000 also from its first 50,000 states alone (the seed-0 draw of N = 50,000 is that
 prefix), so a report at larger N stays comparable with one at N = 50,000. ``--ship`` writes the
 value function, with the epsilon = 1e-3 result as its ``verification`` record (the level that
-`shipped_value_function` applies), to ``hjgym/reach/neural/weights/rocket.npz``.
+`shipped_value_function` applies), to ``hjgym/problems/weights/rocket.npz``.
 """
 
 from __future__ import annotations
@@ -90,11 +90,11 @@ def slice_picture(sl: dict) -> str:
 def rocket_report(vf, n_samples: int, seed: int = 0) -> dict:
     """Verification of a rocket value function (module docstring): a JSON-able dict."""
     from hjgym.dynamics import Rocket6D
-    from hjgym.reach.neural.presets import get_neural_problem
+    from hjgym.problems import get_problem
     from hjgym.reach.neural.verification import certify, conditional_certificate, impossible_values, sample_scenarios
 
     dynamics = Rocket6D()
-    box = get_neural_problem("rocket").verification_box
+    box = get_problem("rocket").verification_box
     scenarios = sample_scenarios(vf, dynamics, n_samples, dt=DT, seed=seed, box=box)
     out = {"verification": [certify(scenarios, eps, BETA).to_dict() for eps in EPSILONS],
            "errors": _error_analysis(scenarios), "scenario_wall_time_s": scenarios.wall_time_s,
@@ -104,7 +104,7 @@ def rocket_report(vf, n_samples: int, seed: int = 0) -> dict:
            "conditional": conditional_certificate(vf, dynamics, epsilon=1e-3, beta=1e-16, dt=DT, seed=seed,
                                                   box=box).to_dict(),
            "verification_command": (f"hjgym.reach.neural.verification.sample_scenarios(vf, Rocket6D(), {n_samples}, "
-                                    f"dt={DT}, seed={seed}, box=get_neural_problem('rocket').verification_box) "
+                                    f"dt={DT}, seed={seed}, box=get_problem('rocket').verification_box) "
                                     f"then certify(eps, beta={BETA:g})")}
     if n_samples > COMPARE_N:
         small = _subset(scenarios, COMPARE_N)
@@ -207,8 +207,8 @@ def markdown(record: dict, previous: dict | None = None) -> str:
         "The paper's 6D rocket (liveness: reach the pad |y| < 20, 0 < z < 20 within T = 1 s; l(x) =\n"
         "max(|y| - 20, z - 20, -z); box thrust |u_y|, |u_z| <= 250) has no grid solution: hjgym learns\n"
         "V(x, t) with its own DeepReach implementation (`hjgym.reach.neural`) and verifies it by scenario\n"
-        "optimisation. The shipped network is `hjgym/reach/neural/weights/rocket.npz`\n"
-        "(`hjgym.reach.neural.shipped.shipped_value_function(\"rocket\")`); the raw numbers are in\n"
+        "optimisation. The shipped network is `hjgym/problems/weights/rocket.npz`\n"
+        "(`hjgym.problems.shipped.shipped_value_function(\"rocket\")`); the raw numbers are in\n"
         "[verification.json](verification.json). This file is written by\n"
         "`python -m hjgym.boards.rocket` (`hjgym/boards/rocket.py`).",
         "",
@@ -237,7 +237,7 @@ def markdown(record: dict, previous: dict | None = None) -> str:
         f"{t['steps'] / t['wall_time_s']:.1f} steps/s |",
         f"| machine | {record['machine']}; jax {t['jax']}, {t['backend']} backend |",
         f"| fingerprint | `{record['fingerprint'][:16]}` (problem + config); checkpoint "
-        f"`hjgym/reach/neural/weights/checkpoints/rocket-{record['fingerprint'][:16]}.ckpt.npz` |",
+        f"`hjgym/problems/weights/checkpoints/rocket-{record['fingerprint'][:16]}.ckpt.npz` |",
         "",
     ]
     parts += _boxes_and_checks(record)
@@ -295,9 +295,9 @@ def markdown(record: dict, previous: dict | None = None) -> str:
 
 def main(argv=None) -> int:
     from hjgym._files import atomic_write_bytes
+    from hjgym.problems.neural import rocket
+    from hjgym.problems.shipped import WEIGHTS_DIR
     from hjgym.reach.neural import io as nio
-    from hjgym.reach.neural.presets import rocket
-    from hjgym.reach.neural.shipped import WEIGHTS_DIR
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("value_function", help="a rocket value function saved by hjgym train-value (.npz)")
@@ -306,7 +306,7 @@ def main(argv=None) -> int:
     ap.add_argument("--machine", required=True, help="the training machine, for the record")
     ap.add_argument("--previous", default=None, help="the previous verification.json, for a comparison")
     ap.add_argument("--out-dir", default="leaderboards/rocket", help="where verification.{md,json} go")
-    ap.add_argument("--ship", action="store_true", help="also write hjgym/reach/neural/weights/rocket.npz")
+    ap.add_argument("--ship", action="store_true", help="also write hjgym/problems/weights/rocket.npz")
     ap.add_argument("--record", default=None,
                     help="a verification.json this command wrote for the same file: reuse its scenarios' results "
                          "instead of rolling out again (to ship a report already looked at)")

@@ -12,10 +12,10 @@ __all__ = ["add_parser", "run"]
 
 
 def add_parser(sub) -> None:
-    from hjgym.problems import PROBLEMS
+    from hjgym.problems import problem_names
 
     p = sub.add_parser("solve", help="compute (or load) and cache a named value function")
-    p.add_argument("problem", choices=sorted(PROBLEMS), help="a named problem of hjgym.problems")
+    p.add_argument("problem", choices=problem_names("grid"), help="a grid problem of hjgym.problems")
     p.add_argument("--grid", type=grid_shape, default=None, help="grid shape, e.g. 101,281,181")
     p.add_argument("--accuracy", choices=["low", "medium", "high", "very_high"], default=None,
                    help="the solver's scheme preset (default: the problem's own)")

@@ -13,7 +13,9 @@ __all__ = ["add_parser", "run"]
 def add_parser(sub) -> None:
     """``hjgym train-value NAME``: DeepReach training, resumable (hjgym.cli.train_value)."""
     p = sub.add_parser("train-value", help="train a neural (DeepReach) value function; run again to resume")
-    p.add_argument("problem", choices=["rocket", "dubins_disk"], help="a named problem of hjgym.reach.neural")
+    from hjgym.problems import problem_names
+
+    p.add_argument("problem", choices=problem_names("neural"), help="a neural problem of hjgym.problems")
     for flag, kind, text in [("--width", int, "units per sine layer"), ("--depth", int, "sine layers"),
                              ("--batch", int, "states per step"), ("--steps", int, "total steps"),
                              ("--pretrain-steps", int, "steps on the boundary condition alone, first"),
@@ -44,12 +46,8 @@ def add_parser(sub) -> None:
 
 
 def _config(args):
-    from hjgym.reach.neural.config import TrainConfig
-    from hjgym.reach.neural.presets import ROCKET_CONFIG
+    from hjgym.problems.neural import TRAIN_CONFIGS
 
-    base = ROCKET_CONFIG if args.problem == "rocket" else TrainConfig(width=64, depth=3, batch_size=4096, steps=3000,
-                                                                        pretrain_steps=100, curriculum_steps=2000,
-                                                                        learning_rate=1e-4, backward_precision="auto")
     changes = {k: v for k, v in {"width": args.width, "depth": args.depth, "batch_size": args.batch,
                                  "steps": args.steps, "pretrain_steps": args.pretrain_steps,
                                  "curriculum_steps": args.curriculum_steps, "learning_rate": args.lr,
@@ -57,7 +55,7 @@ def _config(args):
                                  "seed": args.seed, "chunk_size": args.chunk, "streams": args.streams,
                                  "devices": args.devices,
                                  "backward_precision": args.backward_precision}.items() if v is not None}
-    return base.replace(**changes)
+    return TRAIN_CONFIGS[args.problem].replace(**changes)
 
 
 def _ask_for_cpu_devices(args) -> None:
@@ -84,13 +82,12 @@ def run(args) -> int:
     _ask_for_cpu_devices(args)  # first: before anything runs JAX (importing hjgym does not)
     import jax
 
-    from hjgym.problems import cache_dir
+    from hjgym.problems import cache_dir, get_problem
     from hjgym.reach.neural import io as nio
-    from hjgym.reach.neural.presets import get_neural_problem
     from hjgym.reach.neural.training import fingerprint, resolve_config, train
     from hjgym.reach.neural.verification import verify
 
-    problem = get_neural_problem(args.problem)
+    problem = get_problem(args.problem, "neural")
     config = resolve_config(problem, _config(args))
     fp = fingerprint(problem, config)
     ckpt_dir = Path(args.checkpoint_dir) if args.checkpoint_dir else cache_dir() / "neural"

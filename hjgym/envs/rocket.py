@@ -15,9 +15,8 @@ from hjgym.envs.vector import HJVectorEnv
 if TYPE_CHECKING:
     from hjgym.sets import TargetFunction
 
-__all__ = ["PAD", "RocketCore", "RocketLandingEnv", "RocketLandingVectorEnv", "RocketSummary"]
+__all__ = ["RocketCore", "RocketLandingEnv", "RocketLandingVectorEnv", "RocketSummary"]
 
-PAD = (20.0, 20.0)  # the landing pad L = {|y| < 20, 0 < z < 20}
 ARENA = ((-150.0, 0.0), (150.0, 150.0))  # (y, z) of the value-function domain, down to the ground
 VELOCITY_BOUND, SPIN_BOUND = 600.0, 100.0
 START = ((40.0, 40.0), (100.0, 100.0))  # |y| and z of the starting region
@@ -38,7 +37,9 @@ class RocketSummary(eqx.Module):
         crashed = (x[1] <= 0.0) & ~landed  # hit the ground beside the pad
         (ylo, _), (yhi, zhi) = ARENA
         outside = (x[0] < ylo) | (x[0] > yhi) | (x[1] > zhi)
-        mpc_distance = jnp.sqrt((jnp.abs(x[0]) - PAD[0]) ** 2 + (jnp.abs(x[1]) - PAD[1]) ** 2)
+        from hjgym.problems import ROCKET_LAYOUT as pad
+
+        mpc_distance = jnp.sqrt((jnp.abs(x[0]) - pad.pad_half_width) ** 2 + (jnp.abs(x[1]) - pad.pad_height) ** 2)
         return summary_vector(l_value, landed, crashed, outside, -(jnp.linalg.norm(u) + mpc_distance))
 
 
@@ -50,8 +51,7 @@ class RocketCore(Core):
     def __init__(self, num_envs: int = 1, *, sim_dt: float = 0.0005, action_repeat: int = 1,
                  horizon: float | None = 1.0, violation_penalty: float = 0.0, value_function=None,
                  value_level: str = "verified"):
-        from hjgym.dynamics import Rocket6D
-        from hjgym.sets import Rectangle
+        from hjgym.problems import get_problem
 
         if int(action_repeat) != action_repeat or action_repeat < 1:
             raise ValueError(f"action_repeat must be a positive integer; got {action_repeat}")
@@ -60,18 +60,19 @@ class RocketCore(Core):
         self.value_level = value_level
         (ylo, zlo), (yhi, zhi) = ARENA
         v, w = VELOCITY_BOUND, SPIN_BOUND
-        pad = Rectangle((-PAD[0], 0.0), PAD, dims=(0, 1), exact=False)
-        self._setup(num_envs, Rocket6D(), pad, "liveness", RocketSummary(pad), sim_dt * action_repeat,
+        problem = get_problem("rocket")  # its dynamics and its pad, the layout's
+        pad = problem.target
+        self._setup(num_envs, problem.dynamics, pad, "liveness", RocketSummary(pad), sim_dt * action_repeat,
                     int(action_repeat), horizon, (ylo, zlo, -math.pi, -v, -v, -w), (yhi, zhi, math.pi, v, v, w),
                     violation_penalty=violation_penalty, value_function=value_function)
         self._scene = None
 
     def value_function(self):
         """The value function passed in, else the shipped DeepReach one, loaded on first use: at its
-        verified level (``hjgym.reach.neural.shipped_value_function("rocket")``), or with
+        verified level (``hjgym.problems.shipped.shipped_value_function("rocket")``), or with
         ``value_level="learned"`` the learned V itself (``verified=False``; the paper filters with it)."""
         if self._vf is None:
-            from hjgym.reach.neural.shipped import shipped_value_function
+            from hjgym.problems.shipped import shipped_value_function
 
             self._vf = shipped_value_function("rocket", verified=self.value_level == "verified")
         return self._vf
@@ -99,12 +100,14 @@ class _RocketScene:
         from matplotlib.patches import Rectangle
 
         from hjgym.envs.rendering import GOAL_COLOR, Scene
+        from hjgym.problems import ROCKET_LAYOUT
 
         (ylo, zlo), (yhi, zhi) = ARENA
         self.scene = sc = Scene(figsize=(6.4, 3.8))
         ax = sc.axes((0.1, 0.14, 0.86, 0.76), (ylo, yhi), (zlo - 10, zhi), "y [m]", "z [m]", "RocketLanding-v0")
         ax.axhspan(zlo - 10, 0.0, color="0.8", zorder=0)
-        ax.add_patch(Rectangle((-PAD[0], 0.0), 2 * PAD[0], PAD[1], color=GOAL_COLOR, zorder=2))
+        pw, ph = ROCKET_LAYOUT.pad_half_width, ROCKET_LAYOUT.pad_height
+        ax.add_patch(Rectangle((-pw, 0.0), 2 * pw, ph, color=GOAL_COLOR, zorder=2))
         ax.add_patch(Rectangle((ylo, 10.0), yhi - ylo, zhi - 10.0, fill=False, ls=":", ec="0.5", zorder=1))
         ny, nz = 75, 35
         cy = ylo + (np.arange(ny) + 0.5) * (yhi - ylo) / ny

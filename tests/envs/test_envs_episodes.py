@@ -178,7 +178,7 @@ def test_rocket_landing_crash_and_horizon():
 
 
 def test_rocket_value_function_is_the_shipped_network():
-    from hjgym.reach.neural.shipped import shipped_value_function
+    from hjgym.problems.shipped import shipped_value_function
 
     env = gym.make("hjgym/RocketLanding-v0")
     vf = env.unwrapped.value_function()

@@ -405,9 +405,11 @@ def test_the_fingerprint_evaluates_the_target_once_per_target_and_grid(monkeypat
     """Fingerprinting evaluated l(x) on the whole grid every time (1-3 s per gym.make with a filter at
     the paper's grids): now once per (target, grid) in a process, with the same fingerprint."""
     calls = []
-    original = problems.evaluate_target
-    monkeypatch.setattr(problems, "evaluate_target", lambda target, grid: calls.append(1) or original(target, grid))
-    monkeypatch.setattr(problems, "_TARGET_DIGESTS", {})
+    from hjgym.problems import grid as gp
+
+    original = gp.evaluate_target
+    monkeypatch.setattr(gp, "evaluate_target", lambda target, grid: calls.append(1) or original(target, grid))
+    monkeypatch.setattr(gp, "_TARGET_DIGESTS", {})
     first = small_problem().fingerprint()
     assert small_problem().fingerprint() == first and len(calls) == 1  # a new, equal problem object
     moved = small_problem(target=Sphere((0.1, 0.0), 0.55, dims=(0, 1)))

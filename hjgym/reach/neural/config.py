@@ -193,7 +193,7 @@ def auto_value_scale(problem, n: int = 4096, seed: int = 12345) -> float:
     Rounded to 3 significant digits: s enters the training fingerprint (it keys checkpoints), and
     a float32 mean over 4096 states moves by an ulp between CPUs (measured: one-ulp changes of H
     changed it in 82 of 200 trials), which would make another machine start a run from scratch
-    instead of resuming it. A shipped preset pins its own s (`hjgym.reach.neural.presets`)."""
+    instead of resuming it. A shipped preset pins its own s (`hjgym.problems.neural`)."""
     key = jax.random.PRNGKey(seed)
     lo, hi = jnp.asarray(problem.lo, jnp.float32), jnp.asarray(problem.hi, jnp.float32)
     x = lo + (hi - lo) * jax.random.uniform(key, (n, problem.state_dim))

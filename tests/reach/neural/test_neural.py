@@ -15,11 +15,11 @@ from _systems import SimpleMotion
 from hjgym import _files as rio
 from hjgym._files import ValueFunctionFileError
 from hjgym._math import sincos
+from hjgym.problems.neural import dubins_disk, rocket
 from hjgym.reach.neural import NeuralProblem, SineNetwork, TrainConfig, initial_value_function, train
 from hjgym.reach.neural import io as nio
 from hjgym.reach.neural import training as tr
 from hjgym.reach.neural.loss import hji_residual, loss_and_grad
-from hjgym.reach.neural.presets import dubins_disk, rocket
 from hjgym.reach.neural.verification import max_violations, verify
 from hjgym.sets import Sphere
 
@@ -386,7 +386,7 @@ def test_rocket_problem_and_scale():
 
 
 def test_shipped_rocket_value_function():
-    from hjgym.reach.neural.shipped import shipped_value_function
+    from hjgym.problems.shipped import shipped_value_function
 
     vf = shipped_value_function("rocket")
     raw = shipped_value_function("rocket", verified=False)
@@ -398,8 +398,8 @@ def test_shipped_rocket_value_function():
     assert v[0] < 0 < v[1]  # on the pad: reachable; far up at the corner at rest: not
     assert np.all(np.isfinite(np.asarray(raw.gradient(x)))) and raw.time_derivative(x, 0.5).shape == (2,)
     # the committed checkpoint belongs to the preset config (so the CLI resumes from it)
-    from hjgym.reach.neural.presets import ROCKET_CONFIG
-    from hjgym.reach.neural.shipped import WEIGHTS_DIR
+    from hjgym.problems.neural import ROCKET_CONFIG
+    from hjgym.problems.shipped import WEIGHTS_DIR
 
     assert tr.checkpoint_path(WEIGHTS_DIR / "checkpoints", rocket(), ROCKET_CONFIG).exists()
     # ... on every CPU: the preset pins its value scale, so the fingerprint holds no float32 mean
@@ -449,7 +449,7 @@ import numpy as np
 import hjgym.envs, hjgym.filters, hjgym.metrics, hjgym.wrappers  # importing hjgym does not start JAX
 from hjgym.reach.neural import TrainConfig, train
 from hjgym.reach.neural import training as tr
-from hjgym.reach.neural.presets import dubins_disk
+from hjgym.problems.neural import dubins_disk
 jax.config.update("jax_num_cpu_devices", 2)  # so this still may
 
 problem = dubins_disk()
@@ -505,7 +505,7 @@ def test_batch_split_across_two_cpu_devices(tmp_path):
 def test_out_of_domain_policies_of_the_neural_value_function():
     """The grid value functions' out_of_domain choice, for the network: extrapolate (the default,
     what training uses), clamp to the box, or raise."""
-    from hjgym.reach.neural.shipped import shipped_value_function
+    from hjgym.problems.shipped import shipped_value_function
 
     vf = shipped_value_function("rocket")
     assert vf.out_of_domain == "extrapolate"

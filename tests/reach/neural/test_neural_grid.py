@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import pytest
 
+from hjgym.problems.neural import dubins_disk
 from hjgym.reach import Grid, solve
 from hjgym.reach.neural import TrainConfig, train
 from hjgym.reach.neural.compare import compare_with_grid
-from hjgym.reach.neural.presets import dubins_disk
 
 
 @pytest.fixture(scope="module")

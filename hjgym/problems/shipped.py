@@ -1,4 +1,4 @@
-"""Value functions shipped with hjgym: trained weights under ``hjgym/reach/neural/weights``.
+"""Value functions shipped with hjgym: trained weights under ``hjgym/problems/weights``.
 
 ``shipped_value_function("rocket")`` loads the rocket's network (trained with
 ``hjgym train-value rocket``; leaderboards/rocket/verification.md has its record), checks that it
@@ -12,7 +12,6 @@ from __future__ import annotations
 from pathlib import Path
 
 from hjgym.reach.neural import io as nio
-from hjgym.reach.neural.presets import get_neural_problem
 from hjgym.reach.neural.value_function import NeuralValueFunction
 
 __all__ = ["WEIGHTS_DIR", "shipped_value_function"]
@@ -24,7 +23,14 @@ def shipped_value_function(name: str = "rocket", verified: bool = True) -> Neura
     """The shipped neural value function ``name``; at its verified level unless ``verified=False``
     (then the raw learned V, level 0)."""
     path = WEIGHTS_DIR / f"{name}.npz"
-    vf = nio.load(path, get_neural_problem(name))
+    from hjgym.problems import get_problem
+
+    problem = get_problem(name, "neural")
+    if not path.is_file():
+        shipped = sorted(p.stem for p in WEIGHTS_DIR.glob("*.npz"))
+        raise FileNotFoundError(f"no shipped weights for the neural problem {name!r} ({path}); shipped: {shipped}. "
+                                f"Train them with `hjgym train-value {name}`")
+    vf = nio.load(path, problem)
     verification = vf.metadata.get("verification")
     if verified and verification is not None:
         return vf.with_level(verification["delta"])

@@ -1,8 +1,8 @@
-"""The named reachability problems of the paper, and `value_function(name)` with its cache.
+"""The grid problems: `ReachProblem` (dynamics, target, grid, solver settings), the paper's named
+ones, and the cache that solves each once and loads it after (`load_or_solve`).
 
-Each problem holds one Dynamics object, the obstacle (or target) geometry, the grid and the
-solver settings; environments read the same geometry, so the world and the value function
-never disagree. `value_function("dubins")` solves once into the cache folder and loads after.
+Each problem holds one Dynamics object and the geometry of `hjgym.problems.layouts`; the
+environments read the same objects, so the world and the value function never disagree.
 """
 
 from __future__ import annotations
@@ -19,78 +19,16 @@ import numpy as np
 
 from hjgym import _files as io
 from hjgym.dynamics import Blimp4D, ControlAffineDynamics, Dubins3D
+from hjgym.problems.layouts import BLIMP_LAYOUT, DUBINS_LAYOUT
 from hjgym.reach.grid import io as grid_io
 from hjgym.reach.grid.grid import Grid
 from hjgym.reach.grid.solver import Convergence, SolverSettings, evaluate_target, solve
-from hjgym.sets import Ball, Complement, Offset, Rectangle, Sphere, TargetFunction, Union
+from hjgym.sets import Ball, TargetFunction
 
-__all__ = ["BLIMP_LAYOUT", "BLIMP_WALL_MARGIN", "DUBINS_LAYOUT", "DUBINS_PHYSICS_MISMATCH", "PROBLEMS",
-           "BlimpLayout", "DubinsLayout", "ReachProblem", "cache_dir", "cache_path", "get_problem", "load_or_solve",
-           "value_function"]
+__all__ = ["BLIMP_WALL_MARGIN", "DUBINS_PHYSICS_MISMATCH", "ReachProblem", "blimp", "blimp_walls", "cache_dir",
+           "cache_path", "dubins", "dubins_physics", "load_or_solve"]
 
 log = logging.getLogger(__name__)
-
-
-# ---- geometry -------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class DubinsLayout:
-    """The Turtlebot arena of the paper's hardware run (section VI), in metres.
-
-    Obstacles are circles (cx, cy, r) and boxes (x_lo, y_lo, x_hi, y_hi) between the start and
-    the goal; the robot is a disk of ``robot_radius``, so l(x) is the signed distance from the
-    robot's centre to the obstacles and walls inflated by that radius.
-    """
-
-    width: float = 2.0
-    length: float = 5.6
-    robot_radius: float = 0.17
-    circles: tuple[tuple[float, float, float], ...] = ((0.65, 1.9, 0.25), (1.35, 3.0, 0.25))
-    boxes: tuple[tuple[float, float, float, float], ...] = ((0.55, 3.95, 1.45, 4.25),)
-    start: tuple[float, float, float] = (1.0, 0.6, 0.0)
-    goal: tuple[float, float] = (1.0, 5.0)
-    goal_radius: float = 0.2
-
-    def obstacle_function(self) -> TargetFunction:
-        r = self.robot_radius
-        parts = [Sphere((cx, cy), cr + r, dims=(0, 1)) for cx, cy, cr in self.circles]
-        for x0, y0, x1, y1 in self.boxes:  # the box's Euclidean distance minus r: rounded corners
-            parts.append(Offset(Rectangle((x0, y0), (x1, y1), dims=(0, 1)), r))
-        inner = Rectangle((r, r), (self.width - r, self.length - r), dims=(0, 1))
-        parts.append(Complement(inner))  # the walls: negative once the robot touches one
-        return Union(*parts)
-
-
-@dataclass(frozen=True)
-class BlimpLayout:
-    """The blimp's 10 x 10 x 5 m arena (paper section V): spheres (cx, cy, cz, r) block the
-    straight route from the starting region around (2, 2, 2) to the goal sphere at (7, 7, 3)."""
-
-    size: tuple[float, float, float] = (10.0, 10.0, 5.0)
-    spheres: tuple[tuple[float, float, float, float], ...] = (
-        (4.5, 4.5, 2.5, 1.3),
-        (3.0, 6.5, 2.0, 0.9),
-        (6.5, 3.0, 3.0, 0.9),
-        (6.0, 6.0, 1.0, 0.7),
-        (5.5, 7.8, 3.8, 0.6),
-    )
-    goal: tuple[float, float, float] = (7.0, 7.0, 3.0)
-    goal_radius: float = 0.5
-    start_region: tuple[tuple[float, float, float], tuple[float, float, float]] = ((1.0, 1.0, 1.5),
-                                                                                   (2.5, 2.5, 2.5))
-
-    def obstacle_function(self) -> TargetFunction:
-        return Union(*[Sphere((x, y, z), r, dims=(0, 1, 2)) for x, y, z, r in self.spheres])
-
-    def walled_obstacle_function(self) -> TargetFunction:
-        """The spheres and the arena's walls, floor and ceiling (``hjgym/BlimpWalls-v0``):
-        l(x) = min(min_i ||p - c_i|| - R_i, distance from p to the arena's boundary), negative
-        outside the arena (the blimp is a point here, as the spheres' l has it)."""
-        arena = Rectangle((0.0, 0.0, 0.0), self.size, dims=(0, 1, 2))
-        return Union(self.obstacle_function(), Complement(arena))
-
-
-DUBINS_LAYOUT = DubinsLayout()
-BLIMP_LAYOUT = BlimpLayout()
 
 
 # ---- problems ---------------------------------------------------------------------------------
@@ -152,7 +90,7 @@ class ReachProblem:
                      description=f"solving {self.name}")
 
 
-def _dubins() -> ReachProblem:
+def dubins() -> ReachProblem:
     lay = DUBINS_LAYOUT
     grid = Grid((0.0, 0.0, -math.pi), (lay.width, lay.length, math.pi), (101, 281, 181), periodic_dims=(2,))
     # The BRT of this cluttered arena settles slowly (loops get squeezed; measured on a 41 x 101 x 61
@@ -171,16 +109,16 @@ def _dubins() -> ReachProblem:
 DUBINS_PHYSICS_MISMATCH = 0.04
 
 
-def _dubins_physics() -> ReachProblem:
+def dubins_physics() -> ReachProblem:
     """The Dubins arena for the pymunk body: the car's velocity error against the model, a disturbance
     ||(d1, d2)|| <= `DUBINS_PHYSICS_MISMATCH` that the filter's fallback must beat, on the grid and
     convergence settings of ``"dubins"``."""
-    base = _dubins()
+    base = dubins()
     dynamics = Dubins3D(disturbance_set=Ball.centered(2, DUBINS_PHYSICS_MISMATCH))
     return replace(base, name="dubins_physics", dynamics=dynamics)
 
 
-def _blimp() -> ReachProblem:
+def blimp() -> ReachProblem:
     lay = BLIMP_LAYOUT
     sx, sy, sz = lay.size
     grid = Grid((0.0, 0.0, 0.0, -math.pi), (sx, sy, sz, math.pi), (81, 81, 41, 21), periodic_dims=(3,))
@@ -196,7 +134,7 @@ def _blimp() -> ReachProblem:
 BLIMP_WALL_MARGIN = (0.5, 0.5, 0.25)
 
 
-def _blimp_walls() -> ReachProblem:
+def blimp_walls() -> ReachProblem:
     """The blimp with the arena's boundary as an obstacle (``hjgym/BlimpWalls-v0``): the shape and the
     convergence settings of ``"blimp"`` on a domain grown by `BLIMP_WALL_MARGIN` (spacing
     0.1375 m in x, y and z instead of 0.125 m)."""
@@ -208,13 +146,6 @@ def _blimp_walls() -> ReachProblem:
                         convergence=Convergence(tol=2e-3, window=0.1, band=0.05))
 
 
-PROBLEMS = {"dubins": _dubins, "dubins_physics": _dubins_physics, "blimp": _blimp, "blimp_walls": _blimp_walls}
-
-
-def get_problem(name: str) -> ReachProblem:
-    if name not in PROBLEMS:
-        raise ValueError(f"unknown problem {name!r}; expected one of {sorted(PROBLEMS)}")
-    return PROBLEMS[name]()
 
 
 def cache_dir() -> Path:
@@ -236,31 +167,9 @@ def cache_path(problem: ReachProblem, directory: str | os.PathLike | None = None
     return folder / f"{problem.name}-{fp[:16]}.npz"
 
 
-def value_function(name_or_problem: str | ReachProblem, *, grid_shape=None, accuracy: str | None = None,
-                   recompute: bool = False, progress: bool = True, directory: str | os.PathLike | None = None,
-                   **options):
-    """The value function of a named problem: loaded from the cache, or solved and cached
-    (``"rocket"``: the shipped, scenario-verified DeepReach network).
-
-    A cached file whose checksum or fingerprint does not match is reported (a warning) and
-    recomputed, never used. ``options`` (``gradient_scheme``, ``out_of_domain``) go to the
-    `GridValueFunction`.
-    """
-    if name_or_problem == "rocket":  # learned, not gridded: the shipped DeepReach network
-        from hjgym.reach.neural.shipped import shipped_value_function
-
-        return shipped_value_function("rocket")
-    problem = get_problem(name_or_problem) if isinstance(name_or_problem, str) else name_or_problem
-    if grid_shape is not None:
-        problem = problem.with_grid(grid_shape)
-    if accuracy is not None:
-        problem = problem.with_accuracy(accuracy)
-    return load_or_solve(problem, recompute=recompute, progress=progress, directory=directory, **options)[0]
-
-
 def load_or_solve(problem: ReachProblem, *, recompute: bool = False, progress: bool = True,
                   directory: str | os.PathLike | None = None, **options):
-    """(value function, whether it was loaded from the cache): `value_function` for a problem, also
+    """(value function, whether it was loaded from the cache): `hjgym.problems.value_function` for a problem, also
     saying which it did (``hjgym solve`` and ``hjgym demo`` print it)."""
     fp = problem.fingerprint()
     path = cache_path(problem, directory, fp)

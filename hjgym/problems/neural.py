@@ -1,15 +1,17 @@
-"""Named neural reachability problems: the paper's rocket and a Dubins car avoiding a disk."""
+"""The neural problems: the paper's rocket and a Dubins car avoiding a disk, each with the
+`TrainConfig` that ``hjgym train-value NAME`` starts from."""
 
 from __future__ import annotations
 
 import math
 
 from hjgym.dynamics import Dubins3D, Rocket6D
+from hjgym.problems.layouts import ROCKET_LAYOUT
 from hjgym.reach.neural.config import TrainConfig
 from hjgym.reach.neural.problem import NeuralProblem
-from hjgym.sets import Box, Rectangle, Sphere
+from hjgym.sets import Box, Sphere
 
-__all__ = ["NEURAL_PROBLEMS", "ROCKET_CONFIG", "dubins_disk", "get_neural_problem", "rocket"]
+__all__ = ["DUBINS_DISK_CONFIG", "ROCKET_CONFIG", "TRAIN_CONFIGS", "dubins_disk", "rocket"]
 
 
 def rocket() -> NeuralProblem:
@@ -19,7 +21,7 @@ def rocket() -> NeuralProblem:
     theta in [-pi, pi], y', z' in [-200, 200], theta' in [-10, 10].
     """
     return NeuralProblem(
-        "rocket", Rocket6D(), Rectangle((-20.0, 0.0), (20.0, 20.0), dims=(0, 1), exact=False),
+        "rocket", Rocket6D(), ROCKET_LAYOUT.pad_target(),
         lo=(-150.0, 10.0, -math.pi, -200.0, -200.0, -10.0), hi=(150.0, 150.0, math.pi, 200.0, 200.0, 10.0),
         horizon=1.0, mode="liveness")
 
@@ -45,10 +47,9 @@ ROCKET_CONFIG = TrainConfig(width=256, depth=3, batch_size=16384, learning_rate=
                             curriculum_steps=2600, steps=3600, seed=0, backward_precision="bfloat16",
                             value_scale=99.99797821044922)
 
-NEURAL_PROBLEMS = {"rocket": rocket, "dubins_disk": dubins_disk}
+#: a small Dubins run: trains in minutes on a CPU
+DUBINS_DISK_CONFIG = TrainConfig(width=64, depth=3, batch_size=4096, steps=3000, pretrain_steps=100,
+                                 curriculum_steps=2000, learning_rate=1e-4, backward_precision="auto")
 
-
-def get_neural_problem(name: str) -> NeuralProblem:
-    if name not in NEURAL_PROBLEMS:
-        raise ValueError(f"unknown neural problem {name!r}; expected one of {sorted(NEURAL_PROBLEMS)}")
-    return NEURAL_PROBLEMS[name]()
+#: the run each one's ``hjgym train-value`` starts from (its options change single fields)
+TRAIN_CONFIGS = {"rocket": ROCKET_CONFIG, "dubins_disk": DUBINS_DISK_CONFIG}

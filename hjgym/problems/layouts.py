@@ -1,0 +1,88 @@
+"""The geometry of every arena, once: the Dubins car's Turtlebot course, the blimp's room and the
+rocket's landing pad. The problems (`hjgym.problems.grid`, `hjgym.problems.neural`), the
+environments and the figures all read these objects."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from hjgym.sets import Complement, Offset, Rectangle, Sphere, TargetFunction, Union
+
+__all__ = ["BLIMP_LAYOUT", "DUBINS_LAYOUT", "ROCKET_LAYOUT", "BlimpLayout", "DubinsLayout", "RocketLayout"]
+
+
+@dataclass(frozen=True)
+class DubinsLayout:
+    """The Turtlebot arena of the paper's hardware run (section VI), in metres.
+
+    Obstacles are circles (cx, cy, r) and boxes (x_lo, y_lo, x_hi, y_hi) between the start and
+    the goal; the robot is a disk of ``robot_radius``, so l(x) is the signed distance from the
+    robot's centre to the obstacles and walls inflated by that radius.
+    """
+
+    width: float = 2.0
+    length: float = 5.6
+    robot_radius: float = 0.17
+    circles: tuple[tuple[float, float, float], ...] = ((0.65, 1.9, 0.25), (1.35, 3.0, 0.25))
+    boxes: tuple[tuple[float, float, float, float], ...] = ((0.55, 3.95, 1.45, 4.25),)
+    start: tuple[float, float, float] = (1.0, 0.6, 0.0)
+    goal: tuple[float, float] = (1.0, 5.0)
+    goal_radius: float = 0.2
+
+    def obstacle_function(self) -> TargetFunction:
+        r = self.robot_radius
+        parts = [Sphere((cx, cy), cr + r, dims=(0, 1)) for cx, cy, cr in self.circles]
+        for x0, y0, x1, y1 in self.boxes:  # the box's Euclidean distance minus r: rounded corners
+            parts.append(Offset(Rectangle((x0, y0), (x1, y1), dims=(0, 1)), r))
+        inner = Rectangle((r, r), (self.width - r, self.length - r), dims=(0, 1))
+        parts.append(Complement(inner))  # the walls: negative once the robot touches one
+        return Union(*parts)
+
+
+@dataclass(frozen=True)
+class BlimpLayout:
+    """The blimp's 10 x 10 x 5 m arena (paper section V): spheres (cx, cy, cz, r) block the
+    straight route from the starting region around (2, 2, 2) to the goal sphere at (7, 7, 3)."""
+
+    size: tuple[float, float, float] = (10.0, 10.0, 5.0)
+    spheres: tuple[tuple[float, float, float, float], ...] = (
+        (4.5, 4.5, 2.5, 1.3),
+        (3.0, 6.5, 2.0, 0.9),
+        (6.5, 3.0, 3.0, 0.9),
+        (6.0, 6.0, 1.0, 0.7),
+        (5.5, 7.8, 3.8, 0.6),
+    )
+    goal: tuple[float, float, float] = (7.0, 7.0, 3.0)
+    goal_radius: float = 0.5
+    start_region: tuple[tuple[float, float, float], tuple[float, float, float]] = ((1.0, 1.0, 1.5),
+                                                                                   (2.5, 2.5, 2.5))
+
+    def obstacle_function(self) -> TargetFunction:
+        return Union(*[Sphere((x, y, z), r, dims=(0, 1, 2)) for x, y, z, r in self.spheres])
+
+    def walled_obstacle_function(self) -> TargetFunction:
+        """The spheres and the arena's walls, floor and ceiling (``hjgym/BlimpWalls-v0``):
+        l(x) = min(min_i ||p - c_i|| - R_i, distance from p to the arena's boundary), negative
+        outside the arena (the blimp is a point here, as the spheres' l has it)."""
+        arena = Rectangle((0.0, 0.0, 0.0), self.size, dims=(0, 1, 2))
+        return Union(self.obstacle_function(), Complement(arena))
+
+
+
+
+@dataclass(frozen=True)
+class RocketLayout:
+    """The paper's rocket landing (section IV), in metres: the pad L = {|y| < ``pad_half_width``,
+    0 < z < ``pad_height``} standing on the ground z = 0, with l(x) = max(|y| - 20, z - 20, -z)."""
+
+    pad_half_width: float = 20.0
+    pad_height: float = 20.0
+
+    def pad_target(self) -> TargetFunction:
+        return Rectangle((-self.pad_half_width, 0.0), (self.pad_half_width, self.pad_height), dims=(0, 1),
+                         exact=False)
+
+
+DUBINS_LAYOUT = DubinsLayout()
+BLIMP_LAYOUT = BlimpLayout()
+ROCKET_LAYOUT = RocketLayout()
