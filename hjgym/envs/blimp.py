@@ -3,16 +3,14 @@
 
 from __future__ import annotations
 
-import functools
 import math
 from typing import TYPE_CHECKING
 
 import equinox as eqx
 import numpy as np
 
-from hjgym._jit import shared_jit
 from hjgym.envs.base import Core, summary_vector
-from hjgym.envs.compiled import join_arrays, rk4_jit, split_arrays
+from hjgym.envs.compiled import adversarial_stepper
 from hjgym.envs.single import HJEnv
 from hjgym.envs.vector import HJVectorEnv
 
@@ -43,25 +41,6 @@ class BlimpSummary(eqx.Module):
         outside = jnp.any((p < 0.0) | (p > size))
         l_value = self.target(x)
         return summary_vector(l_value, dist <= lay.goal_radius, l_value <= 0.0, outside, -dist)
-
-
-def adversarial_stepper(dynamics, h: float, substeps: int, summary):
-    """`hjgym.envs.compiled.rk4_stepper` fed d* = argmin_d grad V . f3 d (the safety problem's
-    d*) of a value function: ``(vf, x, u) -> [x', summary]``, shared like the stepper."""
-    import jax
-
-    arrays, spec = split_arrays((dynamics, summary))
-    step = rk4_jit(spec, h, substeps)
-
-    def build():
-        def adversarial(a, vf, x, u):
-            dyn = join_arrays(a, spec)[0]
-            d_star = jax.vmap(lambda y: dyn.optimal_disturbance(y, vf.gradient(y), "safety"))(x)
-            return step(a, x, u, d_star)
-
-        return jax.jit(adversarial)
-
-    return functools.partial(shared_jit(("blimp-adversarial", spec, float(h), int(substeps)), build), arrays)
 
 
 class _BlimpCoreBase(Core):

@@ -22,7 +22,7 @@ import numpy as np
 
 from hjgym._jit import shared_jit
 
-__all__ = ["batched_summary", "join_arrays", "rk4_jit", "rk4_stepper", "split_arrays"]
+__all__ = ["adversarial_stepper", "batched_summary", "join_arrays", "rk4_jit", "rk4_stepper", "split_arrays"]
 
 
 def split_arrays(tree) -> tuple[tuple, Hashable]:
@@ -100,6 +100,27 @@ def rk4_stepper(dynamics, h: float, substeps: int, summary):
     """
     arrays, spec = split_arrays((dynamics, summary))
     return functools.partial(rk4_jit(spec, h, substeps), arrays)
+
+
+def adversarial_stepper(dynamics, h: float, substeps: int, summary, mode: str = "safety"):
+    """`rk4_stepper` fed the worst disturbance of a value function, held over the step: d* =
+    argmin_d grad V . f3 d for ``mode`` "safety" (argmax for "liveness"), from V's gradient at the
+    step's start state: ``(vf, x, u) -> [x', summary]``, shared like the stepper (the value
+    function is an argument, so one compilation serves every value function of one structure)."""
+    import jax
+
+    arrays, spec = split_arrays((dynamics, summary))
+    step = rk4_jit(spec, h, substeps)
+
+    def build():
+        def adversarial(a, vf, x, u):
+            dyn = join_arrays(a, spec)[0]
+            d_star = jax.vmap(lambda y: dyn.optimal_disturbance(y, vf.gradient(y), mode))(x)
+            return step(a, x, u, d_star)
+
+        return jax.jit(adversarial)
+
+    return functools.partial(shared_jit(("adversarial", spec, float(h), int(substeps), mode), build), arrays)
 
 
 def batched_summary(summary):
