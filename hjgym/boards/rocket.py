@@ -212,12 +212,12 @@ def markdown(record: dict, previous: dict | None = None) -> str:
         "[verification.json](verification.json). This file is written by\n"
         "`python -m hjgym.boards.rocket` (`hjgym/boards/rocket.py`).",
         "",
-        f"**Status: a small network, far from the paper's.** Its policy lands "
-        f"{100 * first['rollout_success_fraction']:.1f}% of uniformly drawn states and its learned\n"
-        f"reach set covers {100 * first['learned_fraction']:.1f}% of the domain, but "
-        f"{100 * e['share_of_learned_set_failing']:.1f}% of that set fails in rollouts, so the set verified at\n"
-        f"epsilon = 1e-3 is {100 * first['verified_fraction']:.2f}% of the domain. The issue stays open for a "
-        "full-size run (below).",
+        f"**Status.** Its policy lands from {100 * first['rollout_success_fraction']:.1f}% of uniformly drawn "
+        f"states; its learned\nreach set covers {100 * first['learned_fraction']:.1f}% of the verification box, "
+        f"and {100 * e['share_of_learned_set_failing']:.1f}% of that set fails in rollouts (the issue's target: "
+        f"under 2%);\nthe set verified at epsilon = 1e-3 is {100 * first['verified_fraction']:.2f}% of the box "
+        "(target: at least 20%). The network is\nsmaller than the paper's (4 x 512); `bench/rocket_paper_gpu.sh` "
+        "is the prepared paper-size run for a GPU.",
         "",
         "## Training",
         "",
@@ -225,10 +225,12 @@ def markdown(record: dict, previous: dict | None = None) -> str:
         "|---|---|",
         f"| command | `{record['command']}` (resumable: run again to continue) |",
         f"| network | {t['network']}, SIREN w0 = {c['w0']:g}, {c['form']} boundary form V = l + (T - t) s NN, "
-        f"s = {c['value_scale']:.1f} (auto) |",
+        f"s = {c['value_scale']:.1f} |",
         "| inputs | (2t/T - 1, y, z, sin theta, cos theta, y', z', theta') normalised by DeepReach's domain |",
         "| loss | mean abs of min(D_t V + H(x, grad V), l - V), box-control Hamiltonian of `Rocket6D` |",
-        f"| schedule | {c['steps']} Adam steps (lr {c['learning_rate']:g}), batch {c['batch_size']:,}: "
+        f"| schedule | {c['steps']} Adam steps (lr {c['learning_rate']:g}"
+        + (f", halved every {c['lr_half_life']:,} steps" if c.get("lr_half_life") else "")
+        + f"), batch {c['batch_size']:,}: "
         f"{c['pretrain_steps']} at t = T, curriculum to t = 0 over {c['curriculum_steps']}, then {steps_after} at "
         f"the full horizon; {100 * c['boundary_fraction']:.0f}% of each batch at t = T; backward matmuls "
         f"{c.get('backward_precision', 'float32')} |",
@@ -280,14 +282,12 @@ def markdown(record: dict, previous: dict | None = None) -> str:
         "",
         "## What a full run needs",
         "",
-        "The same command with a larger network and more steps, e.g.\n"
-        "`hjgym train-value rocket --width 512 --batch 65536 --steps 20000 --pretrain-steps 2000\n"
-        "--curriculum-steps 15000 --lr 2e-5` (DeepReach's settings; a new fingerprint, so a fresh run).\n"
-        "On this CPU one such step takes about 1.3 s with `--backward-precision bfloat16` (4 x the 0.31 s\n"
-        "measured at batch 16,384): about 7 h, in resumable sessions. On one GPU\n"
-        "of the size the paper used it is about 2 h; on an H100-class GPU, less. Verification at the\n"
-        "DeepReach verification paper's scale (N = 3 million, epsilon = 1e-3, beta = 1e-16) costs about\n"
-        "N x 500 network evaluations with gradients: about an hour on this CPU, minutes on a GPU.",
+        "DeepReach's network and schedule: 4 sine layers of 512 (about 793k parameters), batch 65,536, 120k\n"
+        "steps at lr 2e-5, the backward pass in bfloat16. `bench/rocket_paper_gpu.sh` runs it on one GPU through\n"
+        "the `device` tool, resumably (a checkpoint under `runs/rocket-paper/` per call). On a 2-core CPU one\n"
+        "such step would take about 10 s (scaled from 0.6 s at 3 x 256, batch 16,384), weeks in all.\n"
+        "Verification at the DeepReach verification paper's scale (N = 3 million, epsilon = 1e-3, beta = 1e-16)\n"
+        "takes about an hour on this CPU, minutes on a GPU.",
         "",
     ]
     return "\n".join(parts)
