@@ -23,7 +23,7 @@ import jax
 import numpy as np
 
 __all__ = ["FORMAT_VERSION", "ValueFunctionFileError", "array_digest", "atomic_write_bytes", "describe_pytree",
-           "dynamics_fingerprint", "fingerprint", "header_digest", "read_archive", "write_archive"]
+           "dynamics_fingerprint", "fingerprint", "header_digest", "json_default", "read_archive", "write_archive"]
 
 #: bump when the file layout or the solver's numerics change, so old caches are not reused
 FORMAT_VERSION = 1
@@ -148,3 +148,12 @@ def read_archive(path: str | os.PathLike, kind: str, what: str, require_header_d
             or (has_digest and header_digest(header) != header["header_sha256"])):
         raise ValueFunctionFileError(f"{what} {path} is corrupted: its checksum does not match")
     return header, arrays
+
+
+def json_default(o):
+    """``json.dumps``'s ``default`` for metadata holding NumPy scalars and arrays."""
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"cannot serialise {type(o).__name__} in value-function metadata")

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from hjgym._files import json_default
 from hjgym.reach.grid.grid import Grid
 from hjgym.reach.value_function import GRADIENT_SCHEMES, OUT_OF_DOMAIN, ValueFunction, in_box
 
@@ -95,7 +96,7 @@ class GridValueFunction(ValueFunction):
         self.time_invariant = bool(len(times) == 1 if time_invariant is None else time_invariant)
         self.gradient_scheme = gradient_scheme
         self.out_of_domain = out_of_domain
-        self.metadata_json = json.dumps(metadata or {}, sort_keys=True, default=_json_default)
+        self.metadata_json = json.dumps(metadata or {}, sort_keys=True, default=json_default)
 
     # ---- helpers ---------------------------------------------------------------------------
     @property
@@ -201,11 +202,3 @@ class GridValueFunction(ValueFunction):
     def brt_fraction(self, time_index: int = 0) -> float:
         """The fraction of grid nodes in the BRT {V <= 0} at one snapshot."""
         return float(jnp.mean(self.values[time_index] <= 0))
-
-
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"cannot serialise {type(o).__name__} in value-function metadata")

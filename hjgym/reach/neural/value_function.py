@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hjgym._files import json_default
 from hjgym.reach.neural.network import SineNetwork
 from hjgym.reach.value_function import ValueFunction, in_box
 from hjgym.sets import TargetFunction
@@ -111,7 +112,7 @@ class NeuralValueFunction(ValueFunction):
     def with_metadata(self, **entries) -> NeuralValueFunction:
         meta = self.metadata
         meta.update(entries)
-        return dataclasses.replace(self, metadata_json=json.dumps(meta, sort_keys=True, default=_json_default))
+        return dataclasses.replace(self, metadata_json=json.dumps(meta, sort_keys=True, default=json_default))
 
     def with_options(self, *, out_of_domain: str | None = None) -> NeuralValueFunction:
         """The same function with another policy for states outside the domain box (the grid value
@@ -199,11 +200,3 @@ def _value_and_derivatives(vf: NeuralValueFunction, x, t):
     tt = jnp.broadcast_to(t, lead).reshape(-1)
     v, dt, dx = vf.derivatives(flat, tt)
     return v.reshape(lead), dt.reshape(lead), dx.reshape(*lead, vf.state_dim)
-
-
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"cannot serialise {type(o).__name__} in value-function metadata")
