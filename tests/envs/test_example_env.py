@@ -54,6 +54,7 @@ def _episodes(air3d, filter_name, n=192, steps=60):
     return captured, v0, level
 
 
+@pytest.mark.slow  # a 31^3 solve, its safe level and 2 x 192 episodes: 35 s on 2 cores
 def test_the_example_env_is_filtered_by_the_library_as_it_is(air3d):
     """From every start outside the BRT (at the filter's sampled-data level), LR keeps the evader
     uncaught by the worst-case pursuer; without a filter the same nominal is caught."""
