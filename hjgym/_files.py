@@ -17,13 +17,16 @@ import io as _io
 import json
 import os
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import jax
 import numpy as np
 
 __all__ = ["FORMAT_VERSION", "ValueFunctionFileError", "array_digest", "atomic_write_bytes", "describe_pytree",
-           "dynamics_fingerprint", "fingerprint", "header_digest", "json_default", "read_archive", "write_archive"]
+           "dynamics_fingerprint", "fill_lock", "fingerprint", "header_digest", "json_default", "read_archive",
+           "write_archive"]
 
 #: bump when the file layout or the solver's numerics change, so old caches are not reused
 FORMAT_VERSION = 1
@@ -97,6 +100,41 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+@contextmanager
+def fill_lock(path: str | os.PathLike) -> Iterator[None]:
+    """Hold an exclusive lock on filling the cache file ``path`` (``<path>.lock``, `fcntl.flock`).
+
+    Processes that would compute the same cached result at once (the workers of a sweep, of a
+    test session) take it in turn: the first computes and writes, the others wait, then find the
+    file and load it, instead of all computing it. The lock is advisory and only for speed: where
+    it cannot be had (no ``fcntl``, a read-only folder), the body runs unlocked, as it would
+    without it. The lock file stays (removing it would let two processes lock different files).
+    """
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        yield
+        return
+    lock = Path(f"{path}.lock")
+    try:
+        lock.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError:
+        yield
+        return
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            import logging
+
+            logging.getLogger("hjgym").info("waiting for another process computing %s", path)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # closing the descriptor releases the lock
 
 
 def header_digest(header: dict) -> str:

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import hjgym
@@ -69,3 +70,36 @@ def test_every_env_alias_resolves_through_one_table():
 
     for short, env_id in ENV_ALIASES.items():
         assert resolve_env_id(short) == training_resolve(short) == env_id
+
+
+class _PredictOnly:
+    """A model with SB3's predict and no __call__ (what an import path may name)."""
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=False):
+        return np.array([0.25 if deterministic else -0.25], np.float32), state
+
+
+PREDICT_ONLY = _PredictOnly()
+
+
+def test_one_controller_adapter_for_the_harness_the_episode_runner_and_the_baselines():
+    """`hjgym.controllers` is the protocol everywhere: the baselines re-export it, the harness's
+    nominal specs build its adapters (a predict-only model: `SB3Controller`, deterministic; "zero":
+    `ZeroController`), and the episode runner resets through its `reset_controller`."""
+    import gymnasium as gym
+
+    from hjgym import baselines, controllers
+    from hjgym.harness import NominalSpec, SpecError
+    from hjgym.metrics import episode
+
+    for name in ("Controller", "SB3Controller", "ZeroController", "RandomController", "as_controller",
+                 "reset_controller"):
+        assert getattr(baselines, name) is getattr(controllers, name)
+    assert episode.reset_controller is controllers.reset_controller
+    env = gym.make("hjgym/DubinsClutter-v0")
+    built = NominalSpec.make(f"{__name__}:PREDICT_ONLY").build(env)
+    assert isinstance(built, controllers.SB3Controller) and built.model is PREDICT_ONLY
+    np.testing.assert_array_equal(built(np.zeros(3, np.float32)), [0.25])  # deterministic actions
+    assert isinstance(NominalSpec.make("zero").build(env), controllers.ZeroController)
+    with pytest.raises(SpecError, match="is not a controller"):
+        NominalSpec.make(f"{__name__}:ROOT").build(env)

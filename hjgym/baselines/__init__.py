@@ -47,7 +47,7 @@ __all__ = [
 ]
 
 _MODULES = {
-    "protocol": ("Controller", "FunctionController", "RandomController", "SB3Controller", "ZeroController",
+    "controllers": ("Controller", "FunctionController", "RandomController", "SB3Controller", "ZeroController",
                  "as_controller", "reset_controller"),
     "costs": ("COSTS", "Cost", "GoalDistance", "RocketLandingCost", "make_cost"),
     "mppi": ("MPPI", "MPPIConfig", "mppi_update"),
@@ -61,7 +61,10 @@ _WHERE = {name: module for module, names in _MODULES.items() for name in names}
 
 def __getattr__(name: str):
     if name in _WHERE:
-        return getattr(importlib.import_module(f"hjgym.baselines.{_WHERE[name]}"), name)
+        module = _WHERE[name]
+        # the controller protocol lives below every layer that uses it (hjgym.controllers)
+        package = "hjgym" if module == "controllers" else "hjgym.baselines"
+        return getattr(importlib.import_module(f"{package}.{module}"), name)
     raise AttributeError(f"module 'hjgym.baselines' has no attribute {name!r}")
 
 

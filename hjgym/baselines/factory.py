@@ -20,8 +20,8 @@ from __future__ import annotations
 
 from hjgym.baselines.costs import Cost, make_cost
 from hjgym.baselines.mppi import MPPI, MPPIConfig
-from hjgym.baselines.protocol import RandomController, ZeroController
 from hjgym.baselines.shooting import ShootingConfig, ShootingMPC
+from hjgym.controllers import RandomController, ZeroController
 
 __all__ = ["CONTROLLERS", "MPPI_PRESETS", "NOMINALS", "SHOOTING_PRESETS", "default_nominal", "env_id_of",
            "make_controller"]

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hjgym.baselines.protocol import SB3Controller
+from hjgym.controllers import SB3Controller
 
 __all__ = ["AGENTS_DIR", "ALGORITHMS", "SB3_SERIALIZED_ENTRIES", "ObservationScaler", "UnsafeAgentError",
            "agents_index", "find_agent", "load_agent", "load_policy", "scale_observation", "shipped_agents",

@@ -219,7 +219,7 @@ class SafetyRecorder(BaseCallback):
 def evaluate_policy(controller, env: gym.Env, episodes: int, seed: int = 10_000) -> dict:
     """Deterministic episodes of ``controller`` (raw observations of ``env``): mean return,
     violation rate (episodes with a violation), success rate, mean interventions per episode."""
-    from hjgym.baselines.protocol import reset_controller
+    from hjgym.controllers import reset_controller
 
     returns, violated, success, interventions = [], [], [], []
     for k in range(episodes):
@@ -301,7 +301,7 @@ def train(config: TrainConfig, out_dir, *, progress: bool = True, command: str |
     base_space = probe.env.observation_space
     probe.close()
     scaling = {"low": base_space.low.tolist(), "high": base_space.high.tolist()}
-    from hjgym.baselines.protocol import SB3Controller
+    from hjgym.controllers import SB3Controller
 
     controller = SB3Controller(model, obs_transform=ObservationScaler(scaling["low"], scaling["high"]))
     evaluation = {}

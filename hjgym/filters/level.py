@@ -392,17 +392,18 @@ def cached_safe_level(dynamics, value_function, target, step: float, directory, 
     settings = settings or LevelSettings()
     fp = level_fingerprint(dynamics, value_function, target, step, settings)
     path = Path(directory) / f"safe-level-{fp[:16]}.json"
-    if path.exists():
+    with io.fill_lock(path):  # processes asking at once: one computes, the others load its file
+        if path.exists():
+            try:
+                return load_level(path, fp)
+            except LevelFileError as exc:
+                warnings.warn(f"{exc}; recomputing", RuntimeWarning, stacklevel=2)
+        result = safe_level(dynamics, value_function, target, step, settings, progress, fingerprint=fp)
         try:
-            return load_level(path, fp)
-        except LevelFileError as exc:
-            warnings.warn(f"{exc}; recomputing", RuntimeWarning, stacklevel=2)
-    result = safe_level(dynamics, value_function, target, step, settings, progress, fingerprint=fp)
-    try:
-        save_level(result, path)
-    except OSError as exc:  # a read-only or full cache folder: keep the result
-        warnings.warn(f"the safe level could not be cached at {path} ({exc}); it is used uncached",
-                      RuntimeWarning, stacklevel=2)
+            save_level(result, path)
+        except OSError as exc:  # a read-only or full cache folder: keep the result
+            warnings.warn(f"the safe level could not be cached at {path} ({exc}); it is used uncached",
+                          RuntimeWarning, stacklevel=2)
     return result
 
 

@@ -253,7 +253,9 @@ class NominalSpec:
         if self.name == "zero":
             if kw:
                 raise SpecError(f"the zero controller takes no arguments; got {sorted(kw)}")
-            return _Zero(env.action_space)
+            from hjgym.controllers import ZeroController
+
+            return ZeroController(env.action_space)
         try:
             from hjgym import baselines
         except ImportError as exc:
@@ -296,36 +298,10 @@ def _construct(obj, env, kwargs, path):
 
 
 def _as_controller(obj, name):
-    if callable(getattr(obj, "predict", None)) and not callable(obj):
-        return _Predict(obj)
-    if not callable(obj):
-        raise SpecError(f"{name!r} gave {type(obj).__name__}, which is not a controller: a controller is a "
-                        "callable obs -> action (or a model with predict(obs))")
-    return obj
+    """`hjgym.controllers.as_controller`, its TypeError as a SpecError that names the spec."""
+    from hjgym.controllers import as_controller
 
-
-class _Zero:
-    """The centre of a Box action space."""
-
-    def __init__(self, space):
-        import numpy as np
-
-        self.action = ((np.asarray(space.low, np.float32) + np.asarray(space.high, np.float32)) / 2)
-
-    def __call__(self, obs):
-        return self.action.copy()
-
-
-class _Predict:
-    """A model with SB3's ``predict`` as a controller (deterministic actions)."""
-
-    def __init__(self, model):
-        self.model = model
-
-    def __call__(self, obs):
-        action, _ = self.model.predict(obs, deterministic=True)
-        return action
-
-    def reset(self, seed=None):
-        if seed is not None and hasattr(self.model, "set_random_seed"):
-            self.model.set_random_seed(seed)
+    try:
+        return as_controller(obj)
+    except TypeError as exc:
+        raise SpecError(f"{name!r} gave {exc}") from exc

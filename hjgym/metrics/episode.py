@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hjgym.controllers import reset_controller
 from hjgym.metrics.metrics import EpisodeMetrics, episode_metrics
 
 __all__ = ["Trace", "run_episode", "warm_up"]
@@ -46,12 +47,6 @@ class Trace:
             return cls(**{f.name: np.asarray(data[f.name]) for f in fields(cls)})
 
 
-def _reset_controller(controller, seed) -> None:
-    reset = getattr(controller, "reset", None)
-    if callable(reset):
-        reset(seed=seed)
-
-
 def _options(start_state):
     return None if start_state is None else {"state": np.asarray(start_state, np.float64)}
 
@@ -61,7 +56,7 @@ def warm_up(env, controller, seed: int = 0, start_state=None) -> None:
     nominal's JIT), so that the first measured step is not a compilation. The episodes that
     follow start with ``reset(seed)``, so this changes none of their results."""
     obs, _ = env.reset(seed=seed, options=_options(start_state))
-    _reset_controller(controller, seed)
+    reset_controller(controller, seed)
     action = np.asarray(controller(obs), np.float32).reshape(env.action_space.shape)
     env.step(action)
 
@@ -88,7 +83,7 @@ def run_episode(env, controller, *, seed: int, start_state=None, max_steps: int 
     mode = getattr(base, "reach_mode", "safety")
     dt = float(base.dt)
     obs, info = env.reset(seed=seed, options=_options(start_state))
-    _reset_controller(controller, seed)
+    reset_controller(controller, seed)
     shape = env.action_space.shape
     distances = [float(info["signed_distance"])]
     states = [np.asarray(base.state, np.float64)] if record else None

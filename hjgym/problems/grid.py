@@ -173,17 +173,18 @@ def load_or_solve(problem: ReachProblem, *, recompute: bool = False, progress: b
     saying which it did (``hjgym solve`` and ``hjgym demo`` print it)."""
     fp = problem.fingerprint()
     path = cache_path(problem, directory, fp)
-    if path.exists() and not recompute:
+    with io.fill_lock(path):  # processes asking at once: one solves, the others load its file
+        if path.exists() and not recompute:
+            try:
+                vf = grid_io.load(path, expected_fingerprint=fp, expected_grid=problem.grid, **options)
+                log.info("loaded %s from %s", problem.name, path)
+                return vf, True
+            except io.ValueFunctionFileError as exc:
+                warnings.warn(f"{exc}; recomputing", RuntimeWarning, stacklevel=3)
+        vf = problem.solve(progress=progress)
         try:
-            vf = grid_io.load(path, expected_fingerprint=fp, expected_grid=problem.grid, **options)
-            log.info("loaded %s from %s", problem.name, path)
-            return vf, True
-        except io.ValueFunctionFileError as exc:
-            warnings.warn(f"{exc}; recomputing", RuntimeWarning, stacklevel=3)
-    vf = problem.solve(progress=progress)
-    try:
-        grid_io.save(vf, path, fingerprint=fp)
-    except OSError as exc:  # a read-only or full cache folder: the solve is not thrown away
-        warnings.warn(f"the value function of {problem.name} could not be cached at {path} ({exc}); it is "
-                      "returned uncached and will be solved again next time", RuntimeWarning, stacklevel=3)
+            grid_io.save(vf, path, fingerprint=fp)
+        except OSError as exc:  # a read-only or full cache folder: the solve is not thrown away
+            warnings.warn(f"the value function of {problem.name} could not be cached at {path} ({exc}); it is "
+                          "returned uncached and will be solved again next time", RuntimeWarning, stacklevel=3)
     return (vf.with_options(**options) if options else vf), False

@@ -24,9 +24,19 @@ IDS = list(ENVIRONMENTS)
 DUBINS_IDS = ["hjgym/DubinsClutter-v0", "hjgym/DubinsClutterPhysics-v0"]
 
 
-def small_vf(env_id, dubins_vf, blimp_vf, blimp_walls_vf=None):
-    vfs = {"hjgym/Blimp-v0": blimp_vf, "hjgym/BlimpWalls-v0": blimp_walls_vf, "hjgym/RocketLanding-v0": None}
-    return vfs.get(env_id, dubins_vf)
+#: the session fixture (conftest.py) of each environment's small value function; the rocket has none
+SMALL_VF = {"hjgym/DubinsClutter-v0": "dubins_vf", "hjgym/DubinsClutterPhysics-v0": "dubins_physics_vf",
+            "hjgym/Blimp-v0": "blimp_vf", "hjgym/BlimpWalls-v0": "blimp_walls_vf", "hjgym/RocketLanding-v0": None}
+
+
+def small_vf(env_id, request, physics_own=True):
+    """The small value function of ``env_id``, solved (or loaded) only when a test asks for it:
+    a test parametrized over the environments does not solve every environment's for each one.
+    ``physics_own=False`` gives the physics twin the kinematic car's (its render needs any)."""
+    name = SMALL_VF[env_id]
+    if name == "dubins_physics_vf" and not physics_own:
+        name = "dubins_vf"
+    return None if name is None else request.getfixturevalue(name)
 
 
 class RocketStandIn(ValueFunction):
@@ -55,7 +65,11 @@ def test_import_registers_ids_without_loading_jax_or_pymunk():
             "assert callable(hjgym.filters.make_filter) and hjgym.wrappers.SafetyFilterWrapper and hjgym.metrics; "
             "assert 'qpsolvers' not in sys.modules and 'scipy' not in sys.modules, 'the filters loaded a QP stack'")
     subprocess.run([sys.executable, "-c", code], check=True)
-    # without importing hjgym first: Gymnasium's module-prefixed id (the README says so)
+
+
+@pytest.mark.slow  # a process that builds an environment: 6 s
+def test_gym_make_without_importing_hjgym_first():
+    """Gymnasium's module-prefixed id works without ``import hjgym`` (the README says so)."""
     code = "import gymnasium as gym; env = gym.make('hjgym:hjgym/DubinsClutter-v0'); print(env.action_space.shape)"
     assert subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.strip() \
         == "(1,)"
@@ -73,11 +87,11 @@ def test_checkers_on_the_bare_environment(env_id):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("env_id", IDS)
-def test_checkers_under_the_filter_wrapper(env_id, dubins_vf, dubins_physics_vf, blimp_vf, blimp_walls_vf):
+def test_checkers_under_the_filter_wrapper(env_id, request):
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
     # the physics twin gets its own value function (solved with its velocity error as a disturbance)
-    vf = dubins_physics_vf if "Physics" in env_id else small_vf(env_id, dubins_vf, blimp_vf, blimp_walls_vf)
+    vf = small_vf(env_id, request)
     # the rocket has no value function yet: "none" needs none ("cbf" is safety-only)
     flt = dict(filter="none") if vf is None else dict(filter="smooth_blending", gamma=2.0)
     if env_id == "hjgym/BlimpWalls-v0":  # its 21 x 21 x 11 x 9 grid has no safe level (test_envs_blimp_walls.py)
@@ -88,6 +102,7 @@ def test_checkers_under_the_filter_wrapper(env_id, dubins_vf, dubins_physics_vf,
     checked(sb3_check_env, SafetyFilterWrapper(gym.make(env_id, **kwargs), **flt))
 
 
+@pytest.mark.slow
 def test_model_mismatch_eats_the_epsilon_margin(dubins_vf):
     """The paper's hardware lesson: switching at V = 0 collides in discrete time, epsilon = 0.05
     keeps the robot clear, and the rigid-body robot uses up more of that margin."""
@@ -207,8 +222,9 @@ def test_random_disturbance_stays_in_the_ball_and_moves_the_blimp():
     assert np.linalg.norm(env.state[:2] - calm.state[:2]) <= 0.5 * env.core.dt + 1e-5
 
 
-@pytest.mark.parametrize("env_id", IDS)
-def test_rgb_array_is_a_real_picture(env_id, dubins_vf, blimp_vf, blimp_walls_vf):
+@pytest.mark.parametrize("env_id", [i if i == "hjgym/DubinsClutter-v0" else pytest.param(i, marks=pytest.mark.slow)
+                                    for i in IDS])  # the fast loop draws one
+def test_rgb_array_is_a_real_picture(env_id, request):
     def frame(**kwargs):
         env = gym.make(env_id, render_mode="rgb_array", **kwargs)
         env.reset(seed=0)
@@ -219,7 +235,7 @@ def test_rgb_array_is_a_real_picture(env_id, dubins_vf, blimp_vf, blimp_walls_vf
     plain = frame()
     assert plain.dtype == np.uint8 and plain.ndim == 3 and plain.shape[2] == 3 and min(plain.shape[:2]) >= 300
     assert plain.std() > 20 and len(np.unique(plain.reshape(-1, 3), axis=0)) > 50
-    vf = small_vf(env_id, dubins_vf, blimp_vf, blimp_walls_vf) or RocketStandIn()
+    vf = small_vf(env_id, request, physics_own=False) or RocketStandIn()
     shown = frame(value_function=vf)  # the BRT slice appears once a value function is at hand
     assert shown.shape == plain.shape and np.mean(np.any(shown != plain, axis=2)) > 0.01
 

@@ -263,7 +263,8 @@ def forbid_solve(monkeypatch):
 
 
 def cached_files(folder):
-    return sorted(p.name for p in folder.iterdir())
+    """The cache files in ``folder`` (not the ``.lock`` files of `hjgym._files.fill_lock`)."""
+    return sorted(p.name for p in folder.iterdir() if p.suffix != ".lock")
 
 
 def test_value_function_computes_once_then_loads(tmp_path, monkeypatch):
@@ -308,7 +309,7 @@ def truncate(path):
 def test_corrupted_cache_is_reported_and_recomputed(tmp_path, monkeypatch, damage):
     problem = small_problem()
     reference = problems.value_function(problem, directory=tmp_path, progress=False)
-    (path,) = tmp_path.iterdir()
+    (path,) = tmp_path.glob("*.npz")
     damage(path)
     counter = SolveCounter(monkeypatch)
     with pytest.warns(RuntimeWarning, match="recomputing"):
@@ -377,6 +378,52 @@ def test_a_grid_shape_that_is_not_integers_is_named():
         problems.get_problem("dubins").with_grid((41, 101))
 
 
+_FILL = """
+import os, sys, time
+from hjgym._files import atomic_write_bytes, fill_lock
+path, log, ready = sys.argv[1], sys.argv[2], sys.argv[3]
+open(os.path.join(ready, str(os.getpid())), "w").close()
+while len(os.listdir(ready)) < 3:  # all three started: they reach the cache at the same moment
+    time.sleep(0.01)
+with fill_lock(path):
+    if not os.path.exists(path):
+        with open(log, "a") as f:
+            f.write(f"{os.getpid()}\\n")
+        time.sleep(0.5)
+        atomic_write_bytes(path, b"result")
+"""
+
+
+def test_processes_filling_one_cache_file_at_once_compute_it_once(tmp_path):
+    """`fill_lock`: three processes that each would compute a missing file, started together,
+    compute it once (the others wait and find it); the solve and safe-level caches take it."""
+    import inspect
+    import shutil
+    import subprocess
+    import sys
+
+    from hjgym.filters import level
+    from hjgym.problems import grid
+
+    def run(script):
+        ready = tmp_path / "ready"
+        shutil.rmtree(ready, ignore_errors=True)
+        ready.mkdir()
+        procs = [subprocess.Popen([sys.executable, "-c", script, str(path), str(log), str(ready)]) for _ in range(3)]
+        assert [p.wait(timeout=60) for p in procs] == [0, 0, 0]
+
+    path, log = tmp_path / "result.bin", tmp_path / "computed.txt"
+    run(_FILL)
+    assert path.read_bytes() == b"result" and len(log.read_text().split()) == 1, log.read_text()
+    # without the lock each process would compute: the same script with fill_lock a no-op
+    path.unlink()
+    log.unlink()
+    run(_FILL.replace("with fill_lock(path):", "if True:"))
+    assert len(log.read_text().split()) == 3
+    for fn in (grid.load_or_solve, level.cached_safe_level):
+        assert "io.fill_lock(path)" in inspect.getsource(fn)
+
+
 def test_solve_command_says_whether_it_solved_or_loaded(tmp_path, capsys):
     from hjgym.cli import main
 
@@ -398,7 +445,7 @@ def test_a_failed_cache_write_returns_the_solve_with_a_warning(tmp_path, monkeyp
     monkeypatch.setattr(_files, "atomic_write_bytes", refuse)
     with pytest.warns(RuntimeWarning, match="could not be cached"):
         vf = problems.value_function(small_problem(), directory=tmp_path, progress=False)
-    assert vf.values.shape[1:] == small_problem().grid.shape and not list(tmp_path.iterdir())
+    assert vf.values.shape[1:] == small_problem().grid.shape and not cached_files(tmp_path)
 
 
 def test_the_fingerprint_evaluates_the_target_once_per_target_and_grid(monkeypatch):

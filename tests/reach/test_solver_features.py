@@ -17,6 +17,9 @@ from hjgym.sets import Ball, Box, Sphere
 DISK = Sphere((0.0, 0.0), 0.55, dims=(0, 1))
 PLANE = Grid((-2.0, -2.0), (2.0, 2.0), (41, 41))
 
+#: the fast loop runs one of each family of parametrized solves (one grid size, one setting)
+SLOW = pytest.mark.slow
+
 
 def dubins_grid(n_phi=24, n=31):
     return Grid((-1.5, -1.5, -math.pi), (1.5, 1.5, math.pi), (n, n, n_phi), periodic_dims=(2,))
@@ -132,7 +135,7 @@ def test_no_convergence_reports_none_and_runs_to_the_horizon():
     assert vf.metadata["stats"]["tau_reached"] == pytest.approx(0.5)
 
 
-@pytest.mark.parametrize("n_phi", [24, 28, 40])
+@pytest.mark.parametrize("n_phi", [24, pytest.param(28, marks=SLOW), pytest.param(40, marks=SLOW)])
 def test_dubins_avoid_converges_whatever_the_periodic_axis_length(n_phi):
     """The Dubins avoid-disk BRT settles after about 1.75 s. The last axis is padded to a multiple
     of 8 lanes internally; the padding must not take part in the convergence check. (With an odd
@@ -194,7 +197,7 @@ def wrapped_disk(phi0, r=0.6, x_dim=0, phi_dim=1):
     return target
 
 
-@pytest.mark.parametrize("n_phi", [9, 16, 27])
+@pytest.mark.parametrize("n_phi", [9, pytest.param(16, marks=SLOW), pytest.param(27, marks=SLOW)])
 def test_periodic_shift_equivariance(n_phi):
     """Shifting the target by k nodes along the periodic axis shifts V by k nodes, also when the
     target straddles the seam at +-pi and for axis lengths that are not multiples of 8."""
@@ -210,7 +213,7 @@ def test_periodic_shift_equivariance(n_phi):
     assert (a <= 0).sum() > 1.5 * (evaluate_target(wrapped_disk(phi0), grid) <= 0).sum()
 
 
-@pytest.mark.parametrize("n_phi", [9, 27])
+@pytest.mark.parametrize("n_phi", [9, pytest.param(27, marks=SLOW)])
 def test_periodic_axis_first_or_last_gives_the_same_value(n_phi):
     """The layout (which axis is periodic, which one is padded to the lane width) does not matter."""
     phi0 = math.pi - 0.1
@@ -261,8 +264,8 @@ def test_all_accuracy_presets_agree_and_are_recorded():
     assert set(ACCURACY) == {"low", "medium", "high", "very_high"}
 
 
-@pytest.mark.parametrize("kwargs", [{"dissipation": "global"}, {"boundary": "extrapolate"}, {"cfl": 0.3},
-                                    {"integrator": "rk2", "scheme": "weno5"}])
+@pytest.mark.parametrize("kwargs", [{"dissipation": "global"}, pytest.param({"boundary": "extrapolate"}, marks=SLOW),
+                                    {"cfl": 0.3}, pytest.param({"integrator": "rk2", "scheme": "weno5"}, marks=SLOW)])
 def test_other_settings_run_and_agree(kwargs):
     grid = dubins_grid(24)
     reference = np.asarray(solve(FAST_DUBINS, grid, DISK, 0.8, "safety", progress=False).values[0])

@@ -235,6 +235,7 @@ def test_training_resumes_exactly(tmp_path):
         tr.load_checkpoint(path, p, TINY)
 
 
+@pytest.mark.slow  # a second training program (the exact form trains in the fast loop)
 def test_additive_form_trains_with_the_boundary_loss():
     p = dubins_disk()
     res = train(p, TINY.replace(form="additive", steps=4), progress=False)

@@ -1,9 +1,9 @@
 """DeepReach against the grid solver: a Dubins car avoiding a disk (DeepReach's Dubins3D avoid
 case), the BRT {V(., 0) <= 0} of a trained network against a 51^3 WENO5 grid solution.
 
-Measured on the project's 2-core CPU: the fast case (3 x 48, batch 2048, 1500 steps) reaches an
-IoU of 0.937 (mean |V - V_grid| 0.006) in about 15 s of training; the slow case (3 x 64, batch
-4096, 3000 steps) 0.96 or more. bench/neural.py --grid runs a larger version on a 101^3 grid.
+Measured on the project's 2-core CPU: 3 x 64, batch 4096, 3000 steps reaches an IoU of 0.96 or
+more (a smaller run, 3 x 48, batch 2048, 1500 steps, 0.937 with mean |V - V_grid| 0.006; it was a
+second test, folded into this one's run to save its 30 s). bench/neural.py --grid runs a larger version on a 101^3 grid.
 """
 
 from __future__ import annotations
@@ -33,24 +33,16 @@ def _trained(problem, width, batch, steps, lr):
 
 @pytest.mark.slow
 def test_neural_brt_matches_the_grid(reference):
+    """One training run (3 x 64, batch 4096, 3000 steps) checked on everything: the BRT's IoU and
+    size, V's error everywhere and near the boundary, and the exact boundary form at t = T."""
     problem, gvf = reference
-    vf = _trained(problem, 48, 2048, 1500, 5e-4)
+    vf = _trained(problem, 64, 4096, 3000, 3e-4)
     m = compare_with_grid(vf, gvf)
-    print(f"\nDubins avoid, 3 x 48, 1500 steps: IoU {m['iou']:.3f}, mean |dV| {m['mae']:.4f}, "
+    print(f"\nDubins avoid, 3 x 64, 3000 steps: IoU {m['iou']:.3f}, mean |dV| {m['mae']:.4f}, "
           f"near the boundary {m['band_mae']:.4f}, max {m['max_abs']:.3f}")
-    assert m["iou"] > 0.9
-    assert m["mae"] < 0.012 and m["band_mae"] < 0.03
+    assert m["iou"] >= 0.95
+    assert m["mae"] < 0.012 and m["band_mae"] < 0.01
     assert abs(m["brt_fraction_neural"] - m["brt_fraction_grid"]) < 0.02
     # at t = T both are l(x) (the exact boundary form)
     end = compare_with_grid(vf, gvf, time_index=1)
     assert end["iou"] > 0.999 and end["max_abs"] < 1e-4
-
-
-@pytest.mark.slow
-def test_neural_brt_matches_the_grid_closely(reference):
-    problem, gvf = reference
-    m = compare_with_grid(_trained(problem, 64, 4096, 3000, 3e-4), gvf)
-    print(f"\nDubins avoid, 3 x 64, 3000 steps: IoU {m['iou']:.3f}, mean |dV| {m['mae']:.4f}, "
-          f"near the boundary {m['band_mae']:.4f}")
-    assert m["iou"] >= 0.95
-    assert m["band_mae"] < 0.01

@@ -1,5 +1,10 @@
 """The controller protocol: anything with ``__call__(obs) -> action`` is a nominal controller.
 
+This module is the one place the protocol and its adapters live: the episode runner
+(`hjgym.metrics.episode`), the harness's nominal specs (`hjgym.harness.specs`) and the baselines
+(`hjgym.baselines`, which re-exports it) all use it. It sits at the bottom of the layers (it needs
+only numpy).
+
 A controller maps one observation (for hjgym's environments, the state in physical units) to an
 action inside the environment's action space. It may also have ``reset(seed=None)``, called at
 the start of every episode: a controller with memory (a warm-started MPC plan, a random stream)
@@ -7,7 +12,8 @@ clears it there, and a given seed makes the episode reproducible. `as_controller
 user has -- a function, a stable-baselines3 model (anything with ``predict``) -- into one, and
 `reset_controller` calls ``reset`` only where there is one.
 
-Nothing here imports torch or stable-baselines3: `SB3Controller` only calls ``model.predict``.
+Nothing here imports torch, stable-baselines3 or gymnasium: `SB3Controller` only calls
+``model.predict``, and the action-space controllers read only ``low`` and ``high``.
 """
 
 from __future__ import annotations
@@ -133,12 +139,14 @@ class RandomController:
 
 
 def as_controller(obj, **kwargs) -> Controller:
-    """``obj`` as a controller: models with ``predict`` become an `SB3Controller` (``kwargs`` go to
-    it), other callables are returned as they are; anything else raises a TypeError."""
+    """``obj`` as a controller: a callable is one already and is returned as it is; a model with
+    ``predict`` (and no ``__call__``) becomes an `SB3Controller` (``kwargs`` go to it); anything
+    else raises a TypeError."""
+    if callable(obj):
+        if kwargs:
+            raise TypeError(f"keyword arguments {sorted(kwargs)} apply to models with predict(), not to {obj!r}")
+        return obj
     if callable(getattr(obj, "predict", None)):
         return SB3Controller(obj, **kwargs)
-    if kwargs:
-        raise TypeError(f"keyword arguments {sorted(kwargs)} apply to models with predict(), not to {obj!r}")
-    if callable(obj):
-        return obj
-    raise TypeError(f"{obj!r} is not a controller: give a callable obs -> action or a model with predict(obs)")
+    raise TypeError(f"{type(obj).__name__} {obj!r} is not a controller: a controller is a callable obs -> action "
+                    "(or a model with predict(obs))")
