@@ -48,7 +48,7 @@ __all__ = [
 
 _MODULES = {
     "controllers": ("Controller", "FunctionController", "RandomController", "SB3Controller", "ZeroController",
-                 "as_controller", "reset_controller"),
+                    "as_controller", "reset_controller"),
     "costs": ("COSTS", "Cost", "GoalDistance", "RocketLandingCost", "make_cost"),
     "mppi": ("MPPI", "MPPIConfig", "mppi_update"),
     "shooting": ("ShootingConfig", "ShootingMPC", "shooting_update"),
