@@ -206,8 +206,8 @@ def build_advance(spec: KernelSpec):
     @jax.jit
     def advance(w, target, coeffs, sets, n_full, dt, last_dt):
         # One Runge-Kutta step in the program, not two: the loop's last pass takes the step of
-        # last_dt (a step of 0 when last_dt is 0, which each stage's conditional skips). Compiling
-        # the step once halves the solver's compile time (about 1.6 s to 0.8 s on a 2-core CPU).
+        # last_dt (a step of 0 when last_dt is 0, which each stage's conditional skips): the
+        # step is compiled once, which halves the solver's compile time (bench/RESULTS.md).
         def body(i, w):
             return rk_step(w, target, coeffs, sets, jnp.where(i < n_full, dt, last_dt))
 
