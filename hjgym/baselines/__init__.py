@@ -46,25 +46,24 @@ __all__ = [
     "train",
 ]
 
+#: where each name lives: the baselines' own modules, and the controller protocol below them
 _MODULES = {
-    "controllers": ("Controller", "FunctionController", "RandomController", "SB3Controller", "ZeroController",
-                    "as_controller", "reset_controller"),
-    "costs": ("COSTS", "Cost", "GoalDistance", "RocketLandingCost", "make_cost"),
-    "mppi": ("MPPI", "MPPIConfig", "mppi_update"),
-    "shooting": ("ShootingConfig", "ShootingMPC", "shooting_update"),
-    "factory": ("CONTROLLERS", "MPPI_PRESETS", "NOMINALS", "SHOOTING_PRESETS", "default_nominal", "make_controller"),
-    "sb3": ("AGENTS_DIR", "load_agent", "shipped_agents"),
-    "training": ("SafetyRecorder", "TrainConfig", "evaluate_policy", "make_training_env", "train"),
+    "hjgym.controllers": ("Controller", "FunctionController", "RandomController", "SB3Controller",
+                          "ZeroController", "as_controller", "reset_controller"),
+    "hjgym.baselines.costs": ("COSTS", "Cost", "GoalDistance", "RocketLandingCost", "make_cost"),
+    "hjgym.baselines.mppi": ("MPPI", "MPPIConfig", "mppi_update"),
+    "hjgym.baselines.shooting": ("ShootingConfig", "ShootingMPC", "shooting_update"),
+    "hjgym.baselines.factory": ("CONTROLLERS", "MPPI_PRESETS", "NOMINALS", "SHOOTING_PRESETS", "default_nominal",
+                                "make_controller"),
+    "hjgym.baselines.sb3": ("AGENTS_DIR", "load_agent", "shipped_agents"),
+    "hjgym.baselines.training": ("SafetyRecorder", "TrainConfig", "evaluate_policy", "make_training_env", "train"),
 }
 _WHERE = {name: module for module, names in _MODULES.items() for name in names}
 
 
 def __getattr__(name: str):
     if name in _WHERE:
-        module = _WHERE[name]
-        # the controller protocol lives below every layer that uses it (hjgym.controllers)
-        package = "hjgym" if module == "controllers" else "hjgym.baselines"
-        return getattr(importlib.import_module(f"{package}.{module}"), name)
+        return getattr(importlib.import_module(_WHERE[name]), name)
     raise AttributeError(f"module 'hjgym.baselines' has no attribute {name!r}")
 
 

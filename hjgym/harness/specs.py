@@ -18,6 +18,7 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
+from hjgym.controllers import ZeroController, as_controller
 from hjgym.filters import ALIASES, FILTER_PARAMS
 
 __all__ = ["FilterSpec", "NominalSpec", "SpecError", "load_object"]
@@ -253,8 +254,6 @@ class NominalSpec:
         if self.name == "zero":
             if kw:
                 raise SpecError(f"the zero controller takes no arguments; got {sorted(kw)}")
-            from hjgym.controllers import ZeroController
-
             return ZeroController(env.action_space)
         try:
             from hjgym import baselines
@@ -299,8 +298,6 @@ def _construct(obj, env, kwargs, path):
 
 def _as_controller(obj, name):
     """`hjgym.controllers.as_controller`, its TypeError as a SpecError that names the spec."""
-    from hjgym.controllers import as_controller
-
     try:
         return as_controller(obj)
     except TypeError as exc:

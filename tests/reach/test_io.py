@@ -389,7 +389,7 @@ with fill_lock(path):
     if not os.path.exists(path):
         with open(log, "a") as f:
             f.write(f"{os.getpid()}\\n")
-        time.sleep(0.5)
+        time.sleep(1.5)  # long enough that, unlocked, every process has looked before one writes
         atomic_write_bytes(path, b"result")
 """
 
