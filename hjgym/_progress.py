@@ -2,7 +2,8 @@
 
 Written to a file or a CI log, a tqdm bar pours hundreds of carriage-return updates into one line.
 `progress_bar` gives tqdm as usual when stderr is a terminal; otherwise the same bar, refreshed at
-most every ``mininterval`` seconds (30 by default), each refresh on a line of its own.
+most every 30 seconds, each refresh on a line of its own (a caller's ``mininterval``, a terminal's
+redraw rate, applies only where it is longer).
 """
 
 from __future__ import annotations
@@ -41,6 +42,6 @@ def progress_bar(**kwargs):
 
     stream = kwargs.get("file", sys.stderr)
     if not (hasattr(stream, "isatty") and stream.isatty()):
-        interval = kwargs.setdefault("mininterval", 30.0)
+        interval = kwargs["mininterval"] = max(float(kwargs.get("mininterval", 0.0)), 30.0)
         kwargs.update(file=_Lines(stream, interval), ascii=True, dynamic_ncols=False, ncols=kwargs.get("ncols", 100))
     return tqdm(**kwargs)

@@ -4,14 +4,24 @@ from __future__ import annotations
 
 import io
 import math
+import time
+
+import pytest
 
 from hjgym._progress import progress_bar
 
 
-def test_off_a_terminal_the_bar_is_a_few_plain_lines():
+@pytest.mark.parametrize("mininterval", [None, 0.0, 1.0], ids=lambda v: f"mininterval={v}")
+def test_off_a_terminal_the_bar_is_a_few_plain_lines(mininterval, monkeypatch):
+    """Also when the caller asks a terminal's redraw rate (the safe level's bar asks 1 s)."""
+    clock = [0.0]
+    monkeypatch.setattr(time, "monotonic", lambda: clock[0])  # the plain lines' clock
+    monkeypatch.setattr("tqdm.std.time", lambda: clock[0])  # tqdm's
     out = io.StringIO()
-    bar = progress_bar(total=1000, desc="work", unit="it", file=out)
+    extra = {} if mininterval is None else {"mininterval": mininterval}
+    bar = progress_bar(total=1000, desc="work", unit="it", file=out, **extra)
     for _ in range(1000):
+        clock[0] += 0.02  # 20 s in all
         bar.update(1)
     bar.close()
     lines = out.getvalue().splitlines()
