@@ -4,8 +4,14 @@ The paper's hardware comparison (section VI) in simulation: the value function o
 101 x 281 x 181 grid (solved once with a progress bar, then loaded from the cache), the MPC that
 ignores the obstacles, and the filters LR, SLR, SB (gamma = 2 and 0.5) and pi* as
 `SafetyFilterWrapper` builds them by default (sampled-data at the environment's 0.05 s control
-step, at the safe level of `hjgym.filters.level`, computed once and cached), then the paper's
-continuous-time LR and SLR (epsilon = 0.05) and SB (gamma = 2) at level 0, for comparison.
+step, at the safe level of `hjgym.filters.level`, computed once and cached), the same with the
+paper's switching margin epsilon = 0.05 on top of that level, then the paper's continuous-time LR
+and SLR (epsilon = 0.05) and SB (gamma = 2) at level 0, for comparison.
+
+Safe is not the same as live: at the bare level (epsilon = 0) LR, SLR and SB gamma = 2 keep the
+car at the edge of the safe set, where only the hardest turn stays safe, and under this MPC they
+carry it around the second disk instead of through the gap beside the box. With the margin they
+reach the goal as the paper's filters do (bench/RESULTS.md, "Safe but not live").
 Collisions do not end the episode, so the unfiltered MPC drives through obstacles and its minimum
 signed distance and violating steps show how far. It prints the metric table and writes the
 figures (trajectories, control profiles, metrics) and the rows to a folder.
@@ -27,8 +33,9 @@ DEMO_ENV = "hjgym/DubinsClutter-v0"
 PAPER_GRID = (101, 281, 181)
 QUICK_GRID = (41, 101, 61)
 #: (label, filter, parameters): the rows of the demo table, in order. The filters at their defaults
-#: (sampled-data at the environment's 0.05 s step, at the safe level of `hjgym.filters.level`), then
-#: the paper's continuous-time filters (``step=None``, level 0) for comparison.
+#: (sampled-data at the environment's 0.05 s step, at the safe level of `hjgym.filters.level`), the
+#: same with the paper's margin on top of the level, then the paper's continuous-time filters
+#: (``step=None``, level 0) for comparison.
 DEMO_FILTERS = (
     ("none (MPC)", "none", {}),
     ("LR", "least_restrictive", {}),
@@ -36,6 +43,9 @@ DEMO_FILTERS = (
     ("SB gamma=2", "smooth_blending", {"gamma": 2.0}),
     ("SB gamma=0.5", "smooth_blending", {"gamma": 0.5}),
     ("pi*", "reach", {}),
+    ("LR eps=0.05", "least_restrictive", {"epsilon": 0.05}),
+    ("SLR eps=0.05", "smooth_least_restrictive", {"epsilon": 0.05}),
+    ("SB gamma=2 eps=0.05", "smooth_blending", {"gamma": 2.0, "epsilon": 0.05}),
     ("paper: LR eps=0.05", "least_restrictive", {"epsilon": 0.05, "step": None}),
     ("paper: SLR eps=0.05", "smooth_least_restrictive", {"epsilon": 0.05, "step": None}),
     ("paper: SB gamma=2", "smooth_blending", {"gamma": 2.0, "step": None}),
@@ -96,7 +106,9 @@ def run_demo(out="hjgym-demo", *, quick: bool = False, grid=None, episodes: int 
     echo("")
     echo(text_table(summaries))
     echo("  (collisions do not end an episode here: the unfiltered MPC reaches the goal through the\n"
-         "  obstacles, which is no success)")
+         "  obstacles, which is no success. eps is a switching margin on top of the safe level: without\n"
+         "  it, LR, SLR and SB gamma=2 hold the car at the edge of the safe set, where they keep it safe\n"
+         "  but, at the paper's grid, carry it around the second disk instead of to the goal)")
     files = [store_path]
     if figures:
         try:

@@ -43,9 +43,16 @@ def test_demo_quick_end_to_end(tmp_path, capsys):
     # the env's step, the safe level) keeps the car outside them, and so do the paper's LR and SLR
     assert min(r.metrics.min_distance for r in by_label["none (MPC)"]) < 0
     defaults = [label for label, name, params in DEMO_FILTERS if name != "none" and "step" not in params]
-    assert defaults == ["LR", "SLR", "SB gamma=2", "SB gamma=0.5", "pi*"]
+    assert defaults == ["LR", "SLR", "SB gamma=2", "SB gamma=0.5", "pi*", "LR eps=0.05", "SLR eps=0.05",
+                        "SB gamma=2 eps=0.05"]
     for label in [*defaults, "paper: LR eps=0.05", "paper: SLR eps=0.05"]:
         assert all(r.metrics.min_distance > 0 and r.metrics.violations == 0 for r in by_label[label]), label
+    # with the paper's margin on top of the safe level the filters also reach the goal, as the
+    # paper's do, and keep at least the margin's clearance (l >= V on a safety value function)
+    for label in ["LR eps=0.05", "SLR eps=0.05", "SB gamma=2 eps=0.05", "paper: LR eps=0.05", "paper: SLR eps=0.05"]:
+        assert all(r.metrics.success for r in by_label[label]), label
+    for label in ["LR eps=0.05", "SLR eps=0.05", "SB gamma=2 eps=0.05"]:
+        assert min(r.metrics.min_distance for r in by_label[label]) > 0.05, label
     assert all("step" not in r.config["filter"]["params"] for label in defaults for r in by_label[label])
     assert all(r.config["filter"]["params"]["step"] is None for r in by_label["paper: SB gamma=2"])
     # warm: the value function comes from the cache (and --resume reuses the rows in --out)
