@@ -41,6 +41,8 @@ def test_train_and_solve_plot_stop_at_once_with_the_line(monkeypatch, capsys):
     assert "hjgym train: hjgym train needs the 'rl' extra" in err and "download.pytorch.org/whl/cpu" in err
     assert main(["solve", "dubins", "--grid", "11,11,11", "--plot", "x.png"]) == 2
     assert "pip install 'hjgym[plot]'" in capsys.readouterr().err
+    assert main(["train-board", "no-such-manifest.json"]) == 2  # the extra is named before the file is read
+    assert "hjgym train-board needs the 'rl' extra" in capsys.readouterr().err
 
 
 def test_an_agent_entry_fails_before_any_episode(monkeypatch):

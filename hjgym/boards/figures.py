@@ -12,7 +12,7 @@ from hjgym.boards.tables import Summary
 from hjgym.metrics.episode import Trace
 
 __all__ = ["grid_slice", "plot_controls", "plot_gamma_sweep", "plot_metrics", "plot_timestep", "plot_trajectories",
-           "plot_value_slice", "value_slice"]
+           "plot_value_slice", "save_figure", "value_slice"]
 
 NOMINAL_COLOR, FILTERED_COLOR = "#1f77b4", "#d62728"
 
@@ -35,11 +35,19 @@ def _wrap(text: str, width: int) -> str:
     return "\n".join(textwrap.wrap(text, width)) if text else text
 
 
-def _save(fig, path) -> Path:
+def save_figure(fig, path) -> Path:
+    """Write ``fig`` as a PNG, atomically (a reader never sees half a picture), and close it."""
+    import io
+
+    import matplotlib.pyplot as plt
+
+    from hjgym._files import atomic_write_bytes
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    import matplotlib.pyplot as plt
+    buffer = io.BytesIO()
+    fig.savefig(buffer, dpi=110, format=path.suffix.lstrip(".") or "png")
+    atomic_write_bytes(path, buffer.getvalue())
 
     plt.close(fig)
     return path
@@ -200,7 +208,7 @@ def plot_trajectories(traces: Mapping[str, Trace], env_id: str, path, title: str
     rows = -(-len(handles) // min(len(handles), 4 if n > 3 else 2))
     height = fig.get_figheight()
     fig.tight_layout(rect=(0, (0.22 * rows + 0.3) / height, 1, 1 - 0.3 / height))  # the legend below the panels
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_controls(traces: Mapping[str, Trace], path, control_names: Sequence[str] | None = None,
@@ -229,7 +237,7 @@ def plot_controls(traces: Mapping[str, Trace], path, control_names: Sequence[str
     fig.legend(handles, ["nominal action", "applied action", "filter intervened"], loc="upper center", ncol=3,
                fontsize=7, frameon=False, bbox_to_anchor=(0.5, 1 - 0.45 / fig.get_figheight()))
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.55 / fig.get_figheight()))
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 #: (panel title, value of a Summary, number format) of the comparison figure: the headline results first
@@ -280,7 +288,7 @@ def plot_metrics(summaries: Sequence[Summary], path, title: str = "") -> Path:
         ax.set_visible(False)
     fig.suptitle(_wrap(title or "comparison", 150), fontsize=10)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_value_slice(value_function, target, dynamics, path, fixed: Mapping[int, float], dims=(0, 1),
@@ -314,7 +322,7 @@ def plot_value_slice(value_function, target, dynamics, path, fixed: Mapping[int,
     ax.set_title(_wrap(f"{title + ': ' if title else ''}slice at {_slice_text(dynamics, fixed)}"
                        + (f" ({notes})" if notes else ""), 60), fontsize=9)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_gamma_sweep(points: Sequence[tuple[float, float]], path, references: Mapping[str, float] | None = None,
@@ -333,7 +341,7 @@ def plot_gamma_sweep(points: Sequence[tuple[float, float]], path, references: Ma
     ax.legend(fontsize=8)
     ax.set_title(_wrap(title or "effect of gamma", 60), fontsize=9)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_timestep(traces: Mapping[str, Trace], env_id: str, path, title: str = "") -> Path:
@@ -350,4 +358,4 @@ def plot_timestep(traces: Mapping[str, Trace], env_id: str, path, title: str = "
     ax.legend(fontsize=7, loc="lower right")
     ax.set_title(_wrap(title or "effect of the time step", 40 if tall else 60), fontsize=9)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)

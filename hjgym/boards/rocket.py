@@ -2,10 +2,10 @@
 at several violation rates, the error analysis of its learned set, the paper's (y, z) slice, and
 ``leaderboards/rocket/verification.{md,json}``; optionally the weights shipped with the package.
 
-    python -m hjgym.boards.rocket VF.npz --samples 100000 \\
+    hjgym verify-rocket VF.npz --samples 100000 \\
         --command "hjgym train-value rocket ..." --machine "2-core Intel Xeon ..." \\
         --previous old_verification.json --ship          # writes the leaderboard files too
-    python -m hjgym.boards.rocket VF.npz --record /tmp/verification.json ... --ship  # reuse a run
+    hjgym verify-rocket VF.npz --record /tmp/verification.json ... --ship  # reuse a run
 
 ``VF.npz`` is a file saved by ``hjgym train-value rocket`` (`hjgym.reach.neural.io.save`). The
 scenarios are N states uniform in the domain at t = 0 (seed 0) rolled out with RK4 at dt = 0.002
@@ -18,15 +18,15 @@ value function, with the epsilon = 1e-3 result as its ``verification`` record (t
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
+import math
 import time
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["main", "rocket_report"]
+__all__ = ["rocket_report", "verify_and_report"]
 
 EPSILONS = (1e-3, 1e-2, 5e-2)
 BETA = 1e-10
@@ -91,8 +91,18 @@ def rocket_report(vf, n_samples: int, seed: int = 0) -> dict:
     """Verification of a rocket value function (module docstring): a JSON-able dict."""
     from hjgym.dynamics import Rocket6D
     from hjgym.problems import get_problem
-    from hjgym.reach.neural.verification import certify, conditional_certificate, impossible_values, sample_scenarios
+    from hjgym.reach.neural.verification import (
+        certify,
+        conditional_certificate,
+        impossible_values,
+        max_violations,
+        sample_scenarios,
+    )
 
+    for eps in EPSILONS:  # before any rollout: too few scenarios certify nothing
+        if max_violations(n_samples, eps, BETA) < 0:
+            need = math.ceil(math.log(BETA) / math.log(1 - eps))
+            raise ValueError(f"{n_samples} samples cannot certify epsilon={eps:g}, beta={BETA:g}: need at least {need}")
     dynamics = Rocket6D()
     box = get_problem("rocket").verification_box
     scenarios = sample_scenarios(vf, dynamics, n_samples, dt=DT, seed=seed, box=box)
@@ -210,7 +220,7 @@ def markdown(record: dict, previous: dict | None = None) -> str:
         "optimisation. The shipped network is `hjgym/problems/weights/rocket.npz`\n"
         "(`hjgym.problems.shipped.shipped_value_function(\"rocket\")`); the raw numbers are in\n"
         "[verification.json](verification.json). This file is written by\n"
-        "`python -m hjgym.boards.rocket` (`hjgym/boards/rocket.py`).",
+        "`hjgym verify-rocket` (`hjgym/boards/rocket.py`).",
         "",
         f"**Status.** Its policy lands from {100 * first['rollout_success_fraction']:.1f}% of uniformly drawn "
         f"states; its learned\nreach set covers {100 * first['learned_fraction']:.1f}% of the verification box, "
@@ -293,57 +303,50 @@ def markdown(record: dict, previous: dict | None = None) -> str:
     return "\n".join(parts)
 
 
-def main(argv=None) -> int:
+def verify_and_report(value_function, *, command: str, machine: str, samples: int = COMPARE_N,
+                      previous=None, out_dir="leaderboards/rocket", ship: bool = False, record=None,
+                      echo=print) -> dict:
+    """Verify a rocket value function saved by ``hjgym train-value rocket`` (a ``.npz`` path) and write
+    ``verification.{md,json}`` into ``out_dir`` (``hjgym verify-rocket``).
+
+    ``command`` and ``machine`` are the training's, for the record; ``previous`` an earlier
+    verification.json to compare with; ``record`` a verification.json this function wrote for the
+    same file, whose scenario results are reused instead of rolled out again (to ship a report
+    already looked at); ``ship`` also writes the weights to ``hjgym/problems/weights/rocket.npz``.
+    Returns the record."""
     from hjgym._files import atomic_write_bytes
     from hjgym.problems.neural import rocket
     from hjgym.problems.shipped import WEIGHTS_DIR
     from hjgym.reach.neural import io as nio
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("value_function", help="a rocket value function saved by hjgym train-value (.npz)")
-    ap.add_argument("--samples", type=int, default=COMPARE_N)
-    ap.add_argument("--command", required=True, help="the training command, for the record")
-    ap.add_argument("--machine", required=True, help="the training machine, for the record")
-    ap.add_argument("--previous", default=None, help="the previous verification.json, for a comparison")
-    ap.add_argument("--out-dir", default="leaderboards/rocket", help="where verification.{md,json} go")
-    ap.add_argument("--ship", action="store_true", help="also write hjgym/problems/weights/rocket.npz")
-    ap.add_argument("--record", default=None,
-                    help="a verification.json this command wrote for the same file: reuse its scenarios' results "
-                         "instead of rolling out again (to ship a report already looked at)")
-    args = ap.parse_args(argv)
-
-    vf = nio.load(args.value_function, rocket()).with_level(0.0)
+    vf = nio.load(value_function, rocket()).with_level(0.0)
     meta = vf.metadata
     if not meta.get("training", {}).get("finished"):
-        raise ValueError(f"{args.value_function} is from an unfinished run (training {meta.get('training')})")
-    record = {"problem": "rocket", "fingerprint": meta["fingerprint"], "training": meta["training"],
-              "config": meta["config"], "command": args.command, "machine": args.machine}
-    if args.record:
-        done = json.loads(Path(args.record).read_text())
+        raise ValueError(f"{value_function} is from an unfinished run (training {meta.get('training')})")
+    report = {"problem": "rocket", "fingerprint": meta["fingerprint"], "training": meta["training"],
+              "config": meta["config"], "command": command, "machine": machine}
+    if record:
+        done = json.loads(Path(record).read_text())
         if done.get("fingerprint") != meta["fingerprint"] or done.get("training") != meta["training"]:
-            raise ValueError(f"{args.record} reports another value function than {args.value_function}")
-        record.update({k: v for k, v in done.items() if k not in record and k != "previous"})
+            raise ValueError(f"{record} reports another value function than {value_function}")
+        report.update({k: v for k, v in done.items() if k not in report and k != "previous"})
     else:
-        record.update(rocket_report(vf, args.samples))
-    previous = json.loads(Path(args.previous).read_text()) if args.previous else None
-    if previous is not None:
-        record["previous"] = {k: previous.get(k) for k in ("fingerprint", "training", "command", "verification")}
-    for r in record["verification"]:
-        print(f"epsilon {r['epsilon']:g}: delta {r['delta']:.3f}, verified {100 * r['verified_fraction']:.3f}%, "
-              f"learned {100 * r['learned_fraction']:.2f}%, success {100 * r['rollout_success_fraction']:.2f}%, "
-              f"violations at 0: {r['violations_at_zero']}")
-    out = Path(args.out_dir)
+        report.update(rocket_report(vf, samples))
+    earlier = json.loads(Path(previous).read_text()) if previous else None
+    if earlier is not None:
+        report["previous"] = {k: earlier.get(k) for k in ("fingerprint", "training", "command", "verification")}
+    for r in report["verification"]:
+        echo(f"epsilon {r['epsilon']:g}: delta {r['delta']:.3f}, verified {100 * r['verified_fraction']:.3f}%, "
+             f"learned {100 * r['learned_fraction']:.2f}%, success {100 * r['rollout_success_fraction']:.2f}%, "
+             f"violations at 0: {r['violations_at_zero']}")
+    out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out / "verification.json", (json.dumps(record, indent=1) + "\n").encode())
-    atomic_write_bytes(out / "verification.md", markdown(record, previous).encode())
-    print(f"wrote {out / 'verification.md'} and {out / 'verification.json'}")
-    if args.ship:
-        shipped = vf.with_metadata(verification=record["verification"][0],
-                                   verification_other=record["verification"][1:])
+    atomic_write_bytes(out / "verification.json", (json.dumps(report, indent=1) + "\n").encode())
+    atomic_write_bytes(out / "verification.md", markdown(report, earlier).encode())
+    echo(f"wrote {out / 'verification.md'} and {out / 'verification.json'}")
+    if ship:
+        shipped = vf.with_metadata(verification=report["verification"][0],
+                                   verification_other=report["verification"][1:])
         nio.save(shipped, WEIGHTS_DIR / "rocket.npz", meta["fingerprint"])
-        print(f"wrote {WEIGHTS_DIR / 'rocket.npz'}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+        echo(f"wrote {WEIGHTS_DIR / 'rocket.npz'}")
+    return report

@@ -9,13 +9,12 @@ in the package) as nominal controllers; `summarize` writes ``results.json``, ``R
 table) and ``training.png`` (cumulative violations and episode return against training steps, mean
 and range over seeds).
 
-    python -m hjgym.boards.training leaderboards/training_under_filter/manifest.json [--only dubins]
-    python -m hjgym.boards.training leaderboards/training_under_filter/manifest.json --summarize
+    hjgym train-board leaderboards/training_under_filter/manifest.json [--only dubins]
+    hjgym train-board leaderboards/training_under_filter/manifest.json --summarize
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import shutil
@@ -25,7 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Manifest", "load_manifest", "run", "summarize"]
+from hjgym._files import atomic_write_bytes
+
+__all__ = ["Manifest", "load_manifest", "run", "run_training_board", "summarize"]
 
 
 @dataclass
@@ -170,9 +171,9 @@ def summarize(manifest: Manifest) -> dict:
     results["machine"] = next(iter(_all_configs(manifest)), {}).get("machine")
     results["versions"] = next(iter(_all_configs(manifest)), {}).get("versions")
     out = manifest.out
-    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    atomic_write_bytes(out / "results.json", (json.dumps(results, indent=2) + "\n").encode())
     _figure(manifest, curves, out / "training.png")
-    (out / "README.md").write_text(_table(manifest, results))
+    atomic_write_bytes(out / "README.md", _table(manifest, results).encode())
     return results
 
 
@@ -186,6 +187,8 @@ def _figure(manifest: Manifest, curves: dict, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from hjgym.boards.figures import save_figure
 
     envs = list(manifest.envs)
     fig, axes = plt.subplots(len(envs), 2, figsize=(10, 3.4 * len(envs)), squeeze=False)
@@ -212,8 +215,7 @@ def _figure(manifest: Manifest, curves: dict, path: Path) -> None:
             axes[row, 0].legend()
     fig.suptitle(f"{manifest.name}: mean and range over seeds {manifest.seeds}")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def _fmt(d: dict | None, digits: int = 2) -> str:
@@ -252,31 +254,29 @@ def _table(manifest: Manifest, results: dict) -> str:
     m = results.get("machine") or {}
     lines += ["", f"Machine: {m.get('cpu', '?')}, {m.get('cores', '?')} cores (shared), one torch thread per run; "
               f"versions: {results.get('versions')}.", "",
-              "Reproduce: `python -m hjgym.boards.training " + str(manifest.path) + "` (resumes; "
+              "Reproduce: `hjgym train-board " + str(manifest.path) + "` (resumes; "
               "`--summarize` rebuilds this page). Each run's `hjgym train` command is in `results.json` "
               "and in `runs/*/config.json`.", ""]
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("manifest")
-    parser.add_argument("--only", nargs="+", default=None, help="environments to train")
-    parser.add_argument("--seeds", nargs="+", type=int, default=None)
-    parser.add_argument("--summarize", action="store_true", help="only aggregate the finished runs")
-    parser.add_argument("--quiet", action="store_true")
-    args = parser.parse_args(argv)
-    manifest = load_manifest(args.manifest)
-    if not args.summarize:
-        run(manifest, only=args.only, seeds=args.seeds, progress=not args.quiet)
+def run_training_board(manifest_path, *, only=None, seeds=None, summarize_only: bool = False,
+                       progress: bool = True) -> Path:
+    """``hjgym train-board``: train what the manifest names and is not finished (resuming; ``only``
+    some environments, ``seeds`` some seeds), unless ``summarize_only``; then summarise every
+    finished run and index the shipped agents. Returns the board's README. Needs the ``rl`` extra
+    (to train; also to index the agents) and ``plot`` (its figure): both are checked first."""
+    from hjgym._extras import require
+
+    require("rl", "hjgym train-board")
+    require("plot", "hjgym train-board (its figure, training.png)")
+    manifest = load_manifest(manifest_path)
+    if not summarize_only:
+        run(manifest, only=only, seeds=seeds, progress=progress)
     summarize(manifest)
     agents = Path(manifest.agents_dir)
     if agents.is_dir():
         from hjgym.baselines.sb3 import write_agents_index
 
         write_agents_index(agents)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    return manifest.out / "README.md"

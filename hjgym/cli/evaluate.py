@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 
-from hjgym._options import MergeOptions
 from hjgym.cli._common import executor_args, fail, grid_shape
+from hjgym.cli._options import MergeOptions
 
 __all__ = ["add_parser", "run"]
 

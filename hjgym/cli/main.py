@@ -17,7 +17,7 @@ _DESCRIPTION = ("hjgym: Hamilton-Jacobi reachability safety and liveness filters
                 "Each command's --help gives its options.")
 
 #: the commands, in the order ``hjgym --help`` lists them: each a module of this package
-COMMANDS = ("solve", "train", "evaluate", "leaderboard", "demo", "train_value")
+COMMANDS = ("solve", "train", "evaluate", "leaderboard", "demo", "train_value", "train_board", "verify_rocket")
 
 
 def build_parser() -> argparse.ArgumentParser:

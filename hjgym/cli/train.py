@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import sys
 
-from hjgym._options import MergeOptions
 from hjgym.cli._common import grid_shape
+from hjgym.cli._options import MergeOptions
 
 __all__ = ["add_parser", "run"]
 

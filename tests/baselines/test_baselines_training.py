@@ -117,8 +117,9 @@ def test_sac_trains_and_the_rocket_filter_uses_the_shipped_value_function(tmp_pa
     assert result.summary["training"]["timesteps"] >= 64
 
 
-def test_experiment_runs_resumes_and_summarizes(tmp_path):
-    from hjgym.boards.training import load_manifest, run, summarize
+def test_experiment_runs_resumes_and_summarizes(tmp_path, capsys):
+    """``hjgym train-board``: trains, keeps finished runs, summarises, ships the ship_seed's agent."""
+    from hjgym.boards.training import load_manifest
 
     manifest_path = tmp_path / "exp" / "manifest.json"
     manifest_path.parent.mkdir()
@@ -127,19 +128,27 @@ def test_experiment_runs_resumes_and_summarizes(tmp_path):
         "agents_dir": str(tmp_path / "agents"),
         "envs": {"blimp": {"algo": "ppo", "steps": 128, "algo_kwargs": SMALL_PPO,
                            "arms": {"none": {"filter": "none", "label": "no filter"}}}}}))
-    manifest = load_manifest(manifest_path)
-    run(manifest, progress=False, root=tmp_path)
-    run(manifest, progress=False, root=tmp_path)  # finished runs are kept, not retrained
-    results = summarize(manifest)
+    assert main(["train-board", str(manifest_path), "--quiet"]) == 0
+    config = tmp_path / "exp" / "runs" / "blimp-none-s0" / "config.json"
+    written = config.stat().st_mtime_ns
+    assert main(["train-board", str(manifest_path), "--quiet"]) == 0  # finished runs are kept, not retrained
+    assert config.stat().st_mtime_ns == written
+    assert main(["train-board", str(manifest_path), "--summarize"]) == 0
+    assert f"wrote {tmp_path / 'exp' / 'README.md'}" in capsys.readouterr().out
+    results = json.loads((tmp_path / "exp" / "results.json").read_text())
     entry = results["envs"]["blimp"]["none"]
     assert entry["seeds"] == [0] and entry["commands"][0].startswith("hjgym train blimp")
     for name in ("results.json", "README.md", "training.png"):
         assert (tmp_path / "exp" / name).is_file()
+    assert "Reproduce: `hjgym train-board " in (tmp_path / "exp" / "README.md").read_text()
     assert (tmp_path / "agents" / "blimp-ppo-none" / "model.zip").is_file()
     assert not (tmp_path / "exp" / "runs" / "blimp-none-s0" / "model.zip").exists()
+    manifest_path.write_text(json.dumps({"name": "x", "seeds": [0], "envs": {}, "sedes": 1}))
     with pytest.raises(ValueError, match="unknown manifest keys"):
-        manifest_path.write_text(json.dumps({"name": "x", "seeds": [0], "envs": {}, "sedes": 1}))
         load_manifest(manifest_path)
+    assert main(["train-board", str(manifest_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("hjgym train-board:") and "sedes" in err
 
 
 def test_shipped_agents_load_and_act():

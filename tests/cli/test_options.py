@@ -1,11 +1,11 @@
-"""The command line's KEY=VALUE / JSON option parser (hjgym._options), alone and inside both CLIs."""
+"""The command line's KEY=VALUE / JSON option parser (hjgym.cli._options), alone and inside both CLIs."""
 
 import argparse
 import re
 
 import pytest
 
-from hjgym._options import MergeOptions, option_type, parse_option, parse_value
+from hjgym.cli._options import MergeOptions, option_type, parse_option, parse_value
 
 
 def test_values_are_json_where_they_are_json():
