@@ -53,25 +53,18 @@ def save_figure(fig, path) -> Path:
     return path
 
 
-OBSTACLE_COLOR, GOAL_COLOR, CONTOUR_COLOR = "0.45", "#f4a6c6", "#7b3294"
+CONTOUR_COLOR = "#7b3294"
 
 
 def _scene(ax, env_id: str) -> tuple[int, int]:
-    """Draw the environment's obstacles and goal; return the state indices of the plot's axes."""
-    from matplotlib.patches import Circle, Rectangle
+    """Draw the environment's obstacles and goal as its own pictures do (`hjgym.envs.rendering`);
+    return the state indices of the plot's axes."""
+    from hjgym.envs import rendering
 
     if "Dubins" in env_id:
         from hjgym.problems import DUBINS_LAYOUT as lay
 
-        ax.add_patch(Rectangle((0, 0), lay.width, lay.length, fill=False, lw=1.5, ec="black"))
-        for cx, cy, r in lay.circles:
-            ax.add_patch(Circle((cx, cy), r, color=OBSTACLE_COLOR, zorder=1))
-            ax.add_patch(Circle((cx, cy), r + lay.robot_radius, fill=False, ls="--", ec="0.5", lw=0.7, zorder=1))
-        for x0, y0, x1, y1 in lay.boxes:
-            ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color=OBSTACLE_COLOR, zorder=1))
-            ax.add_patch(Rectangle((x0 - lay.robot_radius, y0 - lay.robot_radius), x1 - x0 + 2 * lay.robot_radius,
-                                   y1 - y0 + 2 * lay.robot_radius, fill=False, ls="--", ec="0.5", lw=0.7, zorder=1))
-        ax.add_patch(Circle(lay.goal, lay.goal_radius, color=GOAL_COLOR, zorder=1))
+        rendering.draw_dubins_arena(ax, lay, zorder=1, wall_width=1.5)
         ax.set_xlim(0, lay.width)
         ax.set_ylim(0, lay.length)
         ax.set_xticks([0, 1, 2])
@@ -81,10 +74,7 @@ def _scene(ax, env_id: str) -> tuple[int, int]:
     if "Blimp" in env_id:
         from hjgym.problems import BLIMP_LAYOUT as lay
 
-        for cx, cy, _, r in lay.spheres:
-            ax.add_patch(Circle((cx, cy), r, color=OBSTACLE_COLOR, alpha=0.7, zorder=1))
-        gx, gy, _ = lay.goal
-        ax.add_patch(Circle((gx, gy), lay.goal_radius, color=GOAL_COLOR, zorder=1))
+        rendering.draw_blimp_footprints(ax, lay)
         ax.set_xlim(0, lay.size[0])
         ax.set_ylim(0, lay.size[1])
         ax.set_xlabel("x [m]")
@@ -93,9 +83,7 @@ def _scene(ax, env_id: str) -> tuple[int, int]:
     if "Rocket" in env_id:
         from hjgym.problems import ROCKET_LAYOUT as pad
 
-        ax.axhspan(-10, 0, color="0.85", zorder=0)
-        ax.add_patch(Rectangle((-pad.pad_half_width, 0), 2 * pad.pad_half_width, pad.pad_height, color=GOAL_COLOR,
-                               zorder=1))
+        rendering.draw_rocket_ground(ax, pad, -10.0)
         ax.set_xlim(-150, 150)
         ax.set_ylim(-10, 150)
         ax.set_xlabel("y [m]")
@@ -111,13 +99,18 @@ def _scene_legend(env_id: str, *, paths: bool = True, contour: str = ""):
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
+    from hjgym.envs.rendering import GOAL_COLOR, GROUND_COLOR, OBSTACLE_COLOR
+
     handles = []
     if "Rocket" in env_id:
-        handles += [Patch(color="0.85", label="ground"), Patch(color=GOAL_COLOR, label="landing pad (target)")]
+        handles += [Patch(color=GROUND_COLOR, label="ground"), Patch(color=GOAL_COLOR, label="landing pad (target)")]
+    elif "Blimp" in env_id:
+        handles += [Patch(fc="0.88", ec="0.6", label="obstacle sphere (seen from above)"),
+                    Patch(color=GOAL_COLOR, label="goal")]
     else:
         handles += [Patch(color=OBSTACLE_COLOR, label="obstacle"), Patch(color=GOAL_COLOR, label="goal")]
         if "Dubins" in env_id:
-            handles.append(Line2D([], [], ls="--", color="0.5", lw=0.7,
+            handles.append(Line2D([], [], ls="--", color="0.3", lw=0.8,
                                   label="obstacle grown by the robot's radius (collision boundary)"))
     if paths:
         handles += [Line2D([], [], color=NOMINAL_COLOR, lw=1.6, label="nominal action applied"),

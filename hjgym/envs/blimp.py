@@ -123,20 +123,19 @@ class _BlimpScene:
     def __init__(self, layout, title: str):
         from matplotlib.patches import Circle
 
-        from hjgym.envs.rendering import GOAL_COLOR, OBSTACLE_COLOR, Scene
+        from hjgym.envs.rendering import GOAL_COLOR, OBSTACLE_COLOR, Scene, draw_blimp_footprints
 
         self.layout = lay = layout
         sx, sy, sz = lay.size
         self.scene = sc = Scene(figsize=(4.8, 7.2))
         top = sc.axes((0.13, 0.36, 0.8, 0.58), (0, sx), (0, sy), "x [m]", "y [m]", title)
         side = sc.axes((0.13, 0.05, 0.8, 0.25), (0, sx), (0, sz), "x [m]", "z [m]")
+        draw_blimp_footprints(top, lay)
         self.sections = []
         for cx, cy, cz, r in lay.spheres:
-            top.add_patch(Circle((cx, cy), r, fc="0.88", ec="0.6", lw=0.6, zorder=1))
             side.add_patch(Circle((cx, cz), r, fc="0.75", ec="0.5", lw=0.6))
             self.sections.append(sc.animated(top.add_patch(Circle((cx, cy), r, color=OBSTACLE_COLOR, zorder=2))))
         gx, gy, gz = lay.goal
-        top.add_patch(Circle((gx, gy), lay.goal_radius, color=GOAL_COLOR, zorder=2))
         side.add_patch(Circle((gx, gz), lay.goal_radius, color=GOAL_COLOR))
         n = 60
         c = (np.arange(n) + 0.5) * sx / n

@@ -87,27 +87,14 @@ class DubinsScene:
     """
 
     def __init__(self, layout, title: str):
-        from matplotlib.patches import Circle, Polygon, Rectangle
+        from matplotlib.patches import Circle
 
-        from hjgym.envs.rendering import GOAL_COLOR, OBSTACLE_COLOR, Scene, rounded_box
+        from hjgym.envs.rendering import Scene, draw_dubins_arena
 
         lay = self.layout = layout
         self.scene = Scene(figsize=(3.2, 7.0))
         ax = self.scene.axes((0.2, 0.07, 0.75, 0.86), (0, lay.width), (0, lay.length), "x [m]", "y [m]", title)
-        ax.add_patch(Rectangle((0, 0), lay.width, lay.length, fill=False, lw=2, ec="black"))
-        for cx, cy, r in lay.circles:
-            ax.add_patch(Circle((cx, cy), r, color=OBSTACLE_COLOR, zorder=2))
-        for x0, y0, x1, y1 in lay.boxes:
-            ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color=OBSTACLE_COLOR, zorder=2))
-        ax.add_patch(Circle(lay.goal, lay.goal_radius, color=GOAL_COLOR, zorder=2))
-        r = lay.robot_radius
-        dashed = dict(fill=False, ec="0.3", ls="--", lw=0.8, zorder=2)
-        self.inflation = [Circle((cx, cy), cr + r, **dashed) for cx, cy, cr in lay.circles]
-        self.inflation += [Polygon(rounded_box((x0, y0), (x1, y1), r), closed=True, **dashed)
-                           for x0, y0, x1, y1 in lay.boxes]
-        self.inflation.append(Rectangle((r, r), lay.width - 2 * r, lay.length - 2 * r, **dashed))  # the walls
-        for patch in self.inflation:
-            ax.add_patch(patch)
+        self.inflation = draw_dubins_arena(ax, lay)
         nx, ny = 50, 140
         self.extent = (0.0, lay.width, 0.0, lay.length)
         cx = (np.arange(nx) + 0.5) * lay.width / nx

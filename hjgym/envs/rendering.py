@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["BRT_COLOR", "Scene", "Window", "rounded_box", "values_on"]
+__all__ = ["BRT_COLOR", "GOAL_COLOR", "GROUND_COLOR", "OBSTACLE_COLOR", "Scene", "Window", "draw_blimp_footprints",
+           "draw_dubins_arena", "draw_rocket_ground", "rounded_box", "values_on"]
 
 BRT_COLOR = (0.20, 0.45, 0.85, 0.35)  # the BRT slice {V <= 0}, translucent blue
 OBSTACLE_COLOR = "0.35"
 GOAL_COLOR = (0.95, 0.55, 0.70)
+GROUND_COLOR = "0.8"
 PATH_COLOR = (0.10, 0.10, 0.55)
 _VALUE = None
 
@@ -46,6 +48,49 @@ def rounded_box(lo, hi, radius: float, per_quarter: int = 32) -> np.ndarray:
         a = np.linspace(-0.5 * np.pi, 0.0, int(per_quarter) + 1) + k * 0.5 * np.pi
         arcs.append(np.column_stack([cx + radius * np.cos(a), cy + radius * np.sin(a)]))
     return np.concatenate(arcs)
+
+
+def draw_dubins_arena(ax, layout, *, zorder: int = 2, wall_width: float = 2.0) -> list:
+    """The Turtlebot arena (a `DubinsLayout`) on matplotlib axes: walls, disks, boxes and goal,
+    and, dashed, the collision boundary exactly as l(x) has it (each disk grown by the robot's
+    radius, each box a `rounded_box`, the walls moved in by the radius). Returns the dashed
+    patches. The environments' pictures and the boards' figures both draw it with this."""
+    from matplotlib.patches import Circle, Polygon, Rectangle
+
+    lay, r = layout, layout.robot_radius
+    ax.add_patch(Rectangle((0, 0), lay.width, lay.length, fill=False, lw=wall_width, ec="black"))
+    for cx, cy, cr in lay.circles:
+        ax.add_patch(Circle((cx, cy), cr, color=OBSTACLE_COLOR, zorder=zorder))
+    for x0, y0, x1, y1 in lay.boxes:
+        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color=OBSTACLE_COLOR, zorder=zorder))
+    ax.add_patch(Circle(lay.goal, lay.goal_radius, color=GOAL_COLOR, zorder=zorder))
+    dashed = dict(fill=False, ec="0.3", ls="--", lw=0.8, zorder=zorder)
+    inflation = [Circle((cx, cy), cr + r, **dashed) for cx, cy, cr in lay.circles]
+    inflation += [Polygon(rounded_box((x0, y0), (x1, y1), r), closed=True, **dashed) for x0, y0, x1, y1 in lay.boxes]
+    inflation.append(Rectangle((r, r), lay.width - 2 * r, lay.length - 2 * r, **dashed))  # the walls
+    for patch in inflation:
+        ax.add_patch(patch)
+    return inflation
+
+
+def draw_blimp_footprints(ax, layout, *, zorder: int = 1) -> None:
+    """The blimp arena's spheres seen from above (their full radius, light) and the goal sphere's
+    (a `BlimpLayout`; the environment's picture adds each sphere's section at the blimp's height)."""
+    from matplotlib.patches import Circle
+
+    for cx, cy, _, r in layout.spheres:
+        ax.add_patch(Circle((cx, cy), r, fc="0.88", ec="0.6", lw=0.6, zorder=zorder))
+    gx, gy, _ = layout.goal
+    ax.add_patch(Circle((gx, gy), layout.goal_radius, color=GOAL_COLOR, zorder=zorder + 1))
+
+
+def draw_rocket_ground(ax, layout, z_bottom: float) -> None:
+    """The ground (z < 0, down to ``z_bottom``) and the landing pad (a `RocketLayout`) in the (y, z) plane."""
+    from matplotlib.patches import Rectangle
+
+    ax.axhspan(z_bottom, 0.0, color=GROUND_COLOR, zorder=0)
+    ax.add_patch(Rectangle((-layout.pad_half_width, 0.0), 2 * layout.pad_half_width, layout.pad_height,
+                           color=GOAL_COLOR, zorder=2))
 
 
 def values_on(vf, points: np.ndarray, t: float) -> np.ndarray:

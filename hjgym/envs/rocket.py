@@ -99,15 +99,13 @@ class _RocketScene:
     def __init__(self):
         from matplotlib.patches import Rectangle
 
-        from hjgym.envs.rendering import GOAL_COLOR, Scene
+        from hjgym.envs.rendering import Scene, draw_rocket_ground
         from hjgym.problems import ROCKET_LAYOUT
 
         (ylo, zlo), (yhi, zhi) = ARENA
         self.scene = sc = Scene(figsize=(6.4, 3.8))
         ax = sc.axes((0.1, 0.14, 0.86, 0.76), (ylo, yhi), (zlo - 10, zhi), "y [m]", "z [m]", "RocketLanding-v0")
-        ax.axhspan(zlo - 10, 0.0, color="0.8", zorder=0)
-        pw, ph = ROCKET_LAYOUT.pad_half_width, ROCKET_LAYOUT.pad_height
-        ax.add_patch(Rectangle((-pw, 0.0), 2 * pw, ph, color=GOAL_COLOR, zorder=2))
+        draw_rocket_ground(ax, ROCKET_LAYOUT, zlo - 10)
         ax.add_patch(Rectangle((ylo, 10.0), yhi - ylo, zhi - 10.0, fill=False, ls=":", ec="0.5", zorder=1))
         ny, nz = 75, 35
         cy = ylo + (np.arange(ny) + 0.5) * (yhi - ylo) / ny
