@@ -1,9 +1,9 @@
 """sin and cos of float32 arrays as plain arithmetic, so that XLA vectorises them.
 
-On XLA:CPU ``jnp.sin`` lowers to a scalar routine: measured on this project's 2-core Xeon, 9 ms
-for 2 million float32 values, against 0.6 ms for the polynomial below (PyTorch's vectorised sine
-takes about the same 0.6 ms). Used by the sine networks (`hjgym.reach.neural.network`) and by the
-sampling MPC's rollouts (`hjgym.baselines.polytrig`).
+On XLA:CPU ``jnp.sin`` lowers to a scalar routine, about 15x slower than the polynomial below,
+which XLA vectorises as PyTorch's sine is (bench/RESULTS.md, the neural training step). Used by
+the sine networks (`hjgym.reach.neural.network`) and by the sampling MPC's rollouts
+(`hjgym.baselines.polytrig`).
 
 Cody-Waite range reduction by pi in three parts, then Taylor polynomials on [-pi/2, pi/2]: the
 absolute error is below 2e-7 for |x| up to about 1e4 (the inputs of a SIREN layer stay within a

@@ -93,9 +93,9 @@ class ReachProblem:
 def dubins() -> ReachProblem:
     lay = DUBINS_LAYOUT
     grid = Grid((0.0, 0.0, -math.pi), (lay.width, lay.length, math.pi), (101, 281, 181), periodic_dims=(2,))
-    # The BRT of this cluttered arena settles slowly (loops get squeezed; measured on a 41 x 101 x 61
-    # grid: the BRT volume is 0.5625 at 5 s and 0.5631 from 10 s on, while V near its zero level
-    # keeps moving by ~3e-3 per 0.1 s): stop once that change is below 5e-3 per 0.1 s, or at 10 s.
+    # The BRT of this cluttered arena settles slowly (loops get squeezed: its volume has settled
+    # by 10 s while V near its zero level still moves by a few 1e-3 per 0.1 s): stop once that
+    # change is below 5e-3 per 0.1 s, or at 10 s.
     return ReachProblem("dubins", Dubins3D(), grid, lay.obstacle_function(), horizon=10.0, mode="safety",
                         convergence=Convergence(tol=5e-3, window=0.1, band=0.05))
 

@@ -14,14 +14,13 @@ from hjgym.reach.neural.value_function import FORMS
 __all__ = ["CPU_CHUNK", "CPU_DEVICE_CHUNK_ACTIVATIONS", "CPU_STREAMS", "TrainConfig", "auto_value_scale",
            "preferred_backward_precision"]
 
-#: the default chunk size and number of concurrent chunks on a single CPU device (bench/RESULTS.md:
-#: measured on a 2-core AVX-512/AMX machine, 3 x 128 network, batch 16,384)
+#: the default chunk size and number of concurrent chunks on a single CPU device (the fastest in
+#: bench/neural.py's sweep, bench/RESULTS.md)
 CPU_CHUNK = 2048
 CPU_STREAMS = 2
 #: with the batch split across several CPU devices (which run side by side, one chunk at a time
 #: each), a chunk holds this many activations per layer, width x states (512 KB in float32):
-#: 1024 states at width 128, 512 at 256, 256 at 512 (measured best or within noise of it at
-#: each, both precisions)
+#: 1024 states at width 128, 512 at 256, 256 at 512 (the fastest at each width, bench/RESULTS.md)
 CPU_DEVICE_CHUNK_ACTIVATIONS = 131072
 
 #: fields that change how fast a run goes or how it is recorded, not what it computes
@@ -175,9 +174,8 @@ def preferred_backward_precision() -> str:
     """What ``backward_precision="auto"`` resolves to: ``"bfloat16"`` where the hardware has
     bfloat16 matrix units (a GPU or TPU backend; a CPU with AMX), else ``"float32"``.
 
-    Measured with bench/neural.py (3 x 256, batch 16,384, bench/RESULTS.md): on a Sapphire Rapids
-    (AMX) the bfloat16 backward trains as well and faster; on an AMD EPYC without AMX it is
-    slower than float32 (663 against 597 ms per step).
+    On a CPU with AMX the bfloat16 backward trains as well as float32 and faster; without AMX it
+    is slower than float32 (bench/neural.py, bench/RESULTS.md).
     """
     from hjgym._machine import cpu_flags
 
@@ -191,8 +189,8 @@ def auto_value_scale(problem, n: int = 4096, seed: int = 12345) -> float:
     rate at which V leaves l at t = T, so that the network's output is of order 1.
 
     Rounded to 3 significant digits: s enters the training fingerprint (it keys checkpoints), and
-    a float32 mean over 4096 states moves by an ulp between CPUs (measured: one-ulp changes of H
-    changed it in 82 of 200 trials), which would make another machine start a run from scratch
+    a float32 mean over 4096 states can move by an ulp between CPUs, which would make another
+    machine start a run from scratch
     instead of resuming it. A shipped preset pins its own s (`hjgym.problems.neural`)."""
     key = jax.random.PRNGKey(seed)
     lo, hi = jnp.asarray(problem.lo, jnp.float32), jnp.asarray(problem.hi, jnp.float32)

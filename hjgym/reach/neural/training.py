@@ -8,8 +8,8 @@ again with the same problem and config it continues from the last checkpoint; ba
 uses the key ``fold_in(data_key, i)``, so an interrupted and resumed run computes the same steps
 as an uninterrupted one. Runs on jax's default backend (a GPU when jax has one), each batch split
 across its local devices (`TrainConfig.devices`; several GPUs, or CPU devices where the process
-asked for them: on a 2-core CPU two devices, one chunk at a time each, take 9-21% less time per
-step than one device with two concurrent chunks, bench/RESULTS.md).
+asked for them: on a 2-core CPU two devices, one chunk at a time each, are faster than one device
+with two concurrent chunks, bench/RESULTS.md).
 """
 
 from __future__ import annotations
