@@ -32,6 +32,9 @@ EPSILONS = (1e-3, 1e-2, 5e-2)
 BETA = 1e-10
 DT = 0.002
 COMPARE_N = 50_000
+#: the conditional certificate's rounds in a report: each is 36,825 rollouts (about 3 min on 2 CPU
+#: cores); a set not certified within them is reported as such
+CONDITIONAL_ROUNDS = 3
 SLICE_Y = np.arange(-150.0, 150.0 + 1e-9, 5.0)
 SLICE_Z = np.arange(10.0, 150.0 + 1e-9, 5.0)
 
@@ -87,8 +90,10 @@ def slice_picture(sl: dict) -> str:
     return "\n".join(lines)
 
 
-def rocket_report(vf, n_samples: int, seed: int = 0) -> dict:
-    """Verification of a rocket value function (module docstring): a JSON-able dict."""
+def rocket_report(vf, n_samples: int, seed: int = 0, conditional_rounds: int = CONDITIONAL_ROUNDS) -> dict:
+    """Verification of a rocket value function (module docstring): a JSON-able dict.
+    ``conditional_rounds`` bounds the conditional certificate's rounds (each rolls out 36,825
+    states inside the set, minutes on a CPU)."""
     from hjgym.dynamics import Rocket6D
     from hjgym.problems import get_problem
     from hjgym.reach.neural.verification import (
@@ -112,7 +117,7 @@ def rocket_report(vf, n_samples: int, seed: int = 0) -> dict:
                      "verification": [list(box[0]), list(box[1])]},
            "impossible_values": impossible_values(vf, COMPARE_N, seed=seed),
            "conditional": conditional_certificate(vf, dynamics, epsilon=1e-3, beta=1e-16, dt=DT, seed=seed,
-                                                  box=box).to_dict(),
+                                                  box=box, max_rounds=conditional_rounds).to_dict(),
            "verification_command": (f"hjgym.reach.neural.verification.sample_scenarios(vf, Rocket6D(), {n_samples}, "
                                     f"dt={DT}, seed={seed}, box=get_problem('rocket').verification_box) "
                                     f"then certify(eps, beta={BETA:g})")}
@@ -183,7 +188,7 @@ def _boxes_and_checks(record: dict) -> list[str]:
     cc = record.get("conditional")
     if cc:
         v = record["verification"][0]
-        got = ("no set certified" if cc["delta"] is None else
+        got = (f"no set certified within {cc['rounds']} round(s)" if cc["delta"] is None else
                f"delta = {cc['delta']:.3f}, the set holds {100 * cc['set_fraction']:.2f}% of the box")
         out += ["## Two certificates side by side", "",
                 "| certificate | statement | result |", "|---|---|---|",
@@ -236,7 +241,7 @@ def markdown(record: dict, previous: dict | None = None) -> str:
         f"| command | `{record['command']}` (resumable: run again to continue) |",
         f"| network | {t['network']}, SIREN w0 = {c['w0']:g}, {c['form']} boundary form V = l + (T - t) s NN, "
         f"s = {c['value_scale']:.1f} |",
-        "| inputs | (2t/T - 1, y, z, sin theta, cos theta, y', z', theta') normalised by DeepReach's domain |",
+        "| inputs | (2t/T - 1, y, z, sin theta, cos theta, y', z', theta') normalised by the training box |",
         "| loss | mean abs of min(D_t V + H(x, grad V), l - V), box-control Hamiltonian of `Rocket6D` |",
         f"| schedule | {c['steps']} Adam steps (lr {c['learning_rate']:g}"
         + (f", halved every {c['lr_half_life']:,} steps" if c.get("lr_half_life") else "")
@@ -305,7 +310,7 @@ def markdown(record: dict, previous: dict | None = None) -> str:
 
 def verify_and_report(value_function, *, command: str, machine: str, samples: int = COMPARE_N,
                       previous=None, out_dir="leaderboards/rocket", ship: bool = False, record=None,
-                      echo=print) -> dict:
+                      conditional_rounds: int = CONDITIONAL_ROUNDS, echo=print) -> dict:
     """Verify a rocket value function saved by ``hjgym train-value rocket`` (a ``.npz`` path) and write
     ``verification.{md,json}`` into ``out_dir`` (``hjgym verify-rocket``).
 
@@ -331,7 +336,7 @@ def verify_and_report(value_function, *, command: str, machine: str, samples: in
             raise ValueError(f"{record} reports another value function than {value_function}")
         report.update({k: v for k, v in done.items() if k not in report and k != "previous"})
     else:
-        report.update(rocket_report(vf, samples))
+        report.update(rocket_report(vf, samples, conditional_rounds=conditional_rounds))
     earlier = json.loads(Path(previous).read_text()) if previous else None
     if earlier is not None:
         report["previous"] = {k: earlier.get(k) for k in ("fingerprint", "training", "command", "verification")}

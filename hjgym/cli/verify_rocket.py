@@ -16,6 +16,8 @@ def add_parser(sub) -> None:
     p.add_argument("--command", required=True, help="the training command, for the record")
     p.add_argument("--machine", required=True, help="the training machine, for the record")
     p.add_argument("--previous", default=None, help="the previous verification.json, for a comparison")
+    p.add_argument("--conditional-rounds", type=int, default=None,
+                   help="rounds of the conditional certificate, each 36,825 in-set rollouts (default: the report's 3)")
     p.add_argument("--out-dir", default="leaderboards/rocket", help="where verification.{md,json} go")
     p.add_argument("--ship", action="store_true", help="also write hjgym/problems/weights/rocket.npz")
     p.add_argument("--record", default=None,
@@ -29,9 +31,10 @@ def run(args) -> int:
     from hjgym.cli._common import fail
 
     try:
-        samples = {} if args.samples is None else {"samples": args.samples}
+        given = {"samples": args.samples, "conditional_rounds": args.conditional_rounds}  # None: the report's
         verify_and_report(args.value_function, command=args.command, machine=args.machine, previous=args.previous,
-                          out_dir=args.out_dir, ship=args.ship, record=args.record, **samples)
+                          out_dir=args.out_dir, ship=args.ship, record=args.record,
+                          **{k: v for k, v in given.items() if v is not None})
     except (OSError, ValueError, KeyError) as exc:
         return fail("verify-rocket", exc)
     return 0

@@ -17,13 +17,18 @@ __all__ = ["DUBINS_DISK_CONFIG", "ROCKET_CONFIG", "TRAIN_CONFIGS", "dubins_disk"
 def rocket() -> NeuralProblem:
     """The paper's rocket landing (its section IV): reach the pad |y| < 20, 0 < z < 20 within 1 s.
 
-    l(x) = max(|y| - 20, z - 20, -z); DeepReach's domain y in [-150, 150], z in [10, 150],
-    theta in [-pi, pi], y', z' in [-200, 200], theta' in [-10, 10].
+    l(x) = max(|y| - 20, z - 20, -z). Verified on DeepReach's domain, the paper's start states:
+    y in [-150, 150], z in [10, 150], theta in [-pi, pi], y', z' in [-200, 200], theta' in
+    [-10, 10]; trained on the same box reaching down to z = -100, so that the floor branch -z of l,
+    which trajectories from z >= 10 cross when they miss the pad, is inside what the network learns
+    (trained on z >= 10 alone it learned a pad that can be flown through from below).
     """
+    paper_lo = (-150.0, 10.0, -math.pi, -200.0, -200.0, -10.0)
+    hi = (150.0, 150.0, math.pi, 200.0, 200.0, 10.0)
     return NeuralProblem(
         "rocket", Rocket6D(), ROCKET_LAYOUT.pad_target(),
-        lo=(-150.0, 10.0, -math.pi, -200.0, -200.0, -10.0), hi=(150.0, 150.0, math.pi, 200.0, 200.0, 10.0),
-        horizon=1.0, mode="liveness")
+        lo=(-150.0, -100.0, -math.pi, -200.0, -200.0, -10.0), hi=hi, horizon=1.0, mode="liveness",
+        verify_lo=paper_lo, verify_hi=hi)
 
 
 def dubins_disk(speed: float = 0.6, turn_rate: float = 1.1, radius: float = 0.25,
@@ -36,16 +41,15 @@ def dubins_disk(speed: float = 0.6, turn_rate: float = 1.1, radius: float = 0.25
         horizon=horizon, mode="safety")
 
 
-#: the shipped rocket network's settings (see leaderboards/rocket/verification.md): 3 x 256, the
-#: backward pass's width x width matmuls in bfloat16 (trains as well as float32 here; 2.4x the
-#: float32 PyTorch loop's speed on an AMX CPU with one CPU device per core: bench/RESULTS.md; on
-#: a CPU without bfloat16 matrix units pass backward_precision="float32", a run of its own
-#: fingerprint); 3 x 512 on this schedule verified worse. The value scale is pinned to the float
-#: that the shipped run computed (`auto_value_scale` before it rounded): the checkpoint's name, a
-#: fingerprint that includes it, then does not depend on the CPU's rounding of a mean
-ROCKET_CONFIG = TrainConfig(width=256, depth=3, batch_size=16384, learning_rate=1e-4, pretrain_steps=200,
-                            curriculum_steps=2600, steps=3600, seed=0, backward_precision="bfloat16",
-                            value_scale=99.99797821044922)
+#: the shipped rocket network's settings (see leaderboards/rocket/verification.md): 3 x 256 sine
+#: layers, batch 8,192, Adam at 1e-4 halved every 3,000 steps, a 4,000-step time curriculum after
+#: 200 at t = T, 10,000 steps; the backward pass in float32 (the run was made on a CPU without
+#: bfloat16 matrix units, where float32 is faster: bench/RESULTS.md). The value scale is pinned
+#: (`auto_value_scale` of this training box), so the fingerprint, which names the checkpoint,
+#: does not depend on a CPU's rounding of a mean
+ROCKET_CONFIG = TrainConfig(width=256, depth=3, batch_size=8192, learning_rate=1e-4, lr_half_life=3000,
+                            pretrain_steps=200, curriculum_steps=4000, steps=10000, seed=0,
+                            backward_precision="float32", value_scale=99.6, checkpoint_every=250)
 
 #: a small Dubins run: trains in minutes on a CPU
 DUBINS_DISK_CONFIG = TrainConfig(width=64, depth=3, batch_size=4096, steps=3000, pretrain_steps=100,

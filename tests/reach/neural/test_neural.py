@@ -384,6 +384,13 @@ def test_rocket_problem_and_scale():
     np.testing.assert_allclose(jax.vmap(p.target)(x), [-10.0, 10.0, 1.0])
     vf = initial_value_function(p, TINY)
     assert vf.network.in_dim == 8 and 50 < vf.value_scale < 200
+    # verified on the paper's start states (z >= 10), trained on a box whose floor branch -z of l is
+    # the maximum somewhere (z < 0): trained on z >= 10 alone, the network learned a floorless pad
+    (vlo, vhi) = p.verification_box
+    assert vlo == (-150.0, 10.0, -math.pi, -200.0, -200.0, -10.0) and vhi == p.hi
+    assert p.lo[1] < 0.0 < vlo[1] and p.lo[:1] + p.lo[2:] == vlo[:1] + vlo[2:]
+    below = jnp.asarray([0.0, 0.5 * p.lo[1], 0, 0, 0, 0])
+    assert float(p.target(below)) == pytest.approx(-0.5 * p.lo[1])  # -z is the max of l there
 
 
 def test_shipped_rocket_value_function():
