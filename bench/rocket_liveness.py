@@ -33,7 +33,11 @@ from hjgym.problems import get_problem
 from hjgym.problems.shipped import shipped_value_function
 
 FILTERS = {"reach": ("reach", {}), "lr": ("least_restrictive", {}), "slr": ("smooth_least_restrictive", {}),
-           "sb1": ("smooth_blending", {"gamma": 1.0})}
+           "sb1": ("smooth_blending", {"gamma": 1.0}),
+           # a liveness margin: hand over to pi* while V is still epsilon below the level (the paper's -0.1)
+           "lr-eps-1": ("least_restrictive", {"epsilon": -1.0}), "lr-eps-3": ("least_restrictive", {"epsilon": -3.0}),
+           "slr-eps-1": ("smooth_least_restrictive", {"epsilon": -1.0})}
+DEFAULT_FILTERS = ("reach", "lr", "slr", "sb1")
 NOMINALS = ("zero", "random")
 
 
@@ -97,7 +101,7 @@ def run_cell(starts: np.ndarray, filter_name: str, params: dict, nominal: str, s
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=1000, help="starts inside the verified set (one episode each)")
-    p.add_argument("--filters", default=",".join(FILTERS), help=f"comma-separated, of {list(FILTERS)}")
+    p.add_argument("--filters", default=",".join(DEFAULT_FILTERS), help=f"comma-separated, of {list(FILTERS)}")
     p.add_argument("--nominals", default=",".join(NOMINALS), help=f"comma-separated, of {list(NOMINALS)}")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)

@@ -12,7 +12,7 @@ import pytest
 
 from hjgym.envs import ENVIRONMENTS
 from hjgym.problems import BLIMP_LAYOUT, DUBINS_LAYOUT
-from hjgym.wrappers import SafetyFilterWrapper
+from hjgym.wrappers import SafetyFilterWrapper, VectorSafetyFilterWrapper
 
 IDS = list(ENVIRONMENTS)
 DUBINS_IDS = ["hjgym/DubinsClutter-v0", "hjgym/DubinsClutterPhysics-v0"]
@@ -235,3 +235,30 @@ def test_bad_actions_raise_naming_the_value(env_id):
     with pytest.raises(ValueError, match="shape"):
         env.step(np.zeros(m + 1, np.float32))
     env.step(env.action_space.high)  # the bounds themselves are fine
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,params", [("least_restrictive", {}), ("smooth_blending", {"gamma": 1.0})],
+                         ids=["lr", "sb1"])
+def test_liveness_filters_land_from_inside_the_verified_set(name, params):
+    """The rocket's liveness filters at their defaults, from 64 starts drawn inside the shipped
+    network's verified set (the env's default level), under a nominal that never lands by itself
+    (zero thrust): they land from at least 90% of them (bench/rocket_liveness.py runs 1,000 per
+    filter; issue 15's target is 99%, which this network does not reach)."""
+    from hjgym.problems import get_problem
+    from hjgym.problems.shipped import shipped_value_function
+
+    vf = shipped_value_function("rocket")
+    lo, hi = (np.asarray(b, np.float32) for b in get_problem("rocket").verification_box)
+    x = (lo + (hi - lo) * np.random.default_rng(0).uniform(size=(20_000, 6))).astype(np.float32)
+    starts = x[np.asarray(vf.value(x, 0.0)) <= 0.0][:64]
+    assert len(starts) == 64  # the verified set is about 11% of the box
+    venv = gym.make_vec("hjgym/RocketLanding-v0", num_envs=len(starts), vectorization_mode="vector_entry_point")
+    env = VectorSafetyFilterWrapper(venv, name, report_time=False, **params)
+    env.reset(seed=0, options={"state": starts})
+    landed, over = np.zeros(len(starts), bool), np.zeros(len(starts), bool)
+    while not over.all():
+        _, _, term, trunc, info = env.step(np.zeros((len(starts), 2), np.float32))
+        landed |= ~over & np.asarray(info["is_success"], bool)
+        over |= term | trunc
+    assert landed.mean() >= 0.9, f"{name} landed from {landed.sum()} of {len(starts)} verified starts"
