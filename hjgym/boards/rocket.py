@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import time
 from pathlib import Path
 
@@ -98,16 +97,14 @@ def rocket_report(vf, n_samples: int, seed: int = 0, conditional_rounds: int = C
     from hjgym.problems import get_problem
     from hjgym.reach.neural.verification import (
         certify,
+        check_samples,
         conditional_certificate,
         impossible_values,
-        max_violations,
         sample_scenarios,
     )
 
-    for eps in EPSILONS:  # before any rollout: too few scenarios certify nothing
-        if max_violations(n_samples, eps, BETA) < 0:
-            need = math.ceil(math.log(BETA) / math.log(1 - eps))
-            raise ValueError(f"{n_samples} samples cannot certify epsilon={eps:g}, beta={BETA:g}: need at least {need}")
+    for eps in EPSILONS:
+        check_samples(n_samples, eps, BETA)
     dynamics = Rocket6D()
     box = get_problem("rocket").verification_box
     scenarios = sample_scenarios(vf, dynamics, n_samples, dt=DT, seed=seed, box=box)

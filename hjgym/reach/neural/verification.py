@@ -37,8 +37,9 @@ import numpy as np
 from hjgym.dynamics.base import ControlAffineDynamics, rk4_step
 from hjgym.reach.neural.value_function import NeuralValueFunction
 
-__all__ = ["ConditionalCertificate", "Scenarios", "VerificationReport", "certify", "conditional_certificate",
-           "impossible_values", "max_violations", "rollout_costs", "sample_scenarios", "verify"]
+__all__ = ["ConditionalCertificate", "Scenarios", "VerificationReport", "certify", "check_samples",
+           "conditional_certificate", "impossible_values", "max_violations", "rollout_costs", "sample_scenarios",
+           "verify"]
 
 
 @dataclass(frozen=True)
@@ -191,6 +192,14 @@ def sample_scenarios(vf: NeuralValueFunction, dynamics: ControlAffineDynamics, n
                      time.perf_counter() - started, tuple(lo.tolist()), tuple(hi.tolist()))
 
 
+def check_samples(n_samples: int, epsilon: float, beta: float) -> None:
+    """A ValueError, before any rollout, when ``n_samples`` scenarios are too few to certify
+    (epsilon, beta) even with no violation; it names how many would be needed."""
+    if max_violations(n_samples, epsilon, beta) < 0:
+        need = math.ceil(math.log(beta) / math.log(1 - epsilon))
+        raise ValueError(f"{n_samples} samples cannot certify epsilon={epsilon:g}, beta={beta:g}: need at least {need}")
+
+
 def certify(scenarios: Scenarios, epsilon: float = 1e-3, beta: float = 1e-10) -> VerificationReport:
     """The verified level for (epsilon, beta) from rolled-out scenarios (module docstring).
 
@@ -198,10 +207,8 @@ def certify(scenarios: Scenarios, epsilon: float = 1e-3, beta: float = 1e-10) ->
     violation.
     """
     n_samples = scenarios.values.shape[0]
+    check_samples(n_samples, epsilon, beta)
     k = max_violations(n_samples, epsilon, beta)
-    if k < 0:
-        need = math.ceil(math.log(beta) / math.log(1 - epsilon))
-        raise ValueError(f"{n_samples} samples cannot certify epsilon={epsilon}, beta={beta}: need at least {need}")
     values, costs = scenarios.values, scenarios.costs
     if scenarios.mode == "liveness":
         fails = costs > 0.0
@@ -238,9 +245,7 @@ def verify(vf: NeuralValueFunction, dynamics: ControlAffineDynamics, n_samples: 
     Raises ValueError when ``n_samples`` is too small for (epsilon, beta) to be certified with
     even zero violations (before any rollout).
     """
-    if max_violations(n_samples, epsilon, beta) < 0:
-        need = math.ceil(math.log(beta) / math.log(1 - epsilon))
-        raise ValueError(f"{n_samples} samples cannot certify epsilon={epsilon}, beta={beta}: need at least {need}")
+    check_samples(n_samples, epsilon, beta)
     return certify(sample_scenarios(vf, dynamics, n_samples, t0=t0, dt=dt, seed=seed, batch_size=batch_size,
                                     box=box), epsilon, beta)
 
