@@ -334,12 +334,12 @@ def test_info_says_when_the_state_leaves_the_value_functions_domain():
     assert env.step(np.zeros(2, np.float32))[4]["safety_filter"]["in_domain"] is True
     env.reset(options={"state": [60.0, 70.0, 0.0, 0.0, -199.9, 0.0]})  # falling out of the box in one step
     info = env.step(np.zeros(2, np.float32))[4]["safety_filter"]
-    env.reset(options={"state": [60.0, 5.0, 0.0, 0.0, 0.0, 0.0]})  # z = 5: below the trained z >= 10
+    env.reset(options={"state": [60.0, 70.0, 0.0, 300.0, 0.0, 0.0]})  # vy = 300: beyond the trained 200
     assert env.step(np.zeros(2, np.float32))[4]["safety_filter"]["in_domain"] is False
     assert isinstance(info["in_domain"], bool)
     from hjgym.envs import RocketLandingVectorEnv
 
     venv = VectorSafetyFilterWrapper(RocketLandingVectorEnv(num_envs=2), "least_restrictive", step=None)
-    venv.reset(options={"state": np.array([[60.0, 70.0, 0, 0, 0, 0], [60.0, 5.0, 0, 0, 0, 0]], np.float32)})
+    venv.reset(options={"state": np.array([[60.0, 70.0, 0, 0, 0, 0], [60.0, 70.0, 0, 300.0, 0, 0]], np.float32)})
     inside = venv.step(np.zeros((2, 2), np.float32))[4]["safety_filter"]["in_domain"]
     assert inside.tolist() == [True, False]

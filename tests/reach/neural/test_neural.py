@@ -517,16 +517,16 @@ def test_out_of_domain_policies_of_the_neural_value_function():
 
     vf = shipped_value_function("rocket")
     assert vf.out_of_domain == "extrapolate"
-    below = np.array([60.0, 5.0, 0.3, 0.0, 0.0, 0.0], np.float32)  # z = 5 < the trained z >= 10
-    at_edge = np.array([60.0, 10.0, 0.3, 0.0, 0.0, 0.0], np.float32)
+    beyond = np.array([60.0, 70.0, 0.3, 250.0, 0.0, 0.0], np.float32)  # vy = 250 > the trained 200
+    at_edge = np.array([60.0, 70.0, 0.3, 200.0, 0.0, 0.0], np.float32)
     clamp = vf.with_options(out_of_domain="clamp")
-    assert float(clamp.value(below)) == pytest.approx(float(vf.value(at_edge)), abs=1e-4)
-    assert float(clamp.value(below)) != pytest.approx(float(vf.value(below)), abs=1e-3)
+    assert float(clamp.value(beyond)) == pytest.approx(float(vf.value(at_edge)), abs=1e-4)
+    assert float(clamp.value(beyond)) != pytest.approx(float(vf.value(beyond)), abs=1e-3)
     np.testing.assert_allclose(np.asarray(clamp.gradient(at_edge)), np.asarray(vf.gradient(at_edge)), atol=1e-4)
     strict = vf.with_options(out_of_domain="error")
     assert np.isfinite(float(strict.value(at_edge)))
     with pytest.raises(Exception, match="outside the neural value function's domain"):
-        jax.block_until_ready(strict.value(below))
+        jax.block_until_ready(strict.value(beyond))
     with pytest.raises(ValueError, match="unknown out_of_domain policy 'wrap'"):
         vf.with_options(out_of_domain="wrap")
 
