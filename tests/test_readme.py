@@ -20,11 +20,11 @@ def _snippets() -> list[str]:
 
 
 def test_the_readme_has_its_snippets():
-    assert len(_snippets()) == 4
+    assert len(_snippets()) == 5
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("index", range(4), ids=["value_function", "wrapper", "own_problem", "air3d"])
+@pytest.mark.parametrize("index", range(5), ids=["value_function", "wrapper", "own_problem", "air3d", "reach_avoid"])
 def test_readme_snippet_runs_as_written(index, envs_cache, monkeypatch):
     monkeypatch.setenv("HJGYM_CACHE_DIR", str(envs_cache))
     code = _snippets()[index]
@@ -35,5 +35,5 @@ def test_readme_snippet_runs_as_written(index, envs_cache, monkeypatch):
         exec(compile(code, f"README.md snippet {index}", "exec"), module.__dict__)  # noqa: S102
     printed = out.getvalue()
     assert printed.strip(), "every snippet shows its result"
-    if index in (2, 3):  # the own problem and Air3D print a value that their comments say is <= 0
+    if index in (2, 3, 4):  # the own problem, Air3D and reach-avoid print a value their comments say is <= 0
         assert float(printed.split()[-1].strip("[]")) <= 0, printed

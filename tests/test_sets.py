@@ -239,11 +239,12 @@ def test_target_gradients_are_finite_and_match_finite_differences():
     x = np.concatenate([x, special])
     h = 1e-3
     for name, target in targets.items():
-        grad = np.asarray(jax.vmap(jax.grad(target))(jnp.asarray(x)))
+        grad = np.asarray(jax.jit(jax.vmap(jax.grad(target)))(jnp.asarray(x)))
         assert np.all(np.isfinite(grad)), f"{name}: non-finite gradient at {x[~np.isfinite(grad).all(1)][:3]}"
         x64 = x.astype(np.float64)
-        fd = np.stack([(np.asarray(jax.vmap(target)(jnp.asarray(x64 + h * e)))
-                        - np.asarray(jax.vmap(target)(jnp.asarray(x64 - h * e)))) / (2 * h)
+        values = jax.jit(jax.vmap(target))  # one compilation for the six shifted batches
+        fd = np.stack([(np.asarray(values(jnp.asarray(x64 + h * e))) - np.asarray(values(jnp.asarray(x64 - h * e))))
+                       / (2 * h)
                        for e in np.eye(3)], axis=1)
         # away from kinks the one-sided slopes agree, and there the gradient is the derivative
         smooth = np.all(np.abs(fd - grad) < 0.05, axis=1) | ~np.all(np.isfinite(fd), axis=1)

@@ -12,6 +12,9 @@ Sign conventions (the paper's section III): both problems solve the HJI-VI
   the BRT {V <= 0} is unsafe.
 * ``mode="liveness"``: the control minimises and the disturbance maximises, ``H = min_u max_d p . f``;
   the BRT {V <= 0} is where the target can still be reached.
+* ``mode="reach_avoid"``: the Hamiltonian of liveness, with an obstacle o that the VI keeps V above
+  (``V >= -o``, `hjgym.reach.grid.solver`): {V <= 0} is where the target can be reached without
+  entering the obstacle {o <= 0}.
 """
 
 from __future__ import annotations
@@ -21,11 +24,11 @@ from typing import ClassVar
 import equinox as eqx
 import jax.numpy as jnp
 
+from hjgym._modes import MODES, mode_sign
 from hjgym.sets import InputSet
 
 __all__ = ["MODES", "ControlAffineDynamics", "mode_sign", "param", "rk4_step"]
 
-MODES = ("safety", "liveness")
 
 
 def rk4_step(f, x, h):
@@ -43,15 +46,6 @@ def param(default=None):
     """A float32 array field: a parameter that is data, not a compile-time constant."""
     kwargs = {} if default is None else {"default": default}
     return eqx.field(converter=lambda v: jnp.asarray(v, dtype=jnp.float32), **kwargs)
-
-
-def mode_sign(mode: str) -> int:
-    """+1 for safety (the control maximises), -1 for liveness (the control minimises)."""
-    if mode == "safety":
-        return 1
-    if mode == "liveness":
-        return -1
-    raise ValueError(f"unknown mode {mode!r}; expected one of {MODES}")
 
 
 class ControlAffineDynamics(eqx.Module):

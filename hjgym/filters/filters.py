@@ -197,10 +197,19 @@ class _ValueFilter(Filter):
     def check_margin(self, epsilon, level) -> None:
         """The margin epsilon and the level must be finite. For safety both must be >= 0 (a
         negative one lets the filter wait until V < 0, i.e. inside the unsafe set); liveness may
-        use a negative epsilon (the paper's rocket uses -0.1) and a level <= 0."""
+        use a negative epsilon (the paper's rocket uses -0.1) and a level <= 0; reach-avoid must
+        (level + epsilon < 0: the margin is its clearance from the obstacle)."""
         name, safety = type(self).__name__, self.mode == "safety"
         _check_parameter(name, "epsilon", epsilon, nonnegative=safety)
         _check_parameter(name, "level", level, nonnegative=safety, nonpositive=not safety)
+        if self.mode == "reach_avoid" and _is_concrete(epsilon) and _is_concrete(level) \
+                and not float(level) + float(epsilon) < 0:
+            # {V <= 0} touches the obstacle: V >= -o, so a threshold c + eps < 0 keeps o >= -(c + eps)
+            raise ValueError(f"{name}: a reach-avoid filter needs level + epsilon < 0, a margin inside "
+                             f"{{V <= 0}} (V >= -o there, so it keeps o >= -(level + epsilon)); got level "
+                             f"{float(level):g} + epsilon {float(epsilon):g}. At 0 the held steps ride the "
+                             "obstacle's edge and enter it (tests/filters/test_reach_avoid_filters.py); "
+                             "epsilon=-0.05 is the paper's liveness margin")
 
     def threshold(self, epsilon, level):
         """Where LR and SLR switch and SB settles: the level c (`hjgym.filters.level`, 0 for the

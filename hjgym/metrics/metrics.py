@@ -35,10 +35,11 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
+from hjgym._modes import check_mode
+
 __all__ = ["EpisodeMetrics", "TimingStats", "control_energy", "episode_metrics", "jerk_energy", "min_distance",
            "timing_stats"]
 
-MODES = ("safety", "liveness")
 
 
 @dataclass(frozen=True)
@@ -144,18 +145,18 @@ def episode_metrics(*, dt: float, mode: str, signed_distance, step_cost, actions
 
     Args:
         dt: the control step delta (seconds).
-        mode: ``"safety"`` or ``"liveness"`` (decides what success means).
+        mode: ``"safety"``, ``"liveness"`` or ``"reach_avoid"`` (decides what success means:
+            reaching the target in liveness; reaching the goal without a violation otherwise).
         signed_distance: l(x_k) for k = 0..K (K + 1 values; x_0 is the state after reset).
         step_cost: c_k = -r_k for k = 0..K-1, the environment's per-step objective.
         actions: the applied actions u_k, (K, m).
-        reached: per step, whether x_{k+1} is in the goal (safety) or target set (liveness) (K,).
+        reached: per step, whether x_{k+1} is in the goal (safety) or target set (liveness, reach-avoid) (K,).
         constraint_cost: the environment's constraint cost of each step (K,), > 0 on a violation.
         nominal_times, filter_times: seconds spent in the nominal controller and in the filter
             on each step (K,); None for none.
         intervened, fallback: the filter's flags per step (K,); None means never.
     """
-    if mode not in MODES:
-        raise ValueError(f"unknown mode {mode!r}; expected one of {MODES}")
+    check_mode(mode)
     u = _actions(actions) if len(np.asarray(actions)) else np.zeros((0, 1))
     steps = len(u)
     dt = _dt(dt)

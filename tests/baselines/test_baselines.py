@@ -255,12 +255,13 @@ def _episode_cost(env, controller, steps: int, seed: int = 0, state=None) -> flo
     return total / (n * env.unwrapped.dt)
 
 
-def _rocket_slow(ids):
-    """The rocket's cases under the slow marker (its 6-D MPPI compiles longest); the others stay fast."""
-    return [pytest.param(e, marks=pytest.mark.slow) if "Rocket" in e else e for e in ids]
+def _dubins_fast(ids):
+    """The Dubins cars' cases stay in the fast loop; the blimp's and the rocket's (whose 4-D and 6-D
+    MPPI compile longest) are under the slow marker."""
+    return [e if "Dubins" in e else pytest.param(e, marks=pytest.mark.slow) for e in ids]
 
 
-@pytest.mark.parametrize("env_id", _rocket_slow(ENV_IDS))
+@pytest.mark.parametrize("env_id", _dubins_fast(ENV_IDS))
 def test_mppi_lowers_the_cost_against_a_random_controller(env_id):
     kwargs = {} if "Rocket" in env_id else {"terminate_on_collision": False}
     env = gym.make(env_id, **kwargs)
@@ -274,7 +275,7 @@ def test_mppi_lowers_the_cost_against_a_random_controller(env_id):
 
 
 # ---- the nominal controllers of the paper ------------------------------------------------------
-@pytest.mark.parametrize("env_id", _rocket_slow(["hjgym/DubinsClutter-v0", "hjgym/Blimp-v0", "hjgym/RocketLanding-v0"]))
+@pytest.mark.parametrize("env_id", _dubins_fast(["hjgym/DubinsClutter-v0", "hjgym/Blimp-v0", "hjgym/RocketLanding-v0"]))
 def test_the_mpc_nominal_violates_the_constraints_without_a_filter(env_id):
     env = gym.make(env_id)
     ctrl = default_nominal(env)

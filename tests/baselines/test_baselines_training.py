@@ -88,6 +88,7 @@ def test_short_ppo_run_under_smooth_blending_has_no_violations(tmp_path, dubins_
     assert np.array_equal(same(obs), action)
 
 
+@pytest.mark.slow
 def test_cli_train(tmp_path, capsys):
     out = tmp_path / "blimp-ppo"
     rc = main(["train", "blimp", "--algo", "ppo", "--steps", "300", "--seed", "3", "--n-envs", "2", "--quiet",

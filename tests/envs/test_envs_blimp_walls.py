@@ -156,7 +156,7 @@ def test_the_value_function_has_a_band_along_the_walls(walls_vf):
     assert v[0] < 0 < v[1] and v[2] > 0 and v[3] < 0 < v[4], v
 
 
-@pytest.mark.parametrize("disturbance", ["random", "adversarial"])
+@pytest.mark.parametrize("disturbance", ["random", pytest.param("adversarial", marks=pytest.mark.slow)])
 def test_least_restrictive_keeps_a_wall_seeking_policy_inside(walls_vf, disturbance):
     """Under LR (epsilon = 0.12, sampled-data ``step="env"``) the policy that flies straight at the
     nearest wall stays inside for whole episodes, from the usual starts and from two near the

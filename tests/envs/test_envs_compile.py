@@ -95,7 +95,9 @@ def test_a_second_env_of_one_id_shares_the_compilation_and_traces_nothing(env_id
     assert all(a is b for a, b in zip(compiled_of(first), compiled_of(vec), strict=True))
 
 
-@pytest.mark.parametrize("env_id", [i for i in IDS if i != "hjgym/DubinsClutterPhysics-v0"])
+@pytest.mark.parametrize("env_id", [  # the Dubins car's case in the fast loop, the others slow
+    i if i == "hjgym/DubinsClutter-v0" else pytest.param(i, marks=pytest.mark.slow)
+    for i in IDS if i != "hjgym/DubinsClutterPhysics-v0"])
 def test_shared_step_is_the_closure_it_replaced(env_id):
     core = gym.make(env_id).unwrapped.core
     reference = closure_stepper(core.dynamics, core.dt / core.substeps, core.substeps, core.summary)

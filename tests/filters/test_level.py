@@ -62,7 +62,8 @@ def test_optimistic_value_function_gets_the_turning_radius_as_level(wall):
     assert found.certified_one_step is None  # V = l does not rise under pi* for a car heading along the wall
 
 
-@pytest.mark.parametrize("wind,certified", [(0.5, True), (1.0, False)], ids=["wind-half-of-control", "wind-equal"])
+@pytest.mark.parametrize("wind,certified", [(0.5, True), pytest.param(1.0, False, marks=pytest.mark.slow)],
+                         ids=["wind-half-of-control", "wind-equal"])
 def test_one_step_certificate_needs_v_to_rise(wind, certified):
     grid = Grid((-2.0, -2.0), (2.0, 2.0), (101, 101))
     x, y = np.meshgrid(*grid.coordinate_vectors(), indexing="ij")

@@ -405,6 +405,7 @@ def test_ball_matches_bisection(problem):
     check_ball_result(jit_ball(u0, a, c, Ball(z, r), equality=equality), problem)
 
 
+@pytest.mark.slow
 @settings(max_examples=25, deadline=None)
 @given(ball_problems(dims=(2, 3)))
 def test_ball_eager_and_dispatch(problem):
@@ -416,6 +417,7 @@ def test_ball_eager_and_dispatch(problem):
     check_ball_result(eager, problem)
 
 
+@pytest.mark.slow
 @settings(max_examples=40, deadline=None)
 @given(st.lists(ball_problems(dims=(2,)), min_size=BATCH, max_size=BATCH))
 def test_ball_under_vmap(problems):

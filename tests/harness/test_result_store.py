@@ -29,7 +29,8 @@ WRITER = textwrap.dedent('''
 ''')
 
 
-@pytest.mark.parametrize("suffix", [".jsonl", pytest.param(".parquet", marks=pytest.mark.slow)])  # one in the fast loop
+@pytest.mark.slow  # six writer processes: the fast loop keeps the single-process store tests
+@pytest.mark.parametrize("suffix", [".jsonl", ".parquet"])
 def test_two_writers_into_one_file_keep_every_row(tmp_path, suffix):
     if suffix == ".parquet":
         pytest.importorskip("pyarrow")

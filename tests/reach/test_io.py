@@ -394,6 +394,7 @@ with fill_lock(path):
 """
 
 
+@pytest.mark.slow
 def test_processes_filling_one_cache_file_at_once_compute_it_once(tmp_path):
     """`fill_lock`: three processes that each would compute a missing file, started together,
     compute it once (the others wait and find it); the solve and safe-level caches take it."""

@@ -10,7 +10,10 @@ variable is the time to go tau = T - t, so V_tau = H_LF and the solve runs forwa
     H_LF = H(x, (p^- + p^+) / 2) + sum_i alpha_i(x) (p_i^+ - p_i^-) / 2
 
 (Osher & Fedkiw eq. 5.6 with the sign of a backward equation), and after each full step
-V <- min(V, l) (the paper's HJI-VI) or, in hj_reachability's form, H_LF <- min(H_LF, 0).
+V <- min(V, l) (the paper's HJI-VI) or, in hj_reachability's form, H_LF <- min(H_LF, 0). In a
+reach-avoid problem (Fisac et al. 2015) the step ends with V <- max(min(V, l), -o): reach
+{l <= 0} while staying out of the obstacle {o <= 0}; l and o may depend on time, and are then
+evaluated at the step's end (`hjgym.reach.grid.fields`).
 """
 
 from __future__ import annotations
@@ -171,7 +174,7 @@ def integrator_stages(name: str):
 
 @lru_cache(maxsize=32)
 def build_advance(spec: KernelSpec):
-    """A jitted ``advance(W, l, coeffs, sets, n_full, dt, last_dt) -> W``.
+    """A jitted ``advance(W, fields, coeffs, sets, n_full, dt, last_dt, tau0) -> W``.
 
     It takes ``n_full`` steps of size ``dt`` and then, if ``last_dt > 0``, one of ``last_dt``.
     """
@@ -179,24 +182,27 @@ def build_advance(spec: KernelSpec):
     stages = integrator_stages(spec.integrator)
     n_last = spec.shape[-1]
 
-    def stage(w_in, w_base, target, coeffs, sets, dt, a, b, final):
+    def stage(w_in, w_base, fields, tau_end, coeffs, sets, dt, a, b, final):
         v = lax.slice_in_dim(w_in, 0, n_last, axis=w_in.ndim - 1)
         f = _rhs(_pad(v, spec, g), coeffs, sets, spec, g)
         out = b * (w_in + dt * f)
         if a:
             out = out + a * w_base
         if final and spec.semantics == "vi":
-            out = jnp.minimum(out, target)
+            target, obstacle = fields
+            out = jnp.minimum(out, target.at(tau_end))  # reach l, or (safety) avoid {l <= 0}
+            if obstacle is not None:  # reach-avoid: stay out of {o <= 0} on the way
+                out = jnp.maximum(out, -obstacle.at(tau_end))
         return out
 
-    def rk_step(w, target, coeffs, sets, dt):
+    def rk_step(w, fields, tau_end, coeffs, sets, dt):
         w_stage = w
         for k, (a, b) in enumerate(stages):
             final = k == len(stages) - 1
 
             def run(ops, a=a, b=b, final=final):
                 w_in, w_base, dt_ = ops
-                return stage(w_in, w_base, target, coeffs, sets, dt_, a, b, final)
+                return stage(w_in, w_base, fields, tau_end, coeffs, sets, dt_, a, b, final)
 
             # A conditional around each stage is a fusion barrier: it keeps XLA from merging the
             # Runge-Kutta combination into the ghost-cell padding (3-5x slower when merged).
@@ -204,12 +210,16 @@ def build_advance(spec: KernelSpec):
         return w_stage
 
     @jax.jit
-    def advance(w, target, coeffs, sets, n_full, dt, last_dt):
+    def advance(w, fields, coeffs, sets, n_full, dt, last_dt, tau0):
+        """``fields``: the target and obstacle (`hjgym.reach.grid.fields`; the obstacle None
+        outside reach-avoid), evaluated at each step's end; ``tau0``: the time to go at ``w``."""
         # One Runge-Kutta step in the program, not two: the loop's last pass takes the step of
         # last_dt (a step of 0 when last_dt is 0, which each stage's conditional skips): the
         # step is compiled once, which halves the solver's compile time (bench/RESULTS.md).
         def body(i, w):
-            return rk_step(w, target, coeffs, sets, jnp.where(i < n_full, dt, last_dt))
+            step = jnp.where(i < n_full, dt, last_dt)
+            tau_end = tau0 + jnp.minimum(i, n_full).astype(dt.dtype) * dt + step
+            return rk_step(w, fields, tau_end, coeffs, sets, step)
 
         return lax.fori_loop(0, n_full + 1, body, w)
 

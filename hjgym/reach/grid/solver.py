@@ -6,6 +6,17 @@
 
 backwards from t = T, for safety (the control maximises) or liveness (it minimises), and returns
 a `GridValueFunction`: the value at the requested times, or the converged value function.
+
+``mode="reach_avoid"`` with an ``obstacle`` o(x) solves the reach-avoid HJI-VI of Fisac et al.
+2015 ("Reach-avoid problems with time-varying dynamics, targets and constraints"):
+
+    max{ min{ D_t V + H(x, grad V), l(x, t) - V }, -o(x, t) - V } = 0,   V(x, T) = max{l, -o}
+
+(the control minimises, as in liveness): V(x, t) <= 0 where some control reaches the target
+{l <= 0} by T, for every disturbance, without entering the obstacle {o <= 0} on the way. o has
+the sign of a safety problem's l (positive outside the obstacles), so an arena's obstacle
+function serves as it is. The target and the obstacle may depend on time (a callable of (x, t),
+or arrays sampled at the output times; `hjgym.reach.grid.fields`); V is then time-varying.
 """
 
 from __future__ import annotations
@@ -25,6 +36,7 @@ from hjgym import _files as io
 from hjgym.dynamics.base import ControlAffineDynamics, mode_sign
 from hjgym.reach.grid import schemes
 from hjgym.reach.grid.coefficients import sample_dynamics
+from hjgym.reach.grid.fields import as_field
 from hjgym.reach.grid.grid import Grid
 from hjgym.reach.grid.kernel import (
     KernelSpec,
@@ -175,6 +187,7 @@ def solve(
     horizon: float,
     mode: str = "safety",
     *,
+    obstacle: Callable | np.ndarray | None = None,
     times: int | Sequence[float] | None = None,
     convergence: Convergence | float | None = None,
     settings: SolverSettings | None = None,
@@ -187,9 +200,14 @@ def solve(
     Args:
         dynamics: a `ControlAffineDynamics`.
         grid: the `Grid` (its periodic dims get periodic boundary conditions).
-        target: l(x), a callable of one state or an array on the grid.
+        target: l(x), a callable of one state or an array on the grid; or, time-varying, l(x, t):
+            a callable of (state, time) or an array (len(times), *grid.shape) sampled at the
+            output times (linear in t between them).
         horizon: T, the longest time to go (seconds).
-        mode: ``"safety"`` or ``"liveness"`` (the sign conventions of `hjgym.dynamics.base`).
+        mode: ``"safety"``, ``"liveness"`` or ``"reach_avoid"`` (the sign conventions of
+            `hjgym.dynamics.base`; reach-avoid needs ``obstacle``).
+        obstacle: o(x) or o(x, t) of a reach-avoid problem, in the same forms as ``target``:
+            the obstacle is {o <= 0}.
         times: ``None`` for V(., 0) only; an int K for K evenly spaced times in [0, T]; or the
             times t in [0, T] to keep (a time-varying value function).
         convergence: a `Convergence` (or its tolerance) to stop early once V stops changing
@@ -200,6 +218,9 @@ def solve(
     from hjgym.reach.grid.value_function import GridValueFunction
 
     sign = mode_sign(mode)
+    if (obstacle is None) == (mode == "reach_avoid"):
+        raise ValueError("mode 'reach_avoid' needs an obstacle (obstacle=o, the obstacle {o <= 0})" if obstacle is None
+                         else f"obstacle applies to mode 'reach_avoid'; got mode {mode!r}")
     if settings is None:
         settings = SolverSettings.with_accuracy(accuracy) if accuracy else SolverSettings()
     elif accuracy is not None:
@@ -216,7 +237,22 @@ def solve(
             raise ValueError(f"grid dimension {i} has {n} nodes; scheme {settings.scheme} needs >= {2 * g + 1}")
 
     started = _time.perf_counter()
-    l_grid = evaluate_target(target, grid)
+    out_taus = _output_taus(float(horizon), times)
+    out_times = None if times is None else float(horizon) - out_taus[::-1]
+    fields = (as_field(target, grid, float(horizon), out_times, "target", evaluate_target),
+              None if obstacle is None else as_field(obstacle, grid, float(horizon), out_times, "obstacle",
+                                                     evaluate_target))
+    time_varying = any(f is not None and f.time_varying for f in fields)
+    if time_varying and convergence is not None:
+        raise ValueError("a time-varying target or obstacle gives a time-varying value function: pass times, "
+                         "not convergence")
+    if (time_varying or obstacle is not None) and settings.semantics != "vi":
+        raise ValueError("a time-varying target or an obstacle needs semantics 'vi' (the HJI-VI); "
+                         f"got {settings.semantics!r}")
+    w = fields[0].at(jnp.float32(0.0))
+    if fields[1] is not None:
+        w = jnp.maximum(w, -fields[1].at(jnp.float32(0.0)))
+    l_grid = np.asarray(w[..., :grid.shape[-1]])  # V(., T)
     coeffs = sample_dynamics(dynamics, grid)
     if settings.dissipation == "global":
         coeffs = replace(coeffs, dissipation=tuple(
@@ -250,14 +286,11 @@ def solve(
     advance = build_advance(spec)
     sets = (dynamics.control_set, dynamics.disturbance_set)
     arrays = work_coeffs.arrays()
-    target_w = to_work_layout(jnp.asarray(l_grid), grid.shape)
-    w = target_w
     n_last = grid.shape[-1]
 
     def grid_view(w_):
         return np.asarray(w_[..., :n_last])
 
-    out_taus = _output_taus(float(horizon), times)
     boundaries = set(out_taus.tolist())
     if convergence is not None:
         k = int(math.floor(horizon / convergence.window + 1e-9))
@@ -290,7 +323,8 @@ def solve(
             while True:
                 k = min(chunk, n_full - done)
                 final = done + k == n_full
-                w = advance(w, target_w, arrays, sets, k, dt32, jnp.float32(last if final else 0.0))
+                w = advance(w, fields, arrays, sets, k, dt32, jnp.float32(last if final else 0.0),
+                            jnp.float32(tau + done * dt_max))
                 done += k
                 if bar is not None and not final:
                     bar.update(tau + done * dt_max - bar.n)
@@ -343,6 +377,8 @@ def solve(
         horizon_eff = float(horizon)
     meta = {
         "mode": mode,
+        "obstacle": obstacle is not None,
+        "time_varying_boundary": time_varying,
         "dynamics_fingerprint": io.dynamics_fingerprint(dynamics),
         "horizon": horizon_eff,
         "settings": settings.describe(),

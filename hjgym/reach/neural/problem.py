@@ -22,6 +22,9 @@ from hjgym import _files as io
 from hjgym.dynamics.base import MODES, ControlAffineDynamics
 from hjgym.sets import TargetFunction
 
+#: what the neural solver learns: its loss has no obstacle term
+NEURAL_MODES = ("safety", "liveness")
+
 __all__ = ["NeuralProblem"]
 
 
@@ -74,8 +77,9 @@ class NeuralProblem:
             raise ValueError(f"{self.name}: domain lo/hi need {n} entries; got {len(lo)}, {len(hi)}")
         if not all(a < b for a, b in zip(lo, hi, strict=True)):
             raise ValueError(f"{self.name}: domain needs lo < hi; got lo={lo}, hi={hi}")
-        if self.mode not in MODES:
-            raise ValueError(f"unknown mode {self.mode!r}; expected one of {MODES}")
+        if self.mode not in NEURAL_MODES:
+            raise ValueError(f"unknown mode {self.mode!r} for a neural problem; expected one of {NEURAL_MODES} "
+                             f"(reach-avoid, of the modes {MODES}, has the grid solver only)")
         if not (math.isfinite(self.horizon) and self.horizon > 0):
             raise ValueError(f"horizon must be a positive number of seconds; got {self.horizon}")
         if any(not 0 <= d < n for d in self.angle_dims):
