@@ -16,7 +16,8 @@ goal disk's edge. V(x, t) is solved over T = 16 s with K + 1 snapshots.
    environment's episode ends there); a collision is o <= 0 at any substep end before the goal,
    success the goal reached by T without one. The nominals: random
    (uniform turn rates), greedy (turn at the goal, obstacles ignored), and disk-seeking (turn at
-   the nearest disk). The filters are sampled-data at the 0.05 s hold with epsilon = -0.05.
+   the nearest disk). The filters are sampled-data at the 0.05 s hold with epsilon = -0.05
+   (``--epsilon``).
 
     python bench/reach_avoid.py                       # 41 x 81 x 31 grid, 1000 episodes per cell
     python bench/reach_avoid.py --grid 61x121x41 --episodes 1000 --frames 32
@@ -118,6 +119,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=32, help="K: snapshots every T / K seconds")
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--skip-per-frame", action="store_true", help="leave out the per-frame static solves")
+    ap.add_argument("--epsilon", type=float, default=-0.05, help="the margin of LR, SLR and SB (< 0)")
+    ap.add_argument("--nominals", default="random,greedy,disk-seeking")
     args = ap.parse_args(argv)
     shape = tuple(int(g) for g in args.grid.split("x"))
     grid = Grid((0.0, 0.0, -math.pi), (*ROOM, math.pi), shape, periodic_dims=(2,))
@@ -153,17 +156,19 @@ def main(argv=None) -> int:
     print(f"starts: {len(x0)} of the {inside.sum()} sampled states with V(x, 0) < -0.1, o > 0.1, l > 0.2 "
           f"({inside.mean():.1%} of the room)", flush=True)
     steps = int(round(HORIZON / HOLD))
+    eps = args.epsilon
     filters = {
         "none": None,
         "pi*": make_filter("reach", dyn, vf, mode="reach_avoid", step=HOLD),
-        "LR eps=-0.05": make_filter("lr", dyn, vf, mode="reach_avoid", epsilon=-0.05, step=HOLD),
-        "SLR eps=-0.05": make_filter("slr", dyn, vf, mode="reach_avoid", epsilon=-0.05, step=HOLD),
-        "SB gamma=1 eps=-0.05": make_filter("sb", dyn, vf, mode="reach_avoid", gamma=1.0, epsilon=-0.05,
-                                            step=HOLD),
+        f"LR eps={eps:g}": make_filter("lr", dyn, vf, mode="reach_avoid", epsilon=eps, step=HOLD),
+        f"SLR eps={eps:g}": make_filter("slr", dyn, vf, mode="reach_avoid", epsilon=eps, step=HOLD),
+        f"SB gamma=1 eps={eps:g}": make_filter("sb", dyn, vf, mode="reach_avoid", gamma=1.0, epsilon=eps, step=HOLD),
     }
     print("\n| nominal | filter | collided | success | min o (m) | s |\n|---|---|---|---|---|---|")
     keys = jax.random.split(jax.random.PRNGKey(1), len(x0))
-    for nom_name, nominal in _nominals(0.75).items():
+    nominals = _nominals(0.75)
+    for nom_name in args.nominals.split(","):
+        nominal = nominals[nom_name]
         for name, flt in filters.items():
             started = time.perf_counter()
             min_o, _, clean = (np.asarray(a) for a in _episodes(dyn, flt, nominal, jnp.asarray(x0), keys, steps))

@@ -80,6 +80,9 @@ def make_filter(name: str, dynamics, value_function=None, *, mode: str = "safety
     Parameters a filter does not take raise a ValueError (so a typo is not silently ignored);
     ``None`` values are dropped, so callers may pass every knob and let each filter pick its own.
     ``step`` (seconds) makes a value filter sampled-data: see `hjgym.filters.filters._ValueFilter`.
+    ``mode`` is the value function's: ``"safety"``, ``"liveness"``, or ``"reach_avoid"`` (a value
+    function of `hjgym.reach.solve(..., mode="reach_avoid", obstacle=o)`: the liveness filters, which
+    then also keep out of the obstacle, given a margin ``epsilon < 0``).
     """
     key = filter_key(name)
     if key is None:

@@ -63,6 +63,7 @@ def _rollout(dyn, flt, nominal, x0, steps):
     return jax.vmap(one)(x0)
 
 
+@pytest.mark.slow  # 1,000 closed-loop runs; the fast loop keeps the margin check below
 @pytest.mark.parametrize("nominal", list(NOMINALS))
 def test_reach_avoid_filters_reach_the_goal_and_miss_the_moving_obstacle(problem, nominal):
     dyn, vf = problem

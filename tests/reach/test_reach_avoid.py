@@ -104,7 +104,8 @@ def test_reach_avoid_around_a_disk_keeps_out_its_shadow():
     assert v[0] > 0 and v[1] < 0 and v[2] > 0.4 and v[3] == pytest.approx(-r, abs=0.02)
 
 
-@pytest.mark.parametrize("kind", ["function of (x, t)", "samples at the output times"])
+@pytest.mark.parametrize("kind", ["function of (x, t)", pytest.param("samples at the output times",
+                                                                     marks=pytest.mark.slow)])
 def test_a_standing_obstacle_gives_the_static_solve(kind):
     """An obstacle (and a target) given as time-varying but not moving is the static problem: the
     same value function, to float32 rounding."""
