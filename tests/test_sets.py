@@ -194,26 +194,23 @@ def test_union_intersection_complement():
     np.testing.assert_allclose(np.asarray(jax.jit(jax.vmap(obstacles))(x)), [-1.0, -1.0, 0.5, 1.0], atol=1e-6)
 
 
-@pytest.mark.parametrize(
-    "make",
-    [
-        lambda: Box([1.0, 0.0], [0.0, 1.0]),  # lo > hi
-        lambda: Box([0.0, 0.0], [1.0, 1.0, 1.0]),  # shapes differ
-        lambda: Box([0.0], [np.inf]),  # not finite
-        lambda: Box([np.nan], [1.0]),
-        lambda: Ball([0.0, 0.0], -1.0),  # negative radius
-        lambda: Ball([0.0, 0.0], np.nan),
-        lambda: Sphere((0.0, 0.0), 1.0, dims=(0,)),  # dims vs centre
-        lambda: Sphere((0.0, 0.0), 1.0, dims=(0, 1, 2)),
-        lambda: Rectangle((0.0, 0.0), (1.0,), dims=(0, 1)),  # mismatched dims
-        lambda: Rectangle((0.0, 0.0), (1.0, 1.0), dims=(0,)),
-        lambda: Rectangle((0.0, 2.0), (1.0, 1.0), dims=(0, 1)),  # lo > hi
-        lambda: Union(),
-        lambda: Intersection(),
-    ],
-)
-def test_bad_inputs_raise_value_error(make):
-    with pytest.raises(ValueError):
+@pytest.mark.parametrize(("make", "match"), [
+    pytest.param(lambda: Box([1.0, 0.0], [0.0, 1.0]), "lo", id="box-lo-above-hi"),
+    pytest.param(lambda: Box([0.0, 0.0], [1.0, 1.0, 1.0]), "shape", id="box-shapes-differ"),
+    pytest.param(lambda: Box([0.0], [np.inf]), "finite", id="box-infinite"),
+    pytest.param(lambda: Box([np.nan], [1.0]), "finite", id="box-nan"),
+    pytest.param(lambda: Ball([0.0, 0.0], -1.0), "radius", id="ball-negative-radius"),
+    pytest.param(lambda: Ball([0.0, 0.0], np.nan), "radius", id="ball-nan-radius"),
+    pytest.param(lambda: Sphere((0.0, 0.0), 1.0, dims=(0,)), "dims", id="sphere-dims-short"),
+    pytest.param(lambda: Sphere((0.0, 0.0), 1.0, dims=(0, 1, 2)), "dims", id="sphere-dims-long"),
+    pytest.param(lambda: Rectangle((0.0, 0.0), (1.0,), dims=(0, 1)), "differ", id="rectangle-corners-differ"),
+    pytest.param(lambda: Rectangle((0.0, 0.0), (1.0, 1.0), dims=(0,)), "dims", id="rectangle-dims-short"),
+    pytest.param(lambda: Rectangle((0.0, 2.0), (1.0, 1.0), dims=(0, 1)), "lo", id="rectangle-lo-above-hi"),
+    pytest.param(lambda: Union(), "at least one target", id="empty-union"),
+    pytest.param(lambda: Intersection(), "at least one target", id="empty-intersection"),
+])
+def test_bad_inputs_raise_value_error(make, match):
+    with pytest.raises(ValueError, match=match):
         make()
 
 
