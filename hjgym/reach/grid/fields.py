@@ -20,7 +20,20 @@ import numpy as np
 from hjgym.reach.grid.grid import Grid
 from hjgym.reach.grid.kernel import to_work_layout
 
-__all__ = ["ConstantField", "Field", "FunctionField", "SampledField", "as_field", "takes_time"]
+__all__ = ["ConstantField", "Field", "FunctionField", "SampledField", "as_field", "node_states", "on_nodes",
+           "takes_time"]
+
+
+def node_states(grid: Grid) -> jnp.ndarray:
+    """The grid's nodes as states, shape (*grid.shape, ndim), float32 (`Grid.states` on device)."""
+    return jnp.asarray(grid.states(np.float32))
+
+
+def on_nodes(fn: Callable, states: jnp.ndarray) -> jnp.ndarray:
+    """``fn`` of one state mapped over every node of ``states`` (as `node_states` gives them)."""
+    for _ in range(states.ndim - 1):
+        fn = jax.vmap(fn)
+    return fn(states)
 
 
 class Field(eqx.Module):
@@ -62,17 +75,13 @@ class FunctionField(Field):
     """``fn(x, t)`` evaluated on every node at t = horizon - tau."""
 
     fn: Callable = eqx.field(static=True)
-    axes: tuple  # the grid's coordinate vectors
+    states: jnp.ndarray  # the grid's nodes, built once (`node_states`)
     horizon: jnp.ndarray
     shape: tuple = eqx.field(static=True)
 
     def at(self, tau):
-        states = jnp.stack(jnp.meshgrid(*self.axes, indexing="ij"), axis=-1)
         t = self.horizon - tau
-        f = lambda x: self.fn(x, t)  # noqa: E731
-        for _ in self.shape:
-            f = jax.vmap(f)
-        values = f(states)
+        values = on_nodes(lambda x: self.fn(x, t), self.states)
         if values.shape != self.shape:
             raise ValueError(f"a function of (x, t) must return a scalar per state; got shape "
                              f"{values.shape[len(self.shape):]}")
@@ -108,8 +117,7 @@ def as_field(spec, grid: Grid, horizon: float, times: np.ndarray | None, name: s
     if callable(spec):
         if not takes_time(spec):
             return ConstantField(to_work_layout(jnp.asarray(static_values(spec, grid)), grid.shape))
-        field = FunctionField(spec, tuple(jnp.asarray(c, jnp.float32) for c in grid.coordinate_vectors()),
-                              jnp.float32(horizon), tuple(grid.shape))
+        field = FunctionField(spec, node_states(grid), jnp.float32(horizon), tuple(grid.shape))
         for tau in (0.0, horizon):  # the ends of the solve: finite, one scalar per state
             values = np.asarray(_field_at(field, jnp.float32(tau)))
             if not np.all(np.isfinite(values)):

@@ -25,7 +25,6 @@ import math
 import time as _time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
-from functools import partial
 
 import equinox as eqx
 import jax
@@ -36,7 +35,7 @@ from hjgym import _files as io
 from hjgym.dynamics.base import ControlAffineDynamics, mode_sign
 from hjgym.reach.grid import schemes
 from hjgym.reach.grid.coefficients import sample_dynamics
-from hjgym.reach.grid.fields import as_field
+from hjgym.reach.grid.fields import as_field, node_states, on_nodes
 from hjgym.reach.grid.grid import Grid
 from hjgym.reach.grid.kernel import (
     KernelSpec,
@@ -138,14 +137,9 @@ class _StaticCallable(eqx.Module):
         return self.fn(x)
 
 
-@partial(jax.jit, static_argnums=1)
-def _target_on_grid(target, grid: Grid):
-    axes = [jnp.asarray(c, jnp.float32) for c in grid.coordinate_vectors()]
-    states = jnp.stack(jnp.meshgrid(*axes, indexing="ij"), axis=-1)
-    fn = target
-    for _ in range(grid.ndim):
-        fn = jax.vmap(fn)
-    return fn(states)
+@jax.jit
+def _target_on_grid(target, states):
+    return on_nodes(target, states)
 
 
 def evaluate_target(target, grid: Grid) -> np.ndarray:
@@ -153,7 +147,7 @@ def evaluate_target(target, grid: Grid) -> np.ndarray:
     if callable(target):
         if not isinstance(target, eqx.Module):
             target = _StaticCallable(target)
-        values = np.asarray(_target_on_grid(target, grid), dtype=np.float32)
+        values = np.asarray(_target_on_grid(target, node_states(grid)), dtype=np.float32)
         if values.shape != grid.shape:
             raise ValueError(f"target must return a scalar per state; got shape {values.shape[grid.ndim:]}")
     else:
