@@ -7,6 +7,8 @@ Two kinds of objects live here, all immutable JAX pytrees (equinox modules):
   ``max_{u in S} c . u`` and its maximiser.
 * Target functions (`Sphere`, `Rectangle`, `Union`, ...) map one state x to a scalar l(x) whose
   sub-zero level set is the target set L = {x : l(x) <= 0} of the paper (section III).
+  Time-varying ones (`MovingSpheres`, `TimeUnion`) map (x, t) to l(x, t): the moving targets and
+  obstacles of a reach-avoid solve (`hjgym.reach.solve(..., obstacle=o)`).
 """
 
 from __future__ import annotations
@@ -24,10 +26,13 @@ __all__ = [
     "Complement",
     "InputSet",
     "Intersection",
+    "MovingSpheres",
     "Offset",
     "Rectangle",
     "Sphere",
     "TargetFunction",
+    "TimeUnion",
+    "TimeVaryingTarget",
     "Union",
 ]
 
@@ -298,3 +303,61 @@ class Complement(TargetFunction):
 
     def __call__(self, x):
         return -self.part(x)
+
+
+class TimeVaryingTarget(eqx.Module):
+    """A function l(x, t) of one state and the time; the target (or obstacle) at time t is
+    ``{x : l(x, t) <= 0}``. The solver tells it from a `TargetFunction` by its two arguments."""
+
+    def __call__(self, x, t) -> jnp.ndarray:
+        raise NotImplementedError
+
+
+def _matrix(x) -> jnp.ndarray:
+    return jnp.atleast_2d(jnp.asarray(x, jnp.float32))
+
+
+class MovingSpheres(TimeVaryingTarget):
+    """Signed distance to the nearest of k spheres (disks in 2D) in the components ``dims`` whose
+    centres move at constant velocities: c_i(t) = ``centers[i]`` + ``velocities[i]`` t,
+    l(x, t) = min_i ||x[dims] - c_i(t)|| - ``radii[i]``."""
+
+    centers: jnp.ndarray = eqx.field(converter=_matrix)  # (k, len(dims))
+    velocities: jnp.ndarray = eqx.field(converter=_matrix)
+    radii: jnp.ndarray = eqx.field(converter=_vector)  # (k,)
+    dims: tuple[int, ...] = eqx.field(static=True, converter=_dims)
+
+    def __check_init__(self):
+        k, d = self.centers.shape
+        if self.velocities.shape != (k, d) or self.radii.shape != (k,) or len(self.dims) != d:
+            raise ValueError(f"MovingSpheres: centres {self.centers.shape}, velocities {self.velocities.shape}, "
+                             f"radii {self.radii.shape} and dims {self.dims} must describe k spheres in "
+                             f"{len(self.dims)} dimensions: (k, {len(self.dims)}), (k, {len(self.dims)}), (k,)")
+        if not np.all(np.asarray(self.radii) >= 0):
+            raise ValueError(f"MovingSpheres: radii must be >= 0; got {np.asarray(self.radii).tolist()}")
+
+    def centers_at(self, t) -> jnp.ndarray:
+        """The centres (k, len(dims)) at time t."""
+        return self.centers + self.velocities * jnp.asarray(t, jnp.float32)
+
+    def __call__(self, x, t):
+        p = jnp.asarray(x)[..., list(self.dims)]
+        return jnp.min(_norm(p[..., None, :] - self.centers_at(t)) - self.radii, axis=-1)
+
+
+class TimeUnion(TimeVaryingTarget):
+    """The union of targets of (x, t) and of x alone: ``l(x, t) = min_i l_i``."""
+
+    parts: tuple[TargetFunction | TimeVaryingTarget, ...]
+
+    def __init__(self, *parts: TargetFunction | TimeVaryingTarget):
+        if not parts:
+            raise ValueError("TimeUnion needs at least one target")
+        bad = [p for p in parts if not isinstance(p, TargetFunction | TimeVaryingTarget)]
+        if bad:
+            raise ValueError(f"TimeUnion takes TargetFunction and TimeVaryingTarget parts; got {bad}")
+        self.parts = tuple(parts)
+
+    def __call__(self, x, t):
+        values = [p(x, t) if isinstance(p, TimeVaryingTarget) else p(x) for p in self.parts]
+        return jnp.min(jnp.stack(values, axis=-1), axis=-1)

@@ -29,6 +29,7 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 #: grid shapes of the small value functions (coarse, but with the paper problems' obstacles)
 SMALL_DUBINS_GRID = (21, 51, 31)
+SMALL_MOVING_GRID = (21, 41, 17)
 SMALL_BLIMP_GRID = (21, 21, 11, 9)
 
 
@@ -143,6 +144,13 @@ def dubins_physics_vf_medium(envs_cache):
     """The physics twin's value function (``"dubins_physics"``: the model's velocity error as a
     disturbance) on the 41 x 101 x 61 grid, clamped."""
     return hjgym.value_function("dubins_physics", grid_shape=(41, 101, 61), progress=False, directory=envs_cache,
+                                out_of_domain="clamp")
+
+
+@pytest.fixture(scope="session")
+def dubins_moving_vf(envs_cache):
+    """The reach-avoid V(x, t) of hjgym/DubinsMovingObstacles-v0 on a 21 x 41 x 17 grid, clamped."""
+    return hjgym.value_function("dubins_moving", grid_shape=SMALL_MOVING_GRID, progress=False, directory=envs_cache,
                                 out_of_domain="clamp")
 
 

@@ -11,6 +11,8 @@ liveness deadline, on purpose: the nominal controller ignores them, so the filte
 * ``blimp_goal`` -- the distance from (x, y, z) to the blimp's goal (7, 7, 3) (section V).
 * ``dubins_goal`` -- the distance from (x, y) to the Turtlebot's goal (1, 5) (section VI), with a
   terminal weight and a small turn-rate penalty for a smooth plan.
+* ``dubins_moving_goal`` -- the same to the goal (1, 3.4) of ``hjgym/DubinsMovingObstacles-v0``
+  (the moving disks ignored, as every nominal here ignores the obstacles).
 * ``goal_distance`` -- the same for any goal and state components (``goal=``, ``dims=``).
 
 ``make_cost(name, **params)`` builds one and rejects unknown names and parameters.
@@ -104,11 +106,19 @@ def _dubins_goal(**params) -> GoalDistance:
     return GoalDistance(**{**defaults, **params})
 
 
+def _dubins_moving_goal(**params) -> GoalDistance:
+    from hjgym.problems import MOVING_DISKS_LAYOUT
+
+    defaults = {"goal": MOVING_DISKS_LAYOUT.goal, "dims": (0, 1), "terminal_weight": 5.0, "control_weight": 0.01}
+    return GoalDistance(**{**defaults, **params})
+
+
 #: preset name -> builder(**params)
 COSTS = {
     "rocket_landing": RocketLandingCost,
     "blimp_goal": _blimp_goal,
     "dubins_goal": _dubins_goal,
+    "dubins_moving_goal": _dubins_moving_goal,
     "goal_distance": GoalDistance,
 }
 

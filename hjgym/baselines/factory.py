@@ -38,12 +38,15 @@ MPPI_PRESETS: dict[str, dict] = {
                                "integrator": "euler", "noise": 0.3, "temperature": 100.0},
 }
 MPPI_PRESETS["hjgym/DubinsClutterPhysics-v0"] = MPPI_PRESETS["hjgym/DubinsClutter-v0"]
+MPPI_PRESETS["hjgym/DubinsMovingObstacles-v0"] = {**MPPI_PRESETS["hjgym/DubinsClutter-v0"],
+                                                  "cost": "dubins_moving_goal"}
 MPPI_PRESETS["hjgym/BlimpWalls-v0"] = MPPI_PRESETS["hjgym/Blimp-v0"]  # the same blimp, arena walls as obstacles
 
 #: env id -> the shooting MPC's settings there (``make_controller("shooting", env)``)
 SHOOTING_PRESETS: dict[str, dict] = {
     "hjgym/DubinsClutter-v0": {"cost": "dubins_goal", "horizon": 30, "dt": 0.1, "iterations": 10},
     "hjgym/DubinsClutterPhysics-v0": {"cost": "dubins_goal", "horizon": 30, "dt": 0.1, "iterations": 10},
+    "hjgym/DubinsMovingObstacles-v0": {"cost": "dubins_moving_goal", "horizon": 30, "dt": 0.1, "iterations": 10},
 }
 
 #: env id -> the paper's nominal controller there (``default_nominal(env)``): the shooting MPC for
@@ -51,6 +54,7 @@ SHOOTING_PRESETS: dict[str, dict] = {
 NOMINALS: dict[str, str] = {
     "hjgym/DubinsClutter-v0": "shooting",
     "hjgym/DubinsClutterPhysics-v0": "shooting",
+    "hjgym/DubinsMovingObstacles-v0": "shooting",
     "hjgym/Blimp-v0": "mppi",
     "hjgym/BlimpWalls-v0": "mppi",
     "hjgym/RocketLanding-v0": "mppi",

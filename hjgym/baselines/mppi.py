@@ -30,6 +30,7 @@ from hjgym.baselines.rollout import (
     control_centre,
     control_half_range,
     make_integrator,
+    planning_state,
     rollout_cost,
     rollout_costs,
     shift_plan,
@@ -205,9 +206,7 @@ class MPPI:
         return jnp.broadcast_to(jnp.asarray(self._centre), shape)
 
     def __call__(self, obs) -> np.ndarray:
-        x = jnp.asarray(obs, jnp.float32)
-        if x.ndim not in (1, 2):
-            raise ValueError(f"observation of shape {x.shape}: expected (n,) or (N, n)")
+        x = planning_state(obs, self.dynamics.state_dim, batch=True)
         batch = x.shape[:-1]
         if self.plan is None or self.plan.shape[:-2] != batch:
             self.plan, self._calls = self._initial_plan(batch), 0

@@ -14,9 +14,21 @@ from jax import lax
 
 from hjgym.dynamics.base import rk4_step
 
-__all__ = ["INTEGRATORS", "control_centre", "control_half_range", "make_integrator", "rollout_cost", "rollout_costs",
-           "rollout_states",
-           "shift_plan"]
+__all__ = ["INTEGRATORS", "control_centre", "control_half_range", "make_integrator", "planning_state", "rollout_cost",
+           "rollout_costs", "rollout_states", "shift_plan"]
+
+
+def planning_state(obs, state_dim: int, *, batch: bool) -> jnp.ndarray:
+    """The state an MPC plans from: the first ``state_dim`` components of the observation (one
+    (n',), or with ``batch`` also (N, n')). hjgym's observations start with the state; what
+    follows it (``hjgym/DubinsMovingObstacles-v0``'s time and disk centres) the model does not use."""
+    x = jnp.asarray(obs, jnp.float32)
+    ranks = (1, 2) if batch else (1,)
+    if x.ndim not in ranks or x.shape[-1] < state_dim:
+        expected = "(n,) or (N, n)" if batch else "one state (n,)"
+        raise ValueError(f"observation of shape {x.shape}: expected {expected} starting with the model's "
+                         f"{state_dim} state components")
+    return x[..., :state_dim]
 
 
 def euler(dynamics, x, u, h):

@@ -22,7 +22,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hjgym.baselines.rollout import control_centre, control_half_range, make_integrator, rollout_cost, shift_plan
+from hjgym.baselines.rollout import (
+    control_centre,
+    control_half_range,
+    make_integrator,
+    planning_state,
+    rollout_cost,
+    shift_plan,
+)
 
 __all__ = ["ShootingConfig", "ShootingMPC", "shooting_update"]
 
@@ -133,9 +140,7 @@ class ShootingMPC:
         self.plan, self.plan_cost, self._elapsed = None, None, 0.0
 
     def __call__(self, obs) -> np.ndarray:
-        x = jnp.asarray(obs, jnp.float32)
-        if x.ndim != 1:
-            raise ValueError(f"observation of shape {x.shape}: expected one state (n,)")
+        x = planning_state(obs, self.dynamics.state_dim, batch=False)
         if self.plan is None:
             self.plan = jnp.broadcast_to(jnp.asarray(self._centre), (self.config.horizon, self._centre.shape[0]))
         else:

@@ -65,8 +65,16 @@ def run(args) -> int:
         print(f"converged at t = T - {conv:.2f} s (max |dV| {stats.get('last_change'):.2e} per window)")
     elif problem.convergence is not None:
         print(f"not converged by {problem.horizon} s (last max |dV| {stats.get('last_change')})")
-    print(f"BRT volume fraction {{V <= 0}}: {vf.brt_fraction():.4f}")
-    if args.step > 0:
+    what = {"safety": "the unsafe BRT", "liveness": "the target reachable",
+            "reach_avoid": "the target reachable unharmed"}[problem.mode]
+    print(f"volume fraction of {{V <= 0}} ({what}{', at t = 0' if not vf.is_time_invariant else ''}): "
+          f"{vf.brt_fraction():.4f}")
+    from hjgym.filters.level import supports_level
+
+    if args.step > 0 and not supports_level(vf, problem.mode):
+        print(f"no safe level for a {problem.mode} problem with a time-varying value function (hjgym.filters.level "
+              "checks time-invariant safety ones): give the filters a margin epsilon")
+    elif args.step > 0:
         from hjgym.filters.level import cached_safe_level
 
         started = time.perf_counter()

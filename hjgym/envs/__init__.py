@@ -12,6 +12,7 @@ import importlib
 
 __all__ = ["ENVIRONMENTS", "ENV_ALIASES", "BlimpEnv", "BlimpVectorEnv", "BlimpWallsEnv", "BlimpWallsVectorEnv",
            "DubinsClutterEnv", "DubinsClutterPhysicsEnv", "DubinsClutterPhysicsVectorEnv", "DubinsClutterVectorEnv",
+           "DubinsMovingObstaclesEnv", "DubinsMovingObstaclesVectorEnv",
            "RocketLandingEnv", "RocketLandingVectorEnv", "register_envs", "resolve_env_id"]
 
 #: id -> (module, single-environment class, vector-environment class)
@@ -19,6 +20,8 @@ ENVIRONMENTS = {
     "hjgym/DubinsClutter-v0": ("hjgym.envs.dubins", "DubinsClutterEnv", "DubinsClutterVectorEnv"),
     "hjgym/DubinsClutterPhysics-v0": ("hjgym.envs.dubins_physics", "DubinsClutterPhysicsEnv",
                                       "DubinsClutterPhysicsVectorEnv"),
+    "hjgym/DubinsMovingObstacles-v0": ("hjgym.envs.dubins_moving", "DubinsMovingObstaclesEnv",
+                                       "DubinsMovingObstaclesVectorEnv"),
     "hjgym/Blimp-v0": ("hjgym.envs.blimp", "BlimpEnv", "BlimpVectorEnv"),
     "hjgym/BlimpWalls-v0": ("hjgym.envs.blimp", "BlimpWallsEnv", "BlimpWallsVectorEnv"),
     "hjgym/RocketLanding-v0": ("hjgym.envs.rocket", "RocketLandingEnv", "RocketLandingVectorEnv"),
@@ -28,6 +31,7 @@ ENVIRONMENTS = {
 ENV_ALIASES = {
     "dubins": "hjgym/DubinsClutter-v0",
     "dubins_physics": "hjgym/DubinsClutterPhysics-v0",
+    "dubins_moving": "hjgym/DubinsMovingObstacles-v0",
     "blimp": "hjgym/Blimp-v0",
     "blimp_walls": "hjgym/BlimpWalls-v0",
     "rocket": "hjgym/RocketLanding-v0",

@@ -77,8 +77,10 @@ class DubinsWorld:
 
 class DubinsScene:
     """The arena seen from above: obstacles, their inflation l(x) = 0 (dashed), the goal, the
-    robot with its heading, the path so far and, when a value function is at hand, the BRT slice
-    {V(x, y, phi) <= 0} at the robot's current heading.
+    robot with its heading, the path so far and, when a value function is at hand, the slice
+    {V(x, y, phi, t) <= 0} at the robot's current heading and the frame's time (the BRT of a
+    safety problem; the states that reach the goal unharmed, of a reach-avoid one). The moving
+    disks of a `MovingDisksLayout` are drawn where they are at the frame's time.
 
     The inflation is drawn exactly, as l(x) has it (``layout.obstacle_function()``): each disk's
     radius grows by the robot's, each box becomes a rounded rectangle (`rounded_box`: the box's
@@ -89,12 +91,19 @@ class DubinsScene:
     def __init__(self, layout, title: str):
         from matplotlib.patches import Circle
 
-        from hjgym.envs.rendering import Scene, draw_dubins_arena
+        from hjgym.envs.rendering import OBSTACLE_COLOR, Scene, draw_dubins_arena
 
         lay = self.layout = layout
-        self.scene = Scene(figsize=(3.2, 7.0))
+        self.scene = Scene(figsize=(3.2, 3.2 * lay.length / lay.width * 0.78))
         ax = self.scene.axes((0.2, 0.07, 0.75, 0.86), (0, lay.width), (0, lay.length), "x [m]", "y [m]", title)
         self.inflation = draw_dubins_arena(ax, lay)
+        # a `MovingDisksLayout`'s disks, drawn where they are at the frame's time, with their inflation
+        self.moving = []
+        for *_, radius in getattr(lay, "disks", ()):
+            disk = self.scene.animated(ax.add_patch(Circle((0, 0), radius, color=OBSTACLE_COLOR, zorder=2)))
+            ring = self.scene.animated(ax.add_patch(Circle((0, 0), radius + lay.robot_radius, fill=False, ec="0.3",
+                                                           ls="--", lw=0.8, zorder=2)))
+            self.moving.append((disk, ring))
         nx, ny = 50, 140
         self.extent = (0.0, lay.width, 0.0, lay.length)
         cx = (np.arange(nx) + 0.5) * lay.width / nx
@@ -118,6 +127,9 @@ class DubinsScene:
         r = self.layout.robot_radius
         self.heading.set_data([x, x + r * math.sin(phi)], [y, y + r * math.cos(phi)])
         self.path.set_data(path[:, 0], path[:, 1])
+        if self.moving:
+            for (disk, ring), centre in zip(self.moving, self.layout.disk_centers(time), strict=True):
+                disk.center = ring.center = tuple(centre)
         text = f"t = {time:5.2f} s"
         if vf is not None:
             mesh = self.mesh.copy()

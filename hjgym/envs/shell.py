@@ -61,12 +61,13 @@ class CoreShell:
 
     @property
     def reach_mode(self) -> str:
-        """``"safety"`` or ``"liveness"``."""
+        """``"safety"``, ``"liveness"`` or ``"reach_avoid"``."""
         return self.core.reach_mode
 
     @property
     def target_function(self):
-        """l(x): the obstacle function of a safety problem, the target's of a liveness problem."""
+        """l(x): the obstacle function of a safety problem, the target's of a liveness or reach-avoid
+        problem (a reach-avoid core's obstacle o(x, t) is its ``obstacle_function``)."""
         return self.core.target_function
 
     def value_function(self):

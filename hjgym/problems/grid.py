@@ -15,18 +15,22 @@ import warnings
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from hjgym import _files as io
 from hjgym.dynamics import Blimp4D, ControlAffineDynamics, Dubins3D
-from hjgym.problems.layouts import BLIMP_LAYOUT, DUBINS_LAYOUT
+from hjgym.problems.layouts import BLIMP_LAYOUT, DUBINS_LAYOUT, MOVING_DISKS_LAYOUT
 from hjgym.reach.grid import io as grid_io
+from hjgym.reach.grid.fields import node_states, on_nodes, takes_time
 from hjgym.reach.grid.grid import Grid
 from hjgym.reach.grid.solver import Convergence, SolverSettings, evaluate_target, solve
-from hjgym.sets import Ball, TargetFunction
+from hjgym.sets import Ball, TargetFunction, TimeVaryingTarget
 
 __all__ = ["BLIMP_WALL_MARGIN", "DUBINS_PHYSICS_MISMATCH", "ReachProblem", "blimp", "blimp_walls", "cache_dir",
-           "cache_path", "dubins", "dubins_physics", "load_or_solve"]
+           "cache_path", "dubins", "dubins_moving", "dubins_physics", "load_or_solve"]
 
 log = logging.getLogger(__name__)
 
@@ -38,7 +42,11 @@ _TARGET_DIGESTS: dict[str, str] = {}
 
 @dataclass(frozen=True)
 class ReachProblem:
-    """Everything that determines a value function; its fingerprint keys the cache."""
+    """Everything that determines a value function; its fingerprint keys the cache.
+
+    ``obstacle`` is the reach-avoid problem's o (a `TargetFunction` of x, or a `TimeVaryingTarget`
+    of (x, t)), None for the others; ``times`` the number of output times of a time-varying solve.
+    """
 
     name: str
     dynamics: ControlAffineDynamics
@@ -49,6 +57,7 @@ class ReachProblem:
     convergence: Convergence | None = None
     times: int | None = None
     settings: SolverSettings = field(default_factory=SolverSettings)
+    obstacle: TargetFunction | TimeVaryingTarget | None = None
 
     def with_grid(self, shape) -> ReachProblem:
         if isinstance(shape, (str, bytes)) or not all(isinstance(s, (int, np.integer)) and s >= 3 for s in shape):
@@ -82,12 +91,28 @@ class ReachProblem:
         digest = _TARGET_DIGESTS.get(key)
         if digest is None:
             digest = _TARGET_DIGESTS[key] = io.array_digest(evaluate_target(self.target, self.grid))
+        if self.obstacle is not None:
+            spec["obstacle"] = io.describe_pytree(self.obstacle)
+            spec["obstacle_sha256"] = io.array_digest(self._obstacle_samples())
         return io.fingerprint({**spec, "target_sha256": digest})
 
+    def _obstacle_samples(self) -> np.ndarray:
+        """o on the grid (a static obstacle) or at each output time (one of (x, t))."""
+        if not takes_time(self.obstacle):
+            return evaluate_target(self.obstacle, self.grid)
+        ts = jnp.asarray(np.linspace(0.0, self.horizon, self.times or 2), jnp.float32)
+        return np.asarray(_sampled_in_time(self.obstacle, node_states(self.grid), ts), np.float32)
+
     def solve(self, progress: bool = True):
-        return solve(self.dynamics, self.grid, self.target, self.horizon, self.mode, times=self.times,
-                     convergence=self.convergence, settings=self.settings, progress=progress,
+        return solve(self.dynamics, self.grid, self.target, self.horizon, self.mode, obstacle=self.obstacle,
+                     times=self.times, convergence=self.convergence, settings=self.settings, progress=progress,
                      description=f"solving {self.name}")
+
+
+@eqx.filter_jit
+def _sampled_in_time(fn, states, ts):
+    """fn(x, t) on every node at each of the times ``ts``: (len(ts), *grid shape)."""
+    return jax.vmap(lambda t: on_nodes(lambda x: fn(x, t), states))(ts)
 
 
 def dubins() -> ReachProblem:
@@ -146,6 +171,17 @@ def blimp_walls() -> ReachProblem:
                         convergence=Convergence(tol=2e-3, window=0.1, band=0.05))
 
 
+
+
+def dubins_moving() -> ReachProblem:
+    """Reach-avoid for ``hjgym/DubinsMovingObstacles-v0``: the Dubins car reaches the goal disk of
+    `MOVING_DISKS_LAYOUT` within its horizon while keeping out of the moving disks and the walls
+    (o(x, t) of the layout, a function of time), V(x, t) at 0.25 s intervals (65 output times)."""
+    lay = MOVING_DISKS_LAYOUT
+    grid = Grid((0.0, 0.0, -math.pi), (lay.width, lay.length, math.pi), (51, 101, 41), periodic_dims=(2,))
+    return ReachProblem("dubins_moving", Dubins3D(), grid, lay.goal_function(), horizon=lay.horizon,
+                        mode="reach_avoid", times=int(round(lay.horizon / 0.25)) + 1,
+                        obstacle=lay.obstacle_function())
 
 
 def cache_dir() -> Path:

@@ -6,9 +6,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from hjgym.sets import Complement, Offset, Rectangle, Sphere, TargetFunction, Union
+import numpy as np
 
-__all__ = ["BLIMP_LAYOUT", "DUBINS_LAYOUT", "ROCKET_LAYOUT", "BlimpLayout", "DubinsLayout", "RocketLayout"]
+from hjgym.sets import Complement, MovingSpheres, Offset, Rectangle, Sphere, TargetFunction, TimeUnion, Union
+
+__all__ = ["BLIMP_LAYOUT", "DUBINS_LAYOUT", "MOVING_DISKS_LAYOUT", "ROCKET_LAYOUT", "BlimpLayout", "DubinsLayout",
+           "MovingDisksLayout", "RocketLayout"]
 
 
 @dataclass(frozen=True)
@@ -37,6 +40,65 @@ class DubinsLayout:
         inner = Rectangle((r, r), (self.width - r, self.length - r), dims=(0, 1))
         parts.append(Complement(inner))  # the walls: negative once the robot touches one
         return Union(*parts)
+
+
+@dataclass(frozen=True)
+class MovingDisksLayout:
+    """The room of ``hjgym/DubinsMovingObstacles-v0``, in metres and seconds: the Dubins car must
+    reach the goal disk while disks cross the room on straight paths at constant speed.
+
+    ``disks`` are (cx, cy, vx, vy, r): the centre at t = 0, its velocity and the radius; disk i is
+    at (cx, cy) + (vx, vy) t. The paths are fixed (the value function is solved for them, over
+    ``horizon`` seconds), chosen so that the car driving straight from ``start`` to the goal meets
+    both. The robot is a disk of ``robot_radius``: the obstacle function o(x, t)
+    (`obstacle_function`) is the disks inflated by it and the walls moved in by it, and
+    `clearance` computes the same distance in float64, the environment's ground truth.
+    ``circles`` and ``boxes`` (the static obstacles of a `DubinsLayout`) are empty.
+    """
+
+    width: float = 2.0
+    length: float = 4.0
+    robot_radius: float = 0.1
+    disks: tuple[tuple[float, float, float, float, float], ...] = ((0.1, 1.6, 0.2, 0.0, 0.25),
+                                                                   (2.0, 2.7, -0.15, 0.0, 0.25))
+    start: tuple[float, float, float] = (1.0, 0.5, 0.0)
+    goal: tuple[float, float] = (1.0, 3.4)
+    goal_radius: float = 0.3
+    horizon: float = 16.0
+    circles: tuple = ()
+    boxes: tuple = ()
+
+    def disk_centers(self, t) -> np.ndarray:
+        """The disks' centres at the times ``t`` (any shape): an array (*t.shape, k, 2)."""
+        d = np.asarray(self.disks, np.float64)
+        t = np.asarray(t, np.float64)[..., None, None]
+        return d[:, :2] + d[:, 2:4] * t
+
+    def disk_radii(self) -> np.ndarray:
+        return np.asarray(self.disks, np.float64)[:, 4]
+
+    def obstacle_function(self) -> TimeUnion:
+        """o(x, t): the signed distance from the robot's disk to the moving disks and the walls
+        (o <= 0: they touch)."""
+        d, r = np.asarray(self.disks, np.float32), self.robot_radius
+        moving = MovingSpheres(d[:, :2], d[:, 2:4], d[:, 4] + r, dims=(0, 1))
+        walls = Complement(Rectangle((r, r), (self.width - r, self.length - r), dims=(0, 1)))
+        return TimeUnion(walls, moving)
+
+    def goal_function(self) -> Sphere:
+        """l(x): the signed distance from the car's centre to the goal disk (l <= 0: reached)."""
+        return Sphere(self.goal, self.goal_radius, dims=(0, 1))
+
+    def clearance(self, xy: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """The robot's clearance at positions ``xy`` (N, 2) at times ``t`` (N,), in float64: the
+        distance from its centre to the nearest disk or wall minus its radius, negative when they
+        overlap (outside the room, minus the distance to it)."""
+        xy = np.asarray(xy, np.float64)
+        c = self.disk_centers(t)  # (N, k, 2)
+        disks = np.min(np.linalg.norm(xy[:, None, :] - c, axis=-1) - self.disk_radii(), axis=-1)
+        x, y = xy[:, 0], xy[:, 1]
+        walls = np.minimum(np.minimum(x, self.width - x), np.minimum(y, self.length - y))
+        return np.minimum(disks, walls) - self.robot_radius
 
 
 @dataclass(frozen=True)
@@ -84,5 +146,6 @@ class RocketLayout:
 
 
 DUBINS_LAYOUT = DubinsLayout()
+MOVING_DISKS_LAYOUT = MovingDisksLayout()
 BLIMP_LAYOUT = BlimpLayout()
 ROCKET_LAYOUT = RocketLayout()

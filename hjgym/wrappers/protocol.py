@@ -9,7 +9,7 @@ An environment is *filterable* when its unwrapped object gives:
   the wrapper reads it in place of ``state`` when the environment has it;
 * ``time`` -- the time t since the episode started (seconds; liveness value functions use it);
 * ``value_function()`` -- its value function (a `ValueFunction`);
-* ``reach_mode`` -- ``"safety"`` or ``"liveness"``;
+* ``reach_mode`` -- ``"safety"``, ``"liveness"`` or ``"reach_avoid"`` (`hjgym._modes.MODES`);
 * ``target_function`` -- l(x), for the CBF baseline (optional).
 
 hjgym's environments implement this. Because the wrapper reads it from ``env.unwrapped``, it

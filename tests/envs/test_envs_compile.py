@@ -67,7 +67,8 @@ def closure_stepper(dynamics, h, substeps, summary):
 
 def random_batch(core, rng, n=64):
     """States in the observation box, actions in the action box, disturbances in [-0.5, 0.5]."""
-    x = rng.uniform(core.obs_low, core.obs_high, (n, core.dynamics.state_dim)).astype(np.float32)
+    n_x = core.dynamics.state_dim  # the observation starts with the state
+    x = rng.uniform(core.obs_low[:n_x], core.obs_high[:n_x], (n, n_x)).astype(np.float32)
     u = rng.uniform(core.action_low, core.action_high, (n, core.dynamics.control_dim)).astype(np.float32)
     d = rng.uniform(-0.5, 0.5, (n, core.dynamics.disturbance_dim)).astype(np.float32)
     return x, u, d

@@ -74,14 +74,20 @@ class SampledField(Field):
 class FunctionField(Field):
     """``fn(x, t)`` evaluated on every node at t = horizon - tau."""
 
-    fn: Callable = eqx.field(static=True)
+    fn_arrays: object  # the function's arrays (an equinox Module's: a moving obstacle's centres)
+    fn_static: object = eqx.field(static=True)  # and its static rest (a plain function: all of it)
     states: jnp.ndarray  # the grid's nodes, built once (`node_states`)
     horizon: jnp.ndarray
     shape: tuple = eqx.field(static=True)
 
+    def __init__(self, fn: Callable, states, horizon, shape):
+        self.fn_arrays, self.fn_static = eqx.partition(fn, eqx.is_array)
+        self.states, self.horizon, self.shape = states, horizon, tuple(shape)
+
     def at(self, tau):
         t = self.horizon - tau
-        values = on_nodes(lambda x: self.fn(x, t), self.states)
+        fn = eqx.combine(self.fn_arrays, self.fn_static)
+        values = on_nodes(lambda x: fn(x, t), self.states)
         if values.shape != self.shape:
             raise ValueError(f"a function of (x, t) must return a scalar per state; got shape "
                              f"{values.shape[len(self.shape):]}")

@@ -1,0 +1,144 @@
+"""``hjgym/DubinsMovingObstacles-v0``: the Dubins car must reach its goal while disks cross its room (reach-avoid)."""
+
+from __future__ import annotations
+
+import math
+import numbers
+
+import numpy as np
+
+from hjgym.envs.base import Core
+from hjgym.envs.dubins import DubinsSummary, dubins_start, start_noise_of
+from hjgym.envs.dubins_world import DubinsScene
+from hjgym.envs.single import HJEnv
+from hjgym.envs.vector import HJVectorEnv
+
+__all__ = ["DubinsMovingCore", "DubinsMovingObstaclesEnv", "DubinsMovingObstaclesVectorEnv"]
+
+
+class DubinsMovingCore(Core):
+    """The kinematic car among moving disks (see `DubinsMovingObstaclesEnv`)."""
+
+    problem_name = "dubins_moving"
+
+    def __init__(self, num_envs: int = 1, *, dt: float = 0.05, substeps: int = 5, horizon: float | None = None,
+                 start_noise=(0.3, 0.2, 0.5), terminate_on_collision: bool = True, violation_penalty: float = 0.0,
+                 value_function=None, value_grid=None, value_progress: bool = True):
+        from hjgym.problems import MOVING_DISKS_LAYOUT, get_problem
+
+        problem = get_problem("dubins_moving")
+        lay = self.layout = MOVING_DISKS_LAYOUT
+        horizon = lay.horizon if horizon is None else horizon
+        if isinstance(horizon, bool) or not (isinstance(horizon, numbers.Real) and 0 < horizon <= lay.horizon):
+            raise ValueError(f"horizon must be a number of seconds in (0, {lay.horizon:g}], the time the value "
+                             f"function is solved over (the disks' paths are known that far); got {horizon!r}")
+        # the observation: the state, the time and the disks' centres (the room, and the paths' ends beyond it)
+        ends = lay.disk_centers(np.array([0.0, lay.horizon]))  # (2, k, 2)
+        room = np.broadcast_to([[[0.0, 0.0]], [[lay.width, lay.length]]], (2, len(lay.disks), 2))
+        ends = np.concatenate([ends, room])
+        self._setup(num_envs, problem.dynamics, problem.target, "reach_avoid", DubinsSummary(lay), dt, substeps,
+                    horizon, (0.0, 0.0, -math.pi, 0.0, *ends.min(axis=0).ravel()),
+                    (lay.width, lay.length, math.pi, lay.horizon, *ends.max(axis=0).ravel()),
+                    terminate_on_collision=terminate_on_collision, violation_penalty=violation_penalty,
+                    value_function=value_function)
+        self.obstacle_function = problem.obstacle
+        self.value_grid, self.value_progress = value_grid, value_progress
+        self.start_noise = start_noise_of(start_noise)
+        self.times = np.zeros(self.num_envs, np.float64)
+        self._scene = None
+
+    def sample_start(self, rng):
+        return dubins_start(self.layout, self.start_noise, rng)
+
+    def ground_truth(self, l_values, collision):
+        clearance = self.layout.clearance(self.states[:, :2], self.times)
+        return clearance, clearance <= 0.0
+
+    def transition(self, actions, rngs, active, steps):
+        self.times = np.where(active, steps * self.dt, self.times)  # the time at the end of this step
+        return super().transition(actions, rngs, active, steps)
+
+    def reset_rows(self, rows, rngs, states=None):
+        self.times[rows] = 0.0
+        return super().reset_rows(rows, rngs, states)
+
+    def observe(self, rngs, rows=None):
+        centres = self.layout.disk_centers(self.times).reshape(self.num_envs, -1)
+        obs = np.concatenate([self.states, self.times[:, None], centres], axis=1)
+        return np.minimum(np.maximum(obs, self.obs_low), self.obs_high).astype(np.float32)
+
+    def render(self, state, path, time):
+        if self._scene is None:
+            self._scene = DubinsScene(self.layout, "DubinsMovingObstacles-v0")
+        return self._scene.frame(state, path, time, self.cached_value_function)
+
+
+class DubinsMovingObstaclesEnv(HJEnv):
+    """A Dubins car that must reach its goal while disks cross the room: a reach-avoid problem.
+
+    ## Description
+    The kinematic car of ``hjgym/DubinsClutter-v0`` (`hjgym.dynamics.Dubins3D`: x' = V sin(phi),
+    y' = V cos(phi), phi' = u, V = 0.3 m/s, phi measured from the y axis) in a room of 2 m x 4 m
+    (`hjgym.problems.MOVING_DISKS_LAYOUT`). Two disks of radius 0.25 m cross it on straight
+    paths at constant speed: one from (0.1, 1.6) at 0.2 m/s to the right, one from (2.0, 2.7) at
+    0.15 m/s to the left, timed so that the car driving straight from its start (1.0, 0.5) to the
+    goal disk of radius 0.3 m at (1.0, 3.4) meets both. The paths are fixed and known: the value
+    function V(x, t) is the reach-avoid solve of `hjgym.problems` problem ``"dubins_moving"``
+    (reach the goal within the horizon, keeping out of the disks and the walls, the obstacle
+    o(x, t) a function of time; `hjgym.reach.solve(..., mode="reach_avoid", obstacle=o)`).
+    The robot is a disk of radius 0.1 m; o(x, t) is the disks inflated by it and the walls moved
+    in by it. Filter it with ``hjgym.wrappers.SafetyFilterWrapper``, which reads
+    ``reach_mode = "reach_avoid"`` and the time: the liveness filters with a margin epsilon < 0
+    (they keep V <= epsilon, so o >= -epsilon; at epsilon = 0 they refuse).
+
+    ## Action Space
+    ``Box(-0.75, 0.75, (1,), float32)``: the turn rate u in rad/s. Actions outside the bounds or
+    not finite raise a ValueError (nothing is clipped).
+
+    ## Observation Space
+    ``Box`` of shape (8,), float32: (x [m], y [m], phi [rad], t [s], then the two disks' centres
+    (x1, y1, x2, y2) [m] at time t). The state (x, y, phi) is the true state, phi wrapped into
+    [-pi, pi); the bounds of the centres span the room and their paths' ends over the horizon.
+
+    ## Rewards
+    Minus the distance from (x, y) to the goal's centre times dt per step, minus
+    ``violation_penalty`` on a step with ``cost = 1``.
+
+    ## Starting State
+    ``MOVING_DISKS_LAYOUT.start`` = (1.0, 0.5, 0.0) plus noise uniform in +-``start_noise`` =
+    (0.3 m, 0.2 m, 0.5 rad); every such start lies inside the reach-avoid set {V(x, 0) <= -0.13}
+    of the default grid (tests/envs/test_dubins_moving.py). ``reset(options={"state": (x, y, phi)})``
+    starts from a given state.
+
+    ## Episode End
+    Terminates on a collision (the clearance -- distance from the robot's centre to the nearest
+    disk or wall at that time, minus its radius, in float64 from the layout, the ground truth of
+    o(x, t) -- is <= 0 at the end of a step; ``info["collision"]``) unless
+    ``terminate_on_collision=False``, on leaving the room, and on reaching the goal disk
+    (``info["is_success"]``). Truncates after ``horizon`` = 16 s, the time V is solved over (a
+    longer horizon is an error: the reach-avoid guarantee ends there).
+    ``info``: ``signed_distance`` (the clearance), ``cost`` (1.0 on a step that ends in
+    collision), ``is_success``, ``collision``, ``out_of_arena``.
+
+    ## Arguments
+    ``render_mode`` (``"rgb_array"`` or ``"human"``), ``dt`` (0.05 s), ``substeps`` (5 RK4 steps
+    per env step), ``horizon`` (16 s, at most that), ``start_noise``, ``terminate_on_collision``
+    (True), ``violation_penalty`` (0.0), ``value_function`` (instead of the grid solve),
+    ``value_grid`` (grid shape for the solve; default 51 x 101 x 41, 4 cm and 0.15 rad, about
+    20 s on 2 cores, then cached), ``value_progress``. Rendering draws the disks where they are
+    and, once a value function is at hand, the slice {V(x, y, phi, t) <= 0} at the car's heading
+    and the current time: the states from which the goal is reached unharmed.
+
+    ## Version History
+    * v0: initial version.
+    """
+
+    core_class = DubinsMovingCore
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 20}
+
+
+class DubinsMovingObstaclesVectorEnv(HJVectorEnv):
+    """N `DubinsMovingObstaclesEnv` in one array call
+    (``gym.make_vec("hjgym/DubinsMovingObstacles-v0", num_envs=N)``)."""
+
+    core_class = DubinsMovingCore
