@@ -12,7 +12,9 @@ rate (episodes that reach the goal). Nominals: ``random`` (uniform, new every st
 
 Filters: the wrapper's defaults (``lr``, ``slr``, ``sb`` with gamma in {0.25, 1, 4, 16}: sampled-data
 at the environment's dt, at the safe level of hjgym.filters.level), the paper's continuous-time
-filters beside them (``lr-ct``, ``slr-ct``, ``sb4-ct``: ``step=None, level=0``) and ``none``.
+filters beside them (``lr-ct``, ``slr-ct``, ``sb4-ct``: ``step=None, level=0``; not for the
+reach-avoid ``dubins-moving``, where a level 0 is refused), ``pi*`` (the sampled-data
+reachability controller alone) and ``none``.
 
     python bench/safety_stress.py                                   # the default matrix
     python bench/safety_stress.py --envs dubins --nominals greedy --filters lr,sb4 --episodes 200
@@ -33,7 +35,13 @@ from datetime import datetime, timezone
 
 import hjgym  # noqa: F401 - registers the environments
 from hjgym._machine import cpu_model
-from hjgym.envs import BlimpVectorEnv, BlimpWallsVectorEnv, DubinsClutterPhysicsVectorEnv, DubinsClutterVectorEnv
+from hjgym.envs import (
+    BlimpVectorEnv,
+    BlimpWallsVectorEnv,
+    DubinsClutterPhysicsVectorEnv,
+    DubinsClutterVectorEnv,
+    DubinsMovingObstaclesVectorEnv,
+)
 from hjgym.harness.stress import NOMINALS, stress_cell
 
 ENVS = {
@@ -43,6 +51,7 @@ ENVS = {
     "blimp-random": (BlimpVectorEnv, {"disturbance": "random"}),
     "blimp-adversarial": (BlimpVectorEnv, {"disturbance": "adversarial"}),
     "blimp-walls-adversarial": (BlimpWallsVectorEnv, {"disturbance": "adversarial"}),
+    "dubins-moving": (DubinsMovingObstaclesVectorEnv, {}),  # reach-avoid: seek chases the nearest moving disk
 }
 FILTERS = {
     "none": ("none", {}),
@@ -52,6 +61,7 @@ FILTERS = {
     "sb1": ("smooth_blending", {"gamma": 1.0}),
     "sb4": ("smooth_blending", {"gamma": 4.0}),
     "sb16": ("smooth_blending", {"gamma": 16.0}),
+    "pi*": ("reach", {}),
     "lr-ct": ("least_restrictive", {"step": None, "level": 0}),
     "slr-ct": ("smooth_least_restrictive", {"step": None, "level": 0}),
     "sb4-ct": ("smooth_blending", {"gamma": 4.0, "step": None, "level": 0}),

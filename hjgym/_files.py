@@ -38,13 +38,21 @@ class ValueFunctionFileError(ValueError):
 
 
 def describe_pytree(tree) -> dict:
-    """A JSON-able description of a pytree: its structure and every leaf's values."""
+    """A JSON-able description of a pytree: its structure and every leaf's values (a leaf that is
+    not an array -- a plain function given as a target, say -- by its qualified name only, so a
+    fingerprint must also digest what such a function computes)."""
     leaves, treedef = jax.tree_util.tree_flatten(tree)
     return {
         "type": f"{type(tree).__module__}.{type(tree).__qualname__}",
         "treedef": str(treedef),
-        "leaves": [np.asarray(leaf).astype(np.float64).round(12).tolist() for leaf in leaves],
+        "leaves": [_describe_leaf(leaf) for leaf in leaves],
     }
+
+
+def _describe_leaf(leaf):
+    if callable(leaf) and not hasattr(leaf, "__array__"):
+        return f"{getattr(leaf, '__module__', '?')}.{getattr(leaf, '__qualname__', type(leaf).__qualname__)}"
+    return np.asarray(leaf).astype(np.float64).round(12).tolist()
 
 
 def dynamics_fingerprint(dynamics) -> str:

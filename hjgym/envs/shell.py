@@ -70,6 +70,11 @@ class CoreShell:
         problem (a reach-avoid core's obstacle o(x, t) is its ``obstacle_function``)."""
         return self.core.target_function
 
+    @property
+    def obstacle_function(self):
+        """A reach-avoid problem's obstacle o(x, t) (None for the others): the safe level checks it."""
+        return getattr(self.core, "obstacle_function", None)
+
     def value_function(self):
         """The environment's value function: the one passed to the constructor, else solved or
         loaded on first use (see `hjgym.envs.base.Core.value_function`)."""

@@ -57,9 +57,10 @@ import numpy as np
 from hjgym import _files as io
 from hjgym.dynamics.base import rk4_step
 
-__all__ = ["LevelFileError", "LevelSettings", "SafeLevel", "cached_safe_level", "safe_level", "supports_level"]
+__all__ = ["LevelFileError", "LevelSettings", "SafeLevel", "cached_safe_level", "reach_avoid_level", "safe_level",
+           "supports_level"]
 
-LEVEL_FORMAT = 2
+LEVEL_FORMAT = 3
 
 
 class LevelFileError(ValueError):
@@ -71,7 +72,8 @@ class LevelSettings:
     """How `safe_level` searches: rollouts of ``horizon`` seconds from the band's nodes and from
     ``samples_per_node`` random states in each node's cell (drawn with ``seed``); levels on a grid
     of ``resolution`` up to ``max_level`` (None: 1/200 and 1/2 of the largest V); ``batch``
-    states per compiled call."""
+    states per compiled call; ``time_stride`` (`reach_avoid_level` only) the spacing of the
+    checked output times of a time-varying V."""
 
     horizon: float = 3.0
     resolution: float | None = None
@@ -79,9 +81,12 @@ class LevelSettings:
     samples_per_node: int = 1
     seed: int = 0
     batch: int = 4096
+    #: seconds between the output times whose nodes a reach-avoid level checks (the cell samples
+    #: fill the time between them); the output times themselves when shorter
+    time_stride: float = 1.0
 
     def __post_init__(self):
-        for name in ("horizon", "resolution", "max_level"):
+        for name in ("horizon", "resolution", "max_level", "time_stride"):
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v > 0):
                 raise ValueError(f"LevelSettings.{name} must be a positive number of seconds/units; got {v}")
@@ -113,9 +118,24 @@ class SafeLevel:
     lipschitz: tuple[float, ...]
     fingerprint: str = ""
     seconds: float = field(default=0.0, compare=False)
+    #: "safety", or "reach_avoid" (`reach_avoid_level`: then ``level`` is <= 0, ``min_l`` is the
+    #: smallest obstacle value o, and ``returned_share`` counts rollouts that reach the target too)
+    mode: str = "safety"
+    #: reach-avoid: how far below -V the obstacle o can lie between the nodes (the level is below -it)
+    interpolation_floor: float = 0.0
 
     def summary(self) -> str:
         """One line for `hjgym solve` and logs."""
+        if self.mode == "reach_avoid":
+            if self.level is None:
+                return (f"no reach-avoid level down to {-self.max_level:.4g} verified at step {self.step:g} s "
+                        f"(interpolation floor {self.interpolation_floor:.4g})")
+            return (f"reach-avoid level c = {self.level:.4g} at step {self.step:g} s (fallback rollouts of "
+                    f"{self.horizon:g} s, or to the target or the horizon, from {self.nodes_checked} band states "
+                    f"(nodes and cell samples, in space and time) keep o > 0, min o {self.min_l:+.4f}, "
+                    f"{100 * self.returned_share:.1f}% reach the target or come back to V <= c, interpolation "
+                    f"floor {self.interpolation_floor:.4g}, gives up {100 * self.domain_share:.1f}% of the "
+                    "reach-avoid set)")
         if self.level is None:
             head = f"no safe level up to {self.max_level:.4g} verified at step {self.step:g} s"
         else:
@@ -140,19 +160,38 @@ class SafeLevel:
 
 
 def supports_level(value_function, mode: str) -> bool:
-    """Whether `safe_level` applies: a time-invariant grid value function of a safety problem."""
+    """Whether a level is computed for it: a time-invariant grid value function of a safety
+    problem (`safe_level`), or any grid value function of a reach-avoid one (`reach_avoid_level`)."""
     from hjgym.reach.grid.value_function import GridValueFunction
 
-    return mode == "safety" and isinstance(value_function, GridValueFunction) and value_function.is_time_invariant
+    if not isinstance(value_function, GridValueFunction):
+        return False
+    return mode == "reach_avoid" or (mode == "safety" and value_function.is_time_invariant)
 
 
-def level_fingerprint(dynamics, value_function, target, step: float, settings: LevelSettings) -> str:
+def level_fingerprint(dynamics, value_function, target, step: float, settings: LevelSettings, *,
+                      obstacle=None) -> str:
+    """Everything a level depends on. l (and o) enter by their values on the value function's grid
+    nodes (o at its output times) as well as by their description: two plain functions describe
+    alike."""
+    from hjgym.reach.grid.fields import node_states, on_nodes, on_nodes_at, takes_time
+
     vf = value_function
-    return io.fingerprint({
-        "kind": "safe_level", "level_format": LEVEL_FORMAT,
-        "value_function": io.array_digest(np.asarray(vf.values, np.float32)), "grid": vf.grid.describe(),
-        "gradient_scheme": vf.gradient_scheme, "dynamics": io.describe_pytree(dynamics),
-        "target": io.describe_pytree(target), "step": float(step), "settings": asdict(settings)})
+    states = node_states(vf.grid)
+    spec = {"kind": "safe_level", "level_format": LEVEL_FORMAT,
+            "value_function": io.array_digest(np.asarray(vf.values, np.float32)), "grid": vf.grid.describe(),
+            "gradient_scheme": vf.gradient_scheme, "dynamics": io.describe_pytree(dynamics),
+            "target": io.describe_pytree(target), "step": float(step), "settings": asdict(settings),
+            "target_sha256": io.array_digest(np.asarray(on_nodes(target, states), np.float32))}
+    if obstacle is None:
+        del spec["settings"]["time_stride"]  # a safety level does not depend on it
+    else:
+        times = np.asarray(vf.times, np.float32)
+        o = obstacle if takes_time(obstacle) else (lambda x, t: obstacle(x))
+        spec.update(mode="reach_avoid", obstacle=io.describe_pytree(obstacle), times=times.tolist(),
+                    obstacle_sha256=io.array_digest(np.asarray(on_nodes_at(o, states, jnp.asarray(times)),
+                                                               np.float32)))
+    return io.fingerprint(spec)
 
 
 def _lipschitz(values: np.ndarray, grid, lo: float, hi: float) -> np.ndarray:
@@ -385,12 +424,237 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
                      seconds=time.perf_counter() - started)
 
 
-def cached_safe_level(dynamics, value_function, target, step: float, directory, *,
-                      settings: LevelSettings | None = None, progress=None) -> SafeLevel:
-    """`safe_level`, loaded from ``directory`` when a file with its fingerprint is there, else
-    computed and written atomically. A damaged or mismatched file is reported and recomputed."""
+def _build_reach_avoid(dynamics, vf, target, obstacle, step: float, steps: int, horizon: float):
+    """The compiled per-(x, t) checks of a reach-avoid level, on W = -V (so that the level search
+    is the safety one's): one-step margins, and the fallback's rollout."""
+    from hjgym.filters.filters import ReachabilityController
+
+    flt = ReachabilityController(dynamics, vf, "reach_avoid", step=step)
+    u_ext = jnp.asarray(_candidates(dynamics.control_set, dynamics.control_dim))
+    has_d = dynamics.disturbance_set is not None
+    d_ext = jnp.asarray(_candidates(dynamics.disturbance_set, dynamics.disturbance_dim)) if has_d else None
+
+    def w(x, t):
+        return -vf.value(x, t)
+
+    def held(x, u, d):
+        return rk4_step(lambda y: dynamics(y, u, d), x, step)
+
+    def disturbances(x, t):
+        if not has_d:
+            return jnp.zeros((1, 0), jnp.float32)
+        d_star = dynamics.optimal_disturbance(x, vf.gradient(x, t), "reach_avoid")
+        return jnp.concatenate([d_star[None], d_ext])
+
+    def one_step(x, t):
+        value, grad = w(x, t), vf.gradient(x, t)
+        us = jnp.concatenate([dynamics.optimal_control(x, grad, "reach_avoid")[None], u_ext])
+        ds = disturbances(x, t)
+        ends = jax.vmap(lambda u: jax.vmap(lambda d: w(held(x, u, d if has_d else None), t + step))(ds))(us)
+        worst = jnp.min(ends, axis=1)
+        return jnp.max(worst), jnp.max(jnp.abs(ends - value)), jnp.max(ends[:, 0] - worst)
+
+    def rollout(x0, t0):
+        """min o at the start and the step ends until the target is reached or the horizon
+        passes, whether the target was reached, and max W after the first step, along the fallback."""
+        def body(carry, _):
+            x, t, live, min_o, reached, max_w = carry
+            _, u, _, _, _ = flt.linearise(x, t)
+            ds = disturbances(x, t)
+            ends = jax.vmap(lambda d: held(x, u, d if has_d else None))(ds)
+            t1 = t + step
+            worst = ends[jnp.argmin(jax.vmap(lambda e: w(e, t1))(ends))]
+            o1, w1 = obstacle(worst, t1), w(worst, t1)
+            min_o = jnp.where(live, jnp.minimum(min_o, o1), min_o)
+            max_w = jnp.where(live, jnp.maximum(max_w, w1), max_w)
+            hit = live & (target(worst) <= 0)
+            live = live & ~hit & (t1 < horizon - 1e-6)
+            return (worst, t1, live, min_o, reached | hit, max_w), None
+
+        # the start counts too: a filter that keeps V <= c rides states of V near c, whose o the
+        # interpolated V does not bound (V >= -o holds at the nodes only)
+        inf = jnp.asarray(jnp.inf, jnp.float32)
+        init = (x0, t0, t0 < horizon - 1e-6, obstacle(x0, t0), jnp.array(False), -inf)
+        (_, _, _, min_o, reached, max_w), _ = jax.lax.scan(body, init, None, length=steps)
+        return min_o, reached, max_w
+
+    return jax.jit(jax.vmap(one_step)), jax.jit(jax.vmap(rollout))
+
+
+def _interpolation_floor(obstacle, vf) -> float:
+    """How far below -V the obstacle o can be between the nodes and output times: V >= -o holds at
+    the nodes (the solver enforces it), and V's interpolant is a convex combination of its
+    corners, so o(x, t) >= -V(x, t) - (sum_i L_i h_i / 2 + L_t max dt / 2), with L_i and L_t the
+    largest slopes of o between neighbouring nodes and output times."""
+    from hjgym.reach.grid.fields import node_states, on_nodes_at
+
+    times = np.asarray(vf.times, np.float32)
+    o = np.asarray(on_nodes_at(obstacle, node_states(vf.grid), jnp.asarray(times)), np.float64)
+    space = sum(float(s) / 2 * max(float(_lipschitz(ok, vf.grid, -np.inf, np.inf)[i]) for ok in o)
+                for i, s in enumerate(vf.grid.spacings))
+    if len(times) < 2:
+        return space
+    dts = np.diff(times.astype(np.float64))
+    rate = float(np.max(np.abs(np.diff(o, axis=0)) / dts.reshape(-1, *[1] * vf.grid.ndim)))
+    return space + rate * float(np.max(dts)) / 2
+
+
+def reach_avoid_level(dynamics, value_function, target, obstacle, step: float, settings: LevelSettings | None = None,
+                      progress=None, *, fingerprint: str | None = None) -> SafeLevel:
+    """The level c <= 0 closest to 0 at which a sampled-data reach-avoid filter's fallback keeps
+    out of the obstacle: the filters keep V <= c (LR and SLR switch there, SB settles there).
+
+    The check is `safe_level`'s verified level, in space and time, on W = -V: for every grid node
+    and output time (x_k, t_j) in the level's band -c - below <= W <= -c + band (``band`` the
+    largest one-step change of W seen there, ``below`` how much worse than its d* prediction a
+    held step can end, plus one level step), and ``samples_per_node`` random states in each
+    node's cell and time interval, the fallback pi* of `hjgym.filters` is rolled out in held steps
+    against the worst held disturbance among d* and the set's extreme points, for
+    ``settings.horizon`` seconds, or until it reaches the target {l <= 0} (the episode's end), or
+    until the value function's horizon; c is verified when every rollout keeps o > 0 at its start
+    and at the end of every step, and -c exceeds the interpolation floor plus one level step
+    (``interpolation_floor``): LR and SLR ride states of V near c, and V >= -o holds at the nodes
+    only, so between the nodes and output times o can lie below -V by up to
+    sum_i L_i h_i / 2 + L_t dt / 2 (`_interpolation_floor`, from o's slopes between neighbouring
+    nodes). Otherwise the statement is `safe_level`'s: on the checked points, for the checked
+    horizon, for held disturbances, at the step ends; not a proof between them, and the stress
+    runs test it.
+
+    Args:
+        dynamics: the model the filter predicts with.
+        value_function: a `GridValueFunction` of the reach-avoid problem (time-varying or not).
+        target: l(x), the target (l <= 0: reached).
+        obstacle: o(x) or o(x, t), the obstacle (o <= 0: a collision).
+        step: the control step delta (seconds).
+        settings: `LevelSettings` (``max_level`` bounds |c|).
+        progress: optional ``callback(done, total)``.
+        fingerprint: `level_fingerprint` of these arguments when the caller has it already.
+    """
+    import time
+
+    from hjgym.reach.grid.fields import takes_time
+    from hjgym.reach.grid.value_function import GridValueFunction
+
     settings = settings or LevelSettings()
-    fp = level_fingerprint(dynamics, value_function, target, step, settings)
+    if not isinstance(value_function, GridValueFunction):
+        raise ValueError(f"reach_avoid_level needs a GridValueFunction; got {type(value_function).__name__}")
+    step = float(step)
+    if not (math.isfinite(step) and step > 0):
+        raise ValueError(f"the control step must be a positive number of seconds; got {step}")
+    started = time.perf_counter()
+    o_fn = obstacle if takes_time(obstacle) else (lambda x, t: obstacle(x))
+    vf = value_function.with_options(out_of_domain="clamp")
+    grid = vf.grid
+    times = np.asarray(vf.times, np.float64)
+    horizon = float(times[-1]) if not vf.is_time_invariant else math.inf
+    w_all = -np.asarray(vf.values, np.float64)[: 1 if vf.is_time_invariant else len(times)]  # (K, *grid)
+    if vf.is_time_invariant:
+        times = times[:1]
+    else:  # every output time at least time_stride after the last one kept, and the last
+        keep = [0]
+        for k in range(1, len(times)):
+            if times[k] - times[keep[-1]] >= settings.time_stride - 1e-9 or k == len(times) - 1:
+                keep.append(k)
+        times, w_all = times[keep], w_all[keep]
+    top = float(w_all.max())
+    if not top > 0:
+        raise ValueError(f"the value function has no state that reaches the target (min V = {-top:.4g} >= 0)")
+    max_level = settings.max_level if settings.max_level is not None else 0.5 * top
+    resolution = settings.resolution if settings.resolution is not None else top / 200
+    lips = np.max([_lipschitz(wk, grid, -0.25 * top, max_level + 0.25 * top) for wk in w_all], axis=0)
+    half_cell = float(np.sum(lips * np.asarray(grid.spacings)) / 2)
+    rate = float(np.max(np.abs(np.diff(w_all, axis=0)) / np.diff(times).reshape(-1, *[1] * grid.ndim))) \
+        if len(times) > 1 else 0.0
+
+    floor = _interpolation_floor(o_fn, vf)
+
+    steps = max(1, int(math.ceil(settings.horizon / step - 1e-9)))
+    one_step, rollout = _build_reach_avoid(dynamics, vf, target, o_fn, step, steps, horizon)
+    flat = w_all.reshape(len(times), -1)
+    probe = np.flatnonzero((flat[0] > -half_cell) & (flat[0] < max_level + half_cell))
+    speed = np.asarray(jax.vmap(dynamics.dissipation_bound)(jnp.asarray(_node_states(grid, probe))))
+    w0 = step * (float(np.max(speed @ lips, initial=0.0)) + rate) * 1.05 + half_cell
+    lo_w, hi_w = -w0 - half_cell, max_level + w0 + half_cell
+    k_idx, n_idx = np.nonzero((flat >= lo_w) & (flat <= hi_w))
+    order = np.argsort(flat[k_idx, n_idx], kind="stable")
+    k_idx, n_idx = k_idx[order], n_idx[order]
+    w_nodes = flat[k_idx, n_idx]
+    xs, ts = _node_states(grid, n_idx), times[k_idx].astype(np.float32)
+    xts = np.concatenate([xs, ts[:, None]], axis=1)
+    _, dv, gap = _in_batches(lambda z: one_step(z[:, :-1], z[:, -1]), xts, settings.batch)
+    band = float(dv.max()) if len(dv) else 0.0
+    below = float(gap.max()) + resolution if len(gap) else resolution
+
+    starts, w_starts = xts, w_nodes
+    if settings.samples_per_node:
+        rng = np.random.default_rng(settings.seed)
+        half = np.asarray(grid.spacings, np.float32) / 2
+        lo, hi = np.asarray(grid.lo, np.float32), np.asarray(grid.hi, np.float32)
+        periodic = np.asarray(grid.is_periodic)
+        dt_half = (float(np.min(np.diff(times))) / 2) if len(times) > 1 else 0.0
+        t_end = float(times[-1])
+        jitter = []
+        for _ in range(settings.samples_per_node):
+            jx = np.where(periodic, xs + rng.uniform(-half, half, xs.shape),
+                          np.clip(xs + rng.uniform(-half, half, xs.shape), lo, hi))
+            jt = np.clip(ts + rng.uniform(-dt_half, dt_half, ts.shape), 0.0, t_end)
+            jitter.append(np.concatenate([jx, jt[:, None]], axis=1).astype(np.float32))
+        jitter = np.concatenate(jitter)
+        w_jitter = np.concatenate(_in_batches(jax.jit(lambda z: (-jax.vmap(vf.value)(z[:, :-1], z[:, -1]),)),
+                                              jitter, settings.batch))
+        starts = np.concatenate([xts, jitter])
+        w_starts = np.concatenate([w_nodes, w_jitter.astype(np.float64)])
+        order = np.argsort(w_starts, kind="stable")
+        starts, w_starts = starts[order], w_starts[order]
+    min_o = np.full(len(starts), np.nan)
+    reached = np.zeros(len(starts), bool)
+    max_w = np.full(len(starts), np.nan)
+
+    def fn(z):
+        return rollout(z[:, :-1], z[:, -1])
+
+    levels = np.arange(0.0, max_level + 0.5 * resolution, resolution)
+    done, level, failing_at_zero, level_min_o, checked, returned = None, None, 0, None, 0, None
+    for c in levels:  # c = -level: W >= c is V <= -c
+        a, b = np.searchsorted(w_starts, c - below, "left"), np.searchsorted(w_starts, c + band, "right")
+        done = a if done is None else max(done, a)
+        while done < b:
+            end = min(done + settings.batch, len(starts))
+            min_o[done:end], reached[done:end], max_w[done:end] = _in_batches(fn, starts[done:end], settings.batch)
+            done = end
+            if progress is not None:
+                progress(done, len(starts))
+        ok = min_o[a:b] > 0
+        if c == 0.0:
+            failing_at_zero = int(np.sum(~ok))
+        if c <= floor + below:  # V <= -c does not yet keep o > 0 between the nodes
+            continue
+        if b > a and np.all(ok):
+            level, level_min_o, checked = -float(c), float(np.min(min_o[a:b])), int(b - a)
+            returned = float(np.mean(reached[a:b] | (max_w[a:b] >= c)))
+            break
+    share = None
+    if level is not None:
+        inside = flat >= 0
+        share = float(np.sum(inside & (flat < -level)) / max(1, np.sum(inside)))
+    return SafeLevel(level=level, step=step, horizon=steps * step, band=band, band_below=below,
+                     resolution=float(resolution), max_level=float(max_level), nodes_checked=checked,
+                     failing_at_zero=failing_at_zero, min_l=level_min_o, returned_share=returned, domain_share=share,
+                     certified_one_step=None, one_step_cover=0.0, one_step_shortfall=math.inf,
+                     interpolation_floor=float(floor),
+                     lipschitz=tuple(float(v) for v in lips),
+                     fingerprint=fingerprint or level_fingerprint(dynamics, value_function, target, step, settings,
+                                                                  obstacle=obstacle),
+                     seconds=time.perf_counter() - started, mode="reach_avoid")
+
+
+def cached_safe_level(dynamics, value_function, target, step: float, directory, *,
+                      settings: LevelSettings | None = None, progress=None, obstacle=None) -> SafeLevel:
+    """`safe_level` (with an ``obstacle``: `reach_avoid_level`, ``target`` the target), loaded from
+    ``directory`` when a file with its fingerprint is there, else computed and written atomically.
+    A damaged or mismatched file is reported and recomputed."""
+    settings = settings or LevelSettings()
+    fp = level_fingerprint(dynamics, value_function, target, step, settings, obstacle=obstacle)
     path = Path(directory) / f"safe-level-{fp[:16]}.json"
     with io.fill_lock(path):  # processes asking at once: one computes, the others load its file
         if path.exists():
@@ -398,7 +662,11 @@ def cached_safe_level(dynamics, value_function, target, step: float, directory, 
                 return load_level(path, fp)
             except LevelFileError as exc:
                 warnings.warn(f"{exc}; recomputing", RuntimeWarning, stacklevel=2)
-        result = safe_level(dynamics, value_function, target, step, settings, progress, fingerprint=fp)
+        if obstacle is None:
+            result = safe_level(dynamics, value_function, target, step, settings, progress, fingerprint=fp)
+        else:
+            result = reach_avoid_level(dynamics, value_function, target, obstacle, step, settings, progress,
+                                       fingerprint=fp)
         try:
             save_level(result, path)
         except OSError as exc:  # a read-only or full cache folder: keep the result

@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-__all__ = ["NOMINALS", "StressNominal", "StressResult", "stress_cell"]
+__all__ = ["NOMINALS", "SYSTEMS", "StressNominal", "StressResult", "stress_cell"]
 
 NOMINALS = ("random", "greedy", "seek")
 
@@ -27,21 +27,30 @@ def _wrap_angle(a):
     return np.mod(a + math.pi, 2 * math.pi) - math.pi
 
 
+#: the systems `StressNominal` drives
+SYSTEMS = ("dubins", "dubins_moving", "blimp")
+
+
 class StressNominal:
     """A vectorised nominal for the Dubins cars (state (x, y, phi)) and the blimps (x, y, z, theta),
-    read from the layouts of `hjgym.problems`."""
+    read from the layouts of `hjgym.problems`; among moving disks (``"dubins_moving"``) the disks'
+    centres come from the observation, after the state and the time."""
 
     def __init__(self, kind: str, system: str, space, rng: np.random.Generator):
-        from hjgym.problems import BLIMP_LAYOUT, DUBINS_LAYOUT
+        from hjgym.problems import BLIMP_LAYOUT, DUBINS_LAYOUT, MOVING_DISKS_LAYOUT
 
         if kind not in NOMINALS:
             raise ValueError(f"unknown stress nominal {kind!r}; expected one of {NOMINALS}")
-        if system not in ("dubins", "blimp"):
-            raise ValueError(f"unknown system {system!r}; expected 'dubins' or 'blimp'")
+        if system not in SYSTEMS:
+            raise ValueError(f"unknown system {system!r}; expected one of {SYSTEMS}")
         self.kind, self.space, self.rng, self.blimp = kind, space, rng, system == "blimp"
+        self.moving = system == "dubins_moving"
         if self.blimp:
             self.goal = np.asarray(BLIMP_LAYOUT.goal)
             self.obstacles = np.asarray([s[:3] for s in BLIMP_LAYOUT.spheres])
+        elif self.moving:
+            self.goal = np.asarray(MOVING_DISKS_LAYOUT.goal)
+            self.obstacles = None
         else:
             self.goal = np.asarray(DUBINS_LAYOUT.goal)
             boxes = [((x0 + x1) / 2, (y0 + y1) / 2) for x0, y0, x1, y1 in DUBINS_LAYOUT.boxes]
@@ -63,6 +72,10 @@ class StressNominal:
                 np.float32)
         if self.kind == "greedy":
             return self._towards(obs, self.goal[None])
+        if self.moving:  # (x, y, phi, t, then each disk's centre): the disks where they are now
+            centres = obs[:, 4:].reshape(len(obs), -1, 2)
+            nearest = np.argmin(np.linalg.norm(obs[:, None, :2] - centres, axis=-1), axis=1)
+            return self._towards(obs, centres[np.arange(len(obs)), nearest])
         p = obs[:, : self.obstacles.shape[1]]
         nearest = np.argmin(np.linalg.norm(p[:, None] - self.obstacles[None], axis=-1), axis=1)
         return self._towards(obs, self.obstacles[nearest])
@@ -97,7 +110,7 @@ def stress_cell(venv, filter: str, nominal, episodes: int, *, seed: int = 0, **f
         policy = nominal
     else:
         problem = getattr(getattr(venv.unwrapped, "core", None), "problem_name", "")
-        system = "blimp" if problem.startswith("blimp") else "dubins"
+        system = "blimp" if problem.startswith("blimp") else "dubins_moving" if problem == "dubins_moving" else "dubins"
         policy = StressNominal(nominal, system, venv.single_action_space, np.random.default_rng(seed))
     quota = np.full(n, episodes // n) + (np.arange(n) < episodes % n)
     done = np.zeros(n, int)

@@ -15,8 +15,6 @@ import warnings
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -24,7 +22,7 @@ from hjgym import _files as io
 from hjgym.dynamics import Blimp4D, ControlAffineDynamics, Dubins3D
 from hjgym.problems.layouts import BLIMP_LAYOUT, DUBINS_LAYOUT, MOVING_DISKS_LAYOUT
 from hjgym.reach.grid import io as grid_io
-from hjgym.reach.grid.fields import node_states, on_nodes, takes_time
+from hjgym.reach.grid.fields import node_states, on_nodes_at, takes_time
 from hjgym.reach.grid.grid import Grid
 from hjgym.reach.grid.solver import Convergence, SolverSettings, evaluate_target, solve
 from hjgym.sets import Ball, TargetFunction, TimeVaryingTarget
@@ -101,18 +99,12 @@ class ReachProblem:
         if not takes_time(self.obstacle):
             return evaluate_target(self.obstacle, self.grid)
         ts = jnp.asarray(np.linspace(0.0, self.horizon, self.times or 2), jnp.float32)
-        return np.asarray(_sampled_in_time(self.obstacle, node_states(self.grid), ts), np.float32)
+        return np.asarray(on_nodes_at(self.obstacle, node_states(self.grid), ts), np.float32)
 
     def solve(self, progress: bool = True):
         return solve(self.dynamics, self.grid, self.target, self.horizon, self.mode, obstacle=self.obstacle,
                      times=self.times, convergence=self.convergence, settings=self.settings, progress=progress,
                      description=f"solving {self.name}")
-
-
-@eqx.filter_jit
-def _sampled_in_time(fn, states, ts):
-    """fn(x, t) on every node at each of the times ``ts``: (len(ts), *grid shape)."""
-    return jax.vmap(lambda t: on_nodes(lambda x: fn(x, t), states))(ts)
 
 
 def dubins() -> ReachProblem:

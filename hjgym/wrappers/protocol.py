@@ -10,7 +10,8 @@ An environment is *filterable* when its unwrapped object gives:
 * ``time`` -- the time t since the episode started (seconds; liveness value functions use it);
 * ``value_function()`` -- its value function (a `ValueFunction`);
 * ``reach_mode`` -- ``"safety"``, ``"liveness"`` or ``"reach_avoid"`` (`hjgym._modes.MODES`);
-* ``target_function`` -- l(x), for the CBF baseline (optional).
+* ``target_function`` -- l(x), for the CBF baseline and the safe level (optional);
+* ``obstacle_function`` -- a reach-avoid problem's obstacle o(x) or o(x, t), for its level (optional).
 
 hjgym's environments implement this. Because the wrapper reads it from ``env.unwrapped``, it
 works through any stack of other wrappers. A user's own environment can be filtered without
@@ -52,6 +53,7 @@ class FilterSource:
     state_fn: Callable[[Any], np.ndarray]
     time_fn: Callable[[Any], float]
     target: Any = None
+    obstacle: Any = None
 
 
 def _unwrapped_attr(env, name):
@@ -59,7 +61,7 @@ def _unwrapped_attr(env, name):
 
 
 def resolve_source(env, *, dynamics=None, value_function=None, mode=None, state_fn=None, time_fn=None,
-                   target=None, need_value_function: bool = True) -> FilterSource:
+                   target=None, obstacle=None, need_value_function: bool = True) -> FilterSource:
     """Fill what the caller did not give from the environment's protocol, or explain what is missing."""
     base = env.unwrapped
     missing = []
@@ -85,6 +87,8 @@ def resolve_source(env, *, dynamics=None, value_function=None, mode=None, state_
         mode = getattr(base, "reach_mode", None) or "safety"
     if target is None:
         target = getattr(base, "target_function", None)
+    if obstacle is None:
+        obstacle = getattr(base, "obstacle_function", None)
     if value_function is None and need_value_function:
         provider = getattr(base, "value_function", None)
         if callable(provider):
@@ -98,4 +102,4 @@ def resolve_source(env, *, dynamics=None, value_function=None, mode=None, state_
             f"{type(base).__name__} does not provide {missing} for the safety filter; implement the "
             f"hjgym.wrappers.FilterableEnv protocol or pass them (dynamics=..., value_function=..., "
             f"state_fn=lambda env: ...)")
-    return FilterSource(dynamics, value_function, mode, state_fn, time_fn, target)
+    return FilterSource(dynamics, value_function, mode, state_fn, time_fn, target, obstacle)

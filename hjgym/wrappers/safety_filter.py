@@ -108,8 +108,9 @@ def _progress_bar(description: str):
 def _resolve_level(level, spec, source, step, env):
     """The filter's level c: a number, or ``"auto"`` (the default): the safe level of
     `hjgym.filters.level` for a sampled-data LR, SLR or SB on a time-invariant grid value function
-    of a safety problem (computed once, cached beside the value functions), else 0 (the paper's
-    filters: continuous time, a liveness problem, a learned value function). Returns the level
+    of a safety problem, or on any grid value function of a reach-avoid one (computed once, cached
+    beside the value functions), else 0 (the paper's filters: continuous time, a liveness
+    problem, a learned value function). Returns the level
     (None for filters without one) and the `SafeLevel` it came from, if any."""
     if not _takes(spec, "level"):
         if level not in (None, "auto"):
@@ -123,15 +124,19 @@ def _resolve_level(level, spec, source, step, env):
         return float(level), None
     if step is None or not supports_level(source.value_function, source.mode):
         return 0.0, None
-    if source.target is None:
-        warnings.warn("the environment gives no target function l(x), so the safe level cannot be checked; the "
-                      "filter runs at level 0 (pass target=... or level=...)", RuntimeWarning, stacklevel=4)
+    reach_avoid = source.mode == "reach_avoid"
+    if source.target is None or (reach_avoid and source.obstacle is None):
+        what = "obstacle function o(x, t)" if source.target is not None else "target function l(x)"
+        warnings.warn(f"the environment gives no {what}, so the safe level cannot be checked; the filter runs at "
+                      f"level 0 (pass {'obstacle' if source.target is not None else 'target'}=... or level=...)",
+                      RuntimeWarning, stacklevel=4)
         return 0.0, None
     from hjgym._files import dynamics_fingerprint
     from hjgym.problems import cache_dir
 
     found = cached_safe_level(source.dynamics, source.value_function, source.target, step, cache_dir(),
-                              progress=_progress_bar(f"safe level at step {step:g} s (once, then cached)"))
+                              progress=_progress_bar(f"safe level at step {step:g} s (once, then cached)"),
+                              obstacle=source.obstacle if reach_avoid else None)
     if found.level is None:
         raise ValueError(f"no safe level for this value function at the control step {step:g} s: "
                          f"{found.summary()}. Pass level=<number> to choose one (the paper's filters: step=None, "
@@ -213,11 +218,11 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         level: ``"auto"`` (default) or a number: the level c at which LR and SLR switch and SB
             settles (``epsilon`` is a margin on top). ``"auto"`` is the safe level of
             `hjgym.filters.level` for a sampled-data filter on a time-invariant grid value
-            function of a safety problem (computed once per value function and step, then cached
-            beside the value functions), and 0 otherwise. The paper's filters: ``step=None,
-            level=0``.
-        value_function, dynamics, mode, target, state_fn, time_fn: override what the environment
-            provides (see `hjgym.wrappers.protocol`).
+            function of a safety problem, or the reach-avoid level (< 0) on a grid value function
+            of a reach-avoid one (computed once per value function and step, then cached beside
+            the value functions), and 0 otherwise. The paper's filters: ``step=None, level=0``.
+        value_function, dynamics, mode, target, obstacle, state_fn, time_fn: override what the
+            environment provides (see `hjgym.wrappers.protocol`).
         clip_actions: clip out-of-bounds nominal actions (reported as ``nominal_clipped``) instead
             of raising.
         report_time: write the filter's wall-clock time into ``info`` (``solve_time_s``); with
@@ -234,20 +239,20 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def __init__(self, env: gym.Env, filter: str | Filter = "smooth_blending", *, gamma=None, epsilon=None,
                  gain=None, order=None, equality=None, step="auto", level="auto", value_function=None, dynamics=None,
-                 mode=None, target=None, state_fn=None, time_fn=None, clip_actions: bool = False,
+                 mode=None, target=None, obstacle=None, state_fn=None, time_fn=None, clip_actions: bool = False,
                  action_tolerance: float = 1e-6, report_time: bool = True):
         gym.utils.RecordConstructorArgs.__init__(
             self, filter=filter, gamma=gamma, epsilon=epsilon, gain=gain, order=order, equality=equality, step=step,
             level=level, value_function=value_function, dynamics=dynamics, mode=mode, target=target,
-            state_fn=state_fn, time_fn=time_fn, clip_actions=clip_actions, action_tolerance=action_tolerance,
-            report_time=report_time)
+            obstacle=obstacle, state_fn=state_fn, time_fn=time_fn, clip_actions=clip_actions,
+            action_tolerance=action_tolerance, report_time=report_time)
         gym.Wrapper.__init__(self, env)
         self.report_time = report_time
         if not isinstance(env.action_space, gym.spaces.Box):
             raise ValueError(f"SafetyFilterWrapper needs a Box action space; got {env.action_space}")
         needs_vf = not (isinstance(filter, Filter) or filter_key(filter) in ("cbf", "none"))
         self.source = resolve_source(env, dynamics=dynamics, value_function=value_function, mode=mode,
-                                     state_fn=state_fn, time_fn=time_fn, target=target,
+                                     state_fn=state_fn, time_fn=time_fn, target=target, obstacle=obstacle,
                                      need_value_function=needs_vf)
         self.filter, self.safe_level = _build_filter(filter, self.source, env, step=step, level=level, gamma=gamma,
                                                      epsilon=epsilon, gain=gain, order=order, equality=equality)
@@ -300,13 +305,13 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstr
 
     def __init__(self, env: gym.vector.VectorEnv, filter: str | Filter = "smooth_blending", *, gamma=None,
                  epsilon=None, gain=None, order=None, equality=None, step="auto", level="auto", value_function=None,
-                 dynamics=None, mode=None, target=None, states_fn=None, times_fn=None, clip_actions: bool = False,
-                 action_tolerance: float = 1e-6, report_time: bool = True):
+                 dynamics=None, mode=None, target=None, obstacle=None, states_fn=None, times_fn=None,
+                 clip_actions: bool = False, action_tolerance: float = 1e-6, report_time: bool = True):
         gym.utils.RecordConstructorArgs.__init__(
             self, filter=filter, gamma=gamma, epsilon=epsilon, gain=gain, order=order, equality=equality, step=step,
             level=level, value_function=value_function, dynamics=dynamics, mode=mode, target=target,
-            states_fn=states_fn, times_fn=times_fn, clip_actions=clip_actions, action_tolerance=action_tolerance,
-            report_time=report_time)
+            obstacle=obstacle, states_fn=states_fn, times_fn=times_fn, clip_actions=clip_actions,
+            action_tolerance=action_tolerance, report_time=report_time)
         gym.vector.VectorWrapper.__init__(self, env)
         self.report_time = report_time
         space = env.single_action_space
@@ -316,7 +321,7 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstr
         needs_vf = not (isinstance(filter, Filter) or filter_key(filter) in ("cbf", "none"))
         self.source = resolve_source(probe, dynamics=dynamics, value_function=value_function, mode=mode,
                                      state_fn=lambda e: None, time_fn=lambda e: 0.0, target=target,
-                                     need_value_function=needs_vf)
+                                     obstacle=obstacle, need_value_function=needs_vf)
         self.filter, self.safe_level = _build_filter(filter, self.source, probe, step=step, level=level, gamma=gamma,
                                                      epsilon=epsilon, gain=gain, order=order, equality=equality)
         self._report = _report(self.filter)
@@ -374,7 +379,7 @@ class _Attrs:
     """Reads protocol attributes of an async vector environment's first sub-environment."""
 
     def __init__(self, vec_env):
-        for name in ("dynamics", "reach_mode", "target_function", "dt", "model_mismatch"):
+        for name in ("dynamics", "reach_mode", "target_function", "obstacle_function", "dt", "model_mismatch"):
             try:
                 setattr(self, name, vec_env.get_attr(name)[0])
             except Exception:  # noqa: BLE001 - an attribute the sub-environment does not have

@@ -138,24 +138,34 @@ def test_render_draws_the_disks_where_they_are(dubins_moving_vf):
     assert np.mean(np.any(first != later, axis=-1)) > 0.02
 
 
-def test_the_wrapper_at_its_defaults_refuses_a_margin_on_the_obstacle_s_edge(dubins_moving_vf):
+def test_the_wrapper_refuses_a_reach_avoid_filter_on_the_obstacle_s_edge(dubins_moving_vf):
     env = gym.make(ENV_ID, value_function=dubins_moving_vf)
     with pytest.raises(ValueError, match=r"level \+ epsilon < 0"):
         SafetyFilterWrapper(env, "least_restrictive", level=0.0)
 
 
-@pytest.mark.slow  # solves the 41 x 81 x 33 grid (about 8 s) and runs 200 filtered episodes: ~60 s
-@pytest.mark.parametrize("name", ["least_restrictive", "smooth_blending", "reach"])
-def test_filtered_greedy_episodes_reach_the_goal_without_touching_a_disk(name, envs_cache):
-    """From the env's own starts, the greedy nominal (which alone collides, most of the time)
-    through the filter: no episode touches a disk or a wall, every one reaches the goal."""
-    vf = hjgym.value_function(get_problem("dubins_moving").with_grid((41, 81, 33)), progress=False,
-                              directory=envs_cache, out_of_domain="clamp")
+MEDIUM_GRID = (31, 61, 25)
+
+
+@pytest.fixture(scope="module")
+def medium_vf(envs_cache):
+    return hjgym.value_function(get_problem("dubins_moving").with_grid(MEDIUM_GRID), progress=False,
+                                directory=envs_cache, out_of_domain="clamp")
+
+
+@pytest.mark.slow  # the reach-avoid level of the 31 x 61 x 25 grid (~40 s once, then cached) and 200 episodes
+@pytest.mark.parametrize("name", ["least_restrictive", "smooth_least_restrictive", "smooth_blending", "reach"])
+def test_filtered_greedy_episodes_reach_the_goal_without_touching_a_disk(name, medium_vf):
+    """At the wrapper's defaults (the sampled-data filter at the verified reach-avoid level,
+    `hjgym.filters.level.reach_avoid_level`), from the env's own starts, the greedy nominal (which
+    alone collides in most episodes): no episode touches a disk or a wall, every one reaches the goal."""
     n = 200
-    venv = gym.make_vec(ENV_ID, num_envs=n, vectorization_mode="vector_entry_point", value_function=vf,
+    venv = gym.make_vec(ENV_ID, num_envs=n, vectorization_mode="vector_entry_point", value_function=medium_vf,
                         autoreset_mode="Disabled")
-    params = {} if name == "reach" else {"epsilon": -0.1}
-    wrapped = VectorSafetyFilterWrapper(venv, name, **params)
+    wrapped = VectorSafetyFilterWrapper(venv, name)
+    level = wrapped.safe_level
+    if name != "reach":
+        assert level is not None and level.mode == "reach_avoid" and level.level < -level.interpolation_floor
     bare = gym.make_vec(ENV_ID, num_envs=n, vectorization_mode="vector_entry_point", autoreset_mode="Disabled")
     results = {}
     for label, env in (("filtered", wrapped), ("bare", bare)):
@@ -172,6 +182,8 @@ def test_filtered_greedy_episodes_reach_the_goal_without_touching_a_disk(name, e
             done |= term | trunc
             if done.all():
                 break
-        results[label] = (collided.sum(), reached.sum(), min_clearance)
-    assert results["bare"][0] > n // 4, results  # the nominal alone does collide
+        results[label] = (int(collided.sum()), int(reached.sum()), min_clearance)
+    assert results["bare"][0] > n // 2, results  # the nominal alone does collide
     assert results["filtered"][0] == 0 and results["filtered"][1] == n, results
+    if name != "reach":
+        assert info["safety_filter"]["level"] == pytest.approx(level.level)

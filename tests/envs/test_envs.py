@@ -97,8 +97,8 @@ def test_checkers_under_the_filter_wrapper(env_id, request):
     flt = dict(filter="none") if vf is None else dict(filter="smooth_blending", gamma=2.0)
     if env_id == "hjgym/BlimpWalls-v0":  # its 21 x 21 x 11 x 9 grid has no safe level (test_envs_blimp_walls.py)
         flt["level"] = 0
-    if env_id == "hjgym/DubinsMovingObstacles-v0":  # reach-avoid: the filter needs a margin inside {V <= 0}
-        flt["epsilon"] = -0.1
+    if env_id == "hjgym/DubinsMovingObstacles-v0":  # reach-avoid: a margin of its own, not the level's (slow)
+        flt.update(level=0, epsilon=-0.1)
     kwargs = {} if vf is None else {"value_function": vf}
     # report_time=False: the checker compares the infos of two identical steps exactly
     checked(check_env, SafetyFilterWrapper(gym.make(env_id, **kwargs), report_time=False, **flt))

@@ -12,7 +12,9 @@ import pytest
 from _systems import SimpleMotion
 
 from hjgym.dynamics import rk4_step
+from hjgym.filters import level as level_module
 from hjgym.filters import make_filter
+from hjgym.filters.level import LevelSettings, cached_safe_level, reach_avoid_level
 from hjgym.reach import Grid, solve
 
 GOAL, GOAL_R = np.array([1.2, 0.0], np.float32), 0.2
@@ -65,7 +67,7 @@ def _rollout(dyn, flt, nominal, x0, steps):
 
 @pytest.mark.slow  # 1,000 closed-loop runs; the fast loop keeps the margin check below
 @pytest.mark.parametrize("nominal", list(NOMINALS))
-def test_reach_avoid_filters_reach_the_goal_and_miss_the_moving_obstacle(problem, nominal):
+def test_reach_avoid_filters_reach_the_goal_and_miss_the_moving_obstacle(problem, level, nominal):
     dyn, vf = problem
     rng = np.random.default_rng(0)
     pts = rng.uniform(-1.9, 1.9, (20000, 2)).astype(np.float32)
@@ -86,6 +88,9 @@ def test_reach_avoid_filters_reach_the_goal_and_miss_the_moving_obstacle(problem
         "lr": make_filter("lr", dyn, vf, mode="reach_avoid", epsilon=-0.05, step=DT),
         "slr": make_filter("slr", dyn, vf, mode="reach_avoid", epsilon=-0.05, step=DT),
         "sb1": make_filter("sb", dyn, vf, mode="reach_avoid", gamma=1.0, epsilon=-0.05, step=DT),
+        # at the verified level, no margin of the user's
+        "lr at the level": make_filter("lr", dyn, vf, mode="reach_avoid", level=level.level, step=DT),
+        "sb1 at the level": make_filter("sb", dyn, vf, mode="reach_avoid", gamma=1.0, level=level.level, step=DT),
     }
     for name, flt in filters.items():
         l_min, o_min = (np.asarray(a) for a in _rollout(dyn, flt, nom, jnp.asarray(x0), steps))
@@ -103,3 +108,45 @@ def test_a_reach_avoid_filter_without_a_margin_is_refused(problem):
             make_filter(name, dyn, vf, mode="reach_avoid", **params)
     make_filter("lr", dyn, vf, mode="reach_avoid", epsilon=-0.01)
     make_filter("reach", dyn, vf, mode="reach_avoid")  # pi* has no switch to ride the edge
+
+
+LEVEL_SETTINGS = LevelSettings(horizon=1.0, time_stride=0.5)
+
+
+@pytest.fixture(scope="module")
+def level(problem):
+    dyn, vf = problem
+    return reach_avoid_level(dyn, vf, target, obstacle, DT, LEVEL_SETTINGS)
+
+
+def test_the_reach_avoid_level_is_found_from_fallback_rollouts(problem, level):
+    """The level is < 0 and below both checks: at c = 0 some of the fallback's rollouts from the
+    band touch the moving disk (held steps along its edge), at the level none does; and it lies
+    below the interpolation floor, which here is its closed form: o is a distance (slope 1) on a
+    0.05 m grid, moving 0.9 m/s between snapshots 0.1 s apart, so between the nodes o can lie
+    below -V by 0.05 / 2 + 0.05 / 2 + 0.9 * 0.1 / 2 = 0.095 (the sampled LR at V = -0.003, where
+    the rollouts alone put the level, touched the disk in 4 of 200 runs)."""
+    dyn, vf = problem
+    assert level.mode == "reach_avoid" and level.level is not None and -0.3 < level.level < 0, level.summary()
+    assert level.failing_at_zero > 0 and level.min_l > 0 and level.nodes_checked > 100, level.summary()
+    assert level.interpolation_floor == pytest.approx(0.095, abs=0.003)
+    assert level.level < -level.interpolation_floor
+    values = np.asarray(vf.values)
+    share = np.sum((values > level.level) & (values <= 0)) / np.sum(values <= 0)
+    assert level.domain_share == pytest.approx(share, abs=0.05)  # over the checked output times
+    assert "reach-avoid level c = " in level.summary()
+
+
+def test_the_reach_avoid_level_is_cached_under_the_obstacle_s_values(problem, level, tmp_path):
+    dyn, vf = problem
+    first = cached_safe_level(dyn, vf, target, DT, tmp_path, settings=LEVEL_SETTINGS, obstacle=obstacle)
+    assert first.level == level.level and len(list(tmp_path.glob("safe-level-*.json"))) == 1
+
+    def slower(x, t):  # another obstacle, as a plain function too: its values tell it apart
+        return jnp.linalg.norm(x - (OBST_C0 + 0.5 * OBST_V * t)) - OBST_R
+
+    fp = level_module.level_fingerprint
+    assert fp(dyn, vf, target, DT, LEVEL_SETTINGS, obstacle=slower) != first.fingerprint
+    assert fp(dyn, vf, target, DT, LEVEL_SETTINGS, obstacle=obstacle) == first.fingerprint
+    assert fp(dyn, vf, target, DT, LevelSettings(horizon=1.0, time_stride=0.25), obstacle=obstacle) != first.fingerprint
+    assert cached_safe_level(dyn, vf, target, DT, tmp_path, settings=LEVEL_SETTINGS, obstacle=obstacle) == first

@@ -21,7 +21,7 @@ from hjgym.reach.grid.grid import Grid
 from hjgym.reach.grid.kernel import to_work_layout
 
 __all__ = ["ConstantField", "Field", "FunctionField", "SampledField", "as_field", "node_states", "on_nodes",
-           "takes_time"]
+           "on_nodes_at", "takes_time"]
 
 
 def node_states(grid: Grid) -> jnp.ndarray:
@@ -92,6 +92,12 @@ class FunctionField(Field):
             raise ValueError(f"a function of (x, t) must return a scalar per state; got shape "
                              f"{values.shape[len(self.shape):]}")
         return to_work_layout(values.astype(jnp.float32), self.shape)
+
+
+@eqx.filter_jit
+def on_nodes_at(fn: Callable, states: jnp.ndarray, ts: jnp.ndarray) -> jnp.ndarray:
+    """``fn(x, t)`` on every node of ``states`` at each of the times ``ts``: (len(ts), *nodes)."""
+    return jax.vmap(lambda t: on_nodes(lambda x: fn(x, t), states))(ts)
 
 
 @eqx.filter_jit
