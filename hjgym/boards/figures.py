@@ -62,9 +62,12 @@ def _scene(ax, env_id: str) -> tuple[int, int]:
     from hjgym.envs import rendering
 
     if "Dubins" in env_id:
-        from hjgym.problems import DUBINS_LAYOUT as lay
+        from hjgym.problems import DUBINS_LAYOUT, MOVING_DISKS_LAYOUT
 
+        lay = MOVING_DISKS_LAYOUT if "DubinsMoving" in env_id else DUBINS_LAYOUT
         rendering.draw_dubins_arena(ax, lay, zorder=1, wall_width=1.5)
+        if lay is MOVING_DISKS_LAYOUT:
+            rendering.draw_disk_paths(ax, lay, zorder=1)
         ax.set_xlim(0, lay.width)
         ax.set_ylim(0, lay.length)
         ax.set_xticks([0, 1, 2])
@@ -109,7 +112,10 @@ def _scene_legend(env_id: str, *, paths: bool = True, contour: str = ""):
                     Patch(color=GOAL_COLOR, label="goal")]
     else:
         handles += [Patch(color=OBSTACLE_COLOR, label="obstacle"), Patch(color=GOAL_COLOR, label="goal")]
-        if "Dubins" in env_id:
+        if "DubinsMoving" in env_id:
+            handles.append(Line2D([], [], ls=":", color="0.35", lw=1.0,
+                                  label="moving disk: at t = 0 (light) and its centre's path to the horizon"))
+        elif "Dubins" in env_id:
             handles.append(Line2D([], [], ls="--", color="0.3", lw=0.8,
                                   label="obstacle grown by the robot's radius (collision boundary)"))
     if paths:

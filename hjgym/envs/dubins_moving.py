@@ -87,9 +87,11 @@ class DubinsMovingObstaclesEnv(HJEnv):
     (reach the goal within the horizon, keeping out of the disks and the walls, the obstacle
     o(x, t) a function of time; `hjgym.reach.solve(..., mode="reach_avoid", obstacle=o)`).
     The robot is a disk of radius 0.1 m; o(x, t) is the disks inflated by it and the walls moved
-    in by it. Filter it with ``hjgym.wrappers.SafetyFilterWrapper``, which reads
-    ``reach_mode = "reach_avoid"`` and the time: the liveness filters with a margin epsilon < 0
-    (they keep V <= epsilon, so o >= -epsilon; at epsilon = 0 they refuse).
+    in by it (``obstacle_function``). Filter it with ``hjgym.wrappers.SafetyFilterWrapper``, which
+    reads ``reach_mode = "reach_avoid"``, the time and o: at its defaults the sampled-data filters
+    keep V <= c at the verified reach-avoid level c < 0 (`hjgym.filters.level.reach_avoid_level`;
+    c = -0.068 on the default grid at dt = 0.05 s, computed once in about 4 min on 2 cores, then
+    cached), and a level of 0 is refused (the held steps would ride the obstacle's edge).
 
     ## Action Space
     ``Box(-0.75, 0.75, (1,), float32)``: the turn rate u in rad/s. Actions outside the bounds or

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["BRT_COLOR", "GOAL_COLOR", "GROUND_COLOR", "OBSTACLE_COLOR", "Scene", "Window", "draw_blimp_footprints",
-           "draw_dubins_arena", "draw_rocket_ground", "rounded_box", "values_on"]
+           "draw_disk_paths", "draw_dubins_arena", "draw_rocket_ground", "rounded_box", "values_on"]
 
 BRT_COLOR = (0.20, 0.45, 0.85, 0.35)  # the BRT slice {V <= 0}, translucent blue
 OBSTACLE_COLOR = "0.35"
@@ -71,6 +71,19 @@ def draw_dubins_arena(ax, layout, *, zorder: int = 2, wall_width: float = 2.0) -
     for patch in inflation:
         ax.add_patch(patch)
     return inflation
+
+
+def draw_disk_paths(ax, layout, *, zorder: int = 1) -> None:
+    """A `MovingDisksLayout`'s disks at t = 0 (light) and their centres' paths to the horizon
+    (dotted, an arrow at the end): the static picture of obstacles that move."""
+    from matplotlib.patches import Circle
+
+    start, end = layout.disk_centers(0.0), layout.disk_centers(layout.horizon)
+    for (x0, y0), (x1, y1), r in zip(start, end, layout.disk_radii(), strict=True):
+        ax.add_patch(Circle((x0, y0), r, color=OBSTACLE_COLOR, alpha=0.35, zorder=zorder))
+        ax.plot([x0, x1], [y0, y1], ls=":", color="0.35", lw=1.0, zorder=zorder)
+        ax.annotate("", (x1, y1), (x1 - 0.05 * (x1 - x0), y1 - 0.05 * (y1 - y0)), zorder=zorder,
+                    arrowprops=dict(arrowstyle="->", color="0.35", lw=1.0))
 
 
 def draw_blimp_footprints(ax, layout, *, zorder: int = 1) -> None:

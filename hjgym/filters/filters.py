@@ -208,8 +208,9 @@ class _ValueFilter(Filter):
             raise ValueError(f"{name}: a reach-avoid filter needs level + epsilon < 0, a margin inside "
                              f"{{V <= 0}} (V >= -o there, so it keeps o >= -(level + epsilon)); got level "
                              f"{float(level):g} + epsilon {float(epsilon):g}. At 0 the held steps ride the "
-                             "obstacle's edge and enter it (tests/filters/test_reach_avoid_filters.py); "
-                             "epsilon=-0.1 kept LR and SLR clear in 3,000 Dubins episodes (bench/reach_avoid.py)")
+                             "obstacle's edge and enter it (tests/filters/test_reach_avoid_filters.py). The "
+                             "filter wrappers' level='auto' finds a verified level for a grid value function "
+                             "(hjgym.filters.level.reach_avoid_level); or pass epsilon < 0")
 
     def threshold(self, epsilon, level):
         """Where LR and SLR switch and SB settles: the level c (`hjgym.filters.level`, 0 for the

@@ -138,9 +138,10 @@ def _resolve_level(level, spec, source, step, env):
                               progress=_progress_bar(f"safe level at step {step:g} s (once, then cached)"),
                               obstacle=source.obstacle if reach_avoid else None)
     if found.level is None:
+        choose = ("level=<number below 0> (or level=0 with epsilon < 0)" if reach_avoid else
+                  "level=<number> to choose one (the paper's filters: step=None, level=0)")
         raise ValueError(f"no safe level for this value function at the control step {step:g} s: "
-                         f"{found.summary()}. Pass level=<number> to choose one (the paper's filters: step=None, "
-                         f"level=0), or solve the value function on a finer grid")
+                         f"{found.summary()}. Pass {choose}, or solve the value function on a finer grid")
     mismatch = getattr(env.unwrapped, "model_mismatch", None)
     solved_for = getattr(source.value_function, "metadata", {}).get("dynamics_fingerprint")
     if not mismatch and solved_for is not None and solved_for != dynamics_fingerprint(source.dynamics):
