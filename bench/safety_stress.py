@@ -52,6 +52,7 @@ ENVS = {
     "blimp-adversarial": (BlimpVectorEnv, {"disturbance": "adversarial"}),
     "blimp-walls-adversarial": (BlimpWallsVectorEnv, {"disturbance": "adversarial"}),
     "dubins-moving": (DubinsMovingObstaclesVectorEnv, {}),  # reach-avoid: seek chases the nearest moving disk
+    "dubins-moving-wobbling": (DubinsMovingObstaclesVectorEnv, {"disks": "wobbling"}),
 }
 FILTERS = {
     "none": ("none", {}),

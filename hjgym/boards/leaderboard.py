@@ -402,14 +402,14 @@ def _board_readme(board, entries, rows_by_entry, blocked, result, summary, figur
             lines += [f"![{p.stem}](figures/{p.name})", ""]
     lines += ["## Columns", "",
               "Per episode (see `hjgym.metrics.metrics`), then the mean over episodes: **success** (safety and "
-              "reach-avoid: the goal reached with no violating step; liveness: the target reached), **min l** "
-              "(min over the episode's states of the signed distance to the obstacles -- negative inside one "
-              "-- or, for liveness, to the target set; mean over episodes and the worst episode), **total cost** (minus the "
-              "environment's return: its objective), **control energy** (sum ||u_k||^2 delta), **jerk energy** "
-              "(sum ||(u_k - u_{k-1}) / delta||^2 delta), **nominal / filter ms/step** (wall-clock time of the "
-              "nominal controller's call and of the filter, per step: mean and p95, averaged over episodes), "
-              "**intervened** (the fraction of steps whose applied action differs from the nominal one), "
-              "**violations/ep** (steps whose constraint cost `info['cost']` is positive).", "",
+              "reach-avoid: the goal reached with no violating step; liveness: the target reached), **min l** (min "
+              "over the episode's states of the signed distance to the obstacles -- negative inside one -- or, for "
+              "liveness, to the target set; mean over episodes and the worst episode), **total cost** (minus the "
+              "environment's return: its objective), **control energy** (sum ||u_k||^2 delta), **jerk energy** (sum"
+              " ||(u_k - u_{k-1}) / delta||^2 delta), **nominal / filter ms/step** (wall-clock time of the nominal "
+              "controller's call and of the filter, per step: mean and p95, averaged over episodes), **intervened**"
+              " (the fraction of steps whose applied action differs from the nominal one), **violations/ep** (steps"
+              " whose constraint cost `info['cost']` is positive).", "",
               f"Raw rows: `{summary['results']}` (one episode a "
               f"{'row' if summary['results'].endswith('.parquet') else 'line'}, with its configuration and "
               "fingerprint).", ""]

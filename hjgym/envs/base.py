@@ -141,7 +141,8 @@ class Core:
         """A start state (n,) drawn with ``rng``."""
         raise NotImplementedError
 
-    def render(self, state: np.ndarray, path: np.ndarray, time: float) -> np.ndarray:
+    def render(self, state: np.ndarray, path: np.ndarray, time: float, row: int = 0) -> np.ndarray:
+        """The picture of row ``row`` at ``state`` after ``path``, at ``time`` (an RGB array)."""
         raise NotImplementedError
 
     def disturbances(self, rngs, active: np.ndarray) -> np.ndarray:

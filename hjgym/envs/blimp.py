@@ -95,7 +95,7 @@ class _BlimpCoreBase(Core):
                                                          self.summary)
         return np.asarray(self._adversarial_step(self.value_function(), self.states, actions))
 
-    def render(self, state, path, time):
+    def render(self, state, path, time, row=0):
         if self._scene is None:
             self._scene = _BlimpScene(self.layout, self.title)
         return self._scene.frame(state, path, time, self.cached_value_function)

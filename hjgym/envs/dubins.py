@@ -64,7 +64,7 @@ class DubinsCore(Core):
         clearance = self.world.clearances(self.space, self.states[:, :2])
         return clearance, clearance <= 0.0
 
-    def render(self, state, path, time):
+    def render(self, state, path, time, row=0):
         if self._scene is None:
             self._scene = DubinsScene(self.layout, "DubinsClutter-v0")
         return self._scene.frame(state, path, time, self.cached_value_function)

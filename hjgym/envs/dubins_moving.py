@@ -13,7 +13,10 @@ from hjgym.envs.dubins_world import DubinsScene
 from hjgym.envs.single import HJEnv
 from hjgym.envs.vector import HJVectorEnv
 
-__all__ = ["DubinsMovingCore", "DubinsMovingObstaclesEnv", "DubinsMovingObstaclesVectorEnv"]
+__all__ = ["DISKS", "DubinsMovingCore", "DubinsMovingObstaclesEnv", "DubinsMovingObstaclesVectorEnv"]
+
+#: the env's ``disks`` argument -> the named problem its value function is solved from
+DISKS = {"known": "dubins_moving", "wobbling": "dubins_moving_wobble"}
 
 
 class DubinsMovingCore(Core):
@@ -22,12 +25,15 @@ class DubinsMovingCore(Core):
     problem_name = "dubins_moving"
 
     def __init__(self, num_envs: int = 1, *, dt: float = 0.05, substeps: int = 5, horizon: float | None = None,
-                 start_noise=(0.3, 0.2, 0.5), terminate_on_collision: bool = True, violation_penalty: float = 0.0,
-                 value_function=None, value_grid=None, value_progress: bool = True):
-        from hjgym.problems import MOVING_DISKS_LAYOUT, get_problem
+                 start_noise=(0.3, 0.2, 0.5), disks: str = "known", terminate_on_collision: bool = True,
+                 violation_penalty: float = 0.0, value_function=None, value_grid=None, value_progress: bool = True):
+        from hjgym.problems import MOVING_DISKS_LAYOUT, WOBBLING_DISKS_LAYOUT, get_problem
 
-        problem = get_problem("dubins_moving")
-        lay = self.layout = MOVING_DISKS_LAYOUT
+        if disks not in DISKS:
+            raise ValueError(f"disks must be one of {sorted(DISKS)}; got {disks!r}")
+        self.problem_name = DISKS[disks]
+        problem = get_problem(self.problem_name)
+        lay = self.layout = WOBBLING_DISKS_LAYOUT if disks == "wobbling" else MOVING_DISKS_LAYOUT
         horizon = lay.horizon if horizon is None else horizon
         if isinstance(horizon, bool) or not (isinstance(horizon, numbers.Real) and 0 < horizon <= lay.horizon):
             raise ValueError(f"horizon must be a number of seconds in (0, {lay.horizon:g}], the time the value "
@@ -35,7 +41,7 @@ class DubinsMovingCore(Core):
         # the observation: the state, the time and the disks' centres (the room, and the paths' ends beyond it)
         ends = lay.disk_centers(np.array([0.0, lay.horizon]))  # (2, k, 2)
         room = np.broadcast_to([[[0.0, 0.0]], [[lay.width, lay.length]]], (2, len(lay.disks), 2))
-        ends = np.concatenate([ends, room])
+        ends = np.concatenate([ends - lay.wobble, ends + lay.wobble, room])
         self._setup(num_envs, problem.dynamics, problem.target, "reach_avoid", DubinsSummary(lay), dt, substeps,
                     horizon, (0.0, 0.0, -math.pi, 0.0, *ends.min(axis=0).ravel()),
                     (lay.width, lay.length, math.pi, lay.horizon, *ends.max(axis=0).ravel()),
@@ -45,13 +51,18 @@ class DubinsMovingCore(Core):
         self.value_grid, self.value_progress = value_grid, value_progress
         self.start_noise = start_noise_of(start_noise)
         self.times = np.zeros(self.num_envs, np.float64)
+        self.phases = np.zeros((self.num_envs, len(lay.disks)), np.float64)  # of the wobble, per row and disk
         self._scene = None
+
+    def disk_centers(self) -> np.ndarray:
+        """Where each row's disks are now: (N, k, 2)."""
+        return self.layout.disk_centers(self.times, self.phases)
 
     def sample_start(self, rng):
         return dubins_start(self.layout, self.start_noise, rng)
 
     def ground_truth(self, l_values, collision):
-        clearance = self.layout.clearance(self.states[:, :2], self.times)
+        clearance = self.layout.clearance(self.states[:, :2], self.times, self.phases)
         return clearance, clearance <= 0.0
 
     def transition(self, actions, rngs, active, steps):
@@ -60,17 +71,20 @@ class DubinsMovingCore(Core):
 
     def reset_rows(self, rows, rngs, states=None):
         self.times[rows] = 0.0
+        if self.layout.wobble:  # each episode's own pattern, from its row's generator (before the start)
+            for i in np.flatnonzero(rows):
+                self.phases[i] = rngs[i].uniform(0.0, 2 * math.pi, len(self.layout.disks))
         return super().reset_rows(rows, rngs, states)
 
     def observe(self, rngs, rows=None):
-        centres = self.layout.disk_centers(self.times).reshape(self.num_envs, -1)
+        centres = self.disk_centers().reshape(self.num_envs, -1)
         obs = np.concatenate([self.states, self.times[:, None], centres], axis=1)
         return np.minimum(np.maximum(obs, self.obs_low), self.obs_high).astype(np.float32)
 
-    def render(self, state, path, time):
+    def render(self, state, path, time, row=0):
         if self._scene is None:
             self._scene = DubinsScene(self.layout, "DubinsMovingObstacles-v0")
-        return self._scene.frame(state, path, time, self.cached_value_function)
+        return self._scene.frame(state, path, time, self.cached_value_function, disk_phases=self.phases[row])
 
 
 class DubinsMovingObstaclesEnv(HJEnv):
@@ -93,14 +107,20 @@ class DubinsMovingObstaclesEnv(HJEnv):
     c = -0.068 on the default grid at dt = 0.05 s, computed once in about 4 min on 2 cores, then
     cached), and a level of 0 is refused (the held steps would ride the obstacle's edge).
 
+    With ``disks="wobbling"`` the disks stray from their paths: each circles its point on the
+    path at 5 cm, with a period of 4 s and a phase per disk drawn at every reset (reproducible
+    from the seed) -- a pattern the value function does not know: it is solved (problem
+    ``"dubins_moving_wobble"``) with each disk grown by the 5 cm bound.
+
     ## Action Space
     ``Box(-0.75, 0.75, (1,), float32)``: the turn rate u in rad/s. Actions outside the bounds or
     not finite raise a ValueError (nothing is clipped).
 
     ## Observation Space
     ``Box`` of shape (8,), float32: (x [m], y [m], phi [rad], t [s], then the two disks' centres
-    (x1, y1, x2, y2) [m] at time t). The state (x, y, phi) is the true state, phi wrapped into
-    [-pi, pi); the bounds of the centres span the room and their paths' ends over the horizon.
+    (x1, y1, x2, y2) [m] at time t, where they are, wobble included). The state (x, y, phi) is
+    the true state, phi wrapped into [-pi, pi); the bounds of the centres span the room and their
+    paths' ends over the horizon, widened by the wobble.
 
     ## Rewards
     Minus the distance from (x, y) to the goal's centre times dt per step, minus
@@ -124,7 +144,8 @@ class DubinsMovingObstaclesEnv(HJEnv):
 
     ## Arguments
     ``render_mode`` (``"rgb_array"`` or ``"human"``), ``dt`` (0.05 s), ``substeps`` (5 RK4 steps
-    per env step), ``horizon`` (16 s, at most that), ``start_noise``, ``terminate_on_collision``
+    per env step), ``horizon`` (16 s, at most that), ``start_noise``, ``disks`` (``"known"``, the
+    default, or ``"wobbling"``), ``terminate_on_collision``
     (True), ``violation_penalty`` (0.0), ``value_function`` (instead of the grid solve),
     ``value_grid`` (grid shape for the solve; default 51 x 101 x 41, 4 cm and 0.15 rad, about
     20 s on 2 cores, then cached), ``value_progress``. Rendering draws the disks where they are

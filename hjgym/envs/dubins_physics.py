@@ -151,7 +151,7 @@ class DubinsPhysicsCore(Core):
             self._obs[i] = np.clip(x, self.obs_low, self.obs_high)
         return self._obs.copy()
 
-    def render(self, state, path, time):
+    def render(self, state, path, time, row=0):
         if self._scene is None:
             self._scene = DubinsScene(self.layout, "DubinsClutterPhysics-v0")
         return self._scene.frame(state, path, time, self.cached_value_function)

@@ -119,7 +119,7 @@ class DubinsScene:
         self.scene.animated(self.heading)
         self.label = self.scene.text(ax)
 
-    def frame(self, state, path, time: float, vf=None) -> np.ndarray:
+    def frame(self, state, path, time: float, vf=None, disk_phases=None) -> np.ndarray:
         from hjgym.envs.rendering import values_on
 
         x, y, phi = (float(v) for v in state)
@@ -128,7 +128,7 @@ class DubinsScene:
         self.heading.set_data([x, x + r * math.sin(phi)], [y, y + r * math.cos(phi)])
         self.path.set_data(path[:, 0], path[:, 1])
         if self.moving:
-            for (disk, ring), centre in zip(self.moving, self.layout.disk_centers(time), strict=True):
+            for (disk, ring), centre in zip(self.moving, self.layout.disk_centers(time, disk_phases), strict=True):
                 disk.center = ring.center = tuple(centre)
         text = f"t = {time:5.2f} s"
         if vf is not None:

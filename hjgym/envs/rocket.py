@@ -86,7 +86,7 @@ class RocketCore(Core):
         """The liveness constraint: 1.0 on the step an episode ends without landing."""
         return ((terminated | truncated) & ~success).astype(np.float64)
 
-    def render(self, state, path, time):
+    def render(self, state, path, time, row=0):
         if self._scene is None:
             self._scene = _RocketScene()
         return self._scene.frame(state, path, time, self.cached_value_function)

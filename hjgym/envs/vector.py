@@ -156,4 +156,4 @@ class HJVectorEnv(CoreShell, VectorEnv):
             return None
         times = self.times
         return tuple(self.core.render(self.core.states[i], np.array(self._paths[i] or [self.core.states[i]]),
-                                      float(times[i])) for i in range(self.num_envs))
+                                      float(times[i]), row=i) for i in range(self.num_envs))

@@ -18,16 +18,16 @@ import importlib
 import os
 
 __all__ = ["BLIMP_LAYOUT", "BLIMP_WALL_MARGIN", "DUBINS_LAYOUT", "DUBINS_PHYSICS_MISMATCH", "KIND", "KINDS",
-           "MOVING_DISKS_LAYOUT", "PROBLEMS", "ROCKET_LAYOUT", "BlimpLayout", "DubinsLayout", "MovingDisksLayout",
-           "ReachProblem", "RocketLayout", "cache_dir",
-           "cache_path", "get_problem", "load_or_solve", "problem_names", "value_function"]
+           "MOVING_DISKS_LAYOUT", "PROBLEMS", "ROCKET_LAYOUT", "WOBBLING_DISKS_LAYOUT", "BlimpLayout", "DubinsLayout",
+           "MovingDisksLayout", "ReachProblem", "RocketLayout", "cache_dir", "cache_path", "get_problem",
+           "load_or_solve", "problem_names", "value_function"]
 
 #: the kinds of problem: "grid" (solved on a grid, `ReachProblem`) and "neural" (learned,
 #: `hjgym.reach.neural.NeuralProblem`), each a module of this package
 KINDS = ("grid", "neural")
 #: every named problem and its kind
-KIND = {"dubins": "grid", "dubins_physics": "grid", "dubins_moving": "grid", "blimp": "grid", "blimp_walls": "grid",
-        "rocket": "neural", "dubins_disk": "neural"}
+KIND = {"dubins": "grid", "dubins_physics": "grid", "dubins_moving": "grid", "dubins_moving_wobble": "grid",
+        "blimp": "grid", "blimp_walls": "grid", "rocket": "neural", "dubins_disk": "neural"}
 
 
 def _builder(kind: str, name: str):
@@ -45,7 +45,7 @@ PROBLEMS = {name: _builder(kind, name) for name, kind in KIND.items()}
 #: names this package re-exports from its modules, loaded on first use
 _EXPORTS = {"BLIMP_LAYOUT": "layouts", "DUBINS_LAYOUT": "layouts", "MOVING_DISKS_LAYOUT": "layouts",
             "ROCKET_LAYOUT": "layouts", "BlimpLayout": "layouts", "DubinsLayout": "layouts",
-            "MovingDisksLayout": "layouts", "RocketLayout": "layouts",
+            "MovingDisksLayout": "layouts", "RocketLayout": "layouts", "WOBBLING_DISKS_LAYOUT": "layouts",
             "BLIMP_WALL_MARGIN": "grid", "DUBINS_PHYSICS_MISMATCH": "grid", "ReachProblem": "grid",
             "cache_dir": "grid", "cache_path": "grid", "load_or_solve": "grid"}
 

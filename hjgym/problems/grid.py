@@ -20,7 +20,7 @@ import numpy as np
 
 from hjgym import _files as io
 from hjgym.dynamics import Blimp4D, ControlAffineDynamics, Dubins3D
-from hjgym.problems.layouts import BLIMP_LAYOUT, DUBINS_LAYOUT, MOVING_DISKS_LAYOUT
+from hjgym.problems.layouts import BLIMP_LAYOUT, DUBINS_LAYOUT, MOVING_DISKS_LAYOUT, WOBBLING_DISKS_LAYOUT
 from hjgym.reach.grid import io as grid_io
 from hjgym.reach.grid.fields import node_states, on_nodes_at, takes_time
 from hjgym.reach.grid.grid import Grid
@@ -28,7 +28,7 @@ from hjgym.reach.grid.solver import Convergence, SolverSettings, evaluate_target
 from hjgym.sets import Ball, TargetFunction, TimeVaryingTarget
 
 __all__ = ["BLIMP_WALL_MARGIN", "DUBINS_PHYSICS_MISMATCH", "ReachProblem", "blimp", "blimp_walls", "cache_dir",
-           "cache_path", "dubins", "dubins_moving", "dubins_physics", "load_or_solve"]
+           "cache_path", "dubins", "dubins_moving", "dubins_moving_wobble", "dubins_physics", "load_or_solve"]
 
 log = logging.getLogger(__name__)
 
@@ -165,15 +165,24 @@ def blimp_walls() -> ReachProblem:
 
 
 
+def _moving(name: str, lay) -> ReachProblem:
+    grid = Grid((0.0, 0.0, -math.pi), (lay.width, lay.length, math.pi), (51, 101, 41), periodic_dims=(2,))
+    return ReachProblem(name, Dubins3D(), grid, lay.goal_function(), horizon=lay.horizon,
+                        mode="reach_avoid", times=int(round(lay.horizon / 0.25)) + 1,
+                        obstacle=lay.obstacle_function())
+
+
 def dubins_moving() -> ReachProblem:
     """Reach-avoid for ``hjgym/DubinsMovingObstacles-v0``: the Dubins car reaches the goal disk of
     `MOVING_DISKS_LAYOUT` within its horizon while keeping out of the moving disks and the walls
     (o(x, t) of the layout, a function of time), V(x, t) at 0.25 s intervals (65 output times)."""
-    lay = MOVING_DISKS_LAYOUT
-    grid = Grid((0.0, 0.0, -math.pi), (lay.width, lay.length, math.pi), (51, 101, 41), periodic_dims=(2,))
-    return ReachProblem("dubins_moving", Dubins3D(), grid, lay.goal_function(), horizon=lay.horizon,
-                        mode="reach_avoid", times=int(round(lay.horizon / 0.25)) + 1,
-                        obstacle=lay.obstacle_function())
+    return _moving("dubins_moving", MOVING_DISKS_LAYOUT)
+
+
+def dubins_moving_wobble() -> ReachProblem:
+    """``dubins_moving`` for disks that stray up to 5 cm from their paths in a pattern the solver
+    does not know (`WOBBLING_DISKS_LAYOUT`): their bound grows each disk (the env's ``disks="wobbling"``)."""
+    return _moving("dubins_moving_wobble", WOBBLING_DISKS_LAYOUT)
 
 
 def cache_dir() -> Path:

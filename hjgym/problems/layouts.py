@@ -10,8 +10,8 @@ import numpy as np
 
 from hjgym.sets import Complement, MovingSpheres, Offset, Rectangle, Sphere, TargetFunction, TimeUnion, Union
 
-__all__ = ["BLIMP_LAYOUT", "DUBINS_LAYOUT", "MOVING_DISKS_LAYOUT", "ROCKET_LAYOUT", "BlimpLayout", "DubinsLayout",
-           "MovingDisksLayout", "RocketLayout"]
+__all__ = ["BLIMP_LAYOUT", "DUBINS_LAYOUT", "MOVING_DISKS_LAYOUT", "ROCKET_LAYOUT", "WOBBLING_DISKS_LAYOUT",
+           "BlimpLayout", "DubinsLayout", "MovingDisksLayout", "RocketLayout"]
 
 
 @dataclass(frozen=True)
@@ -54,6 +54,10 @@ class MovingDisksLayout:
     (`obstacle_function`) is the disks inflated by it and the walls moved in by it, and
     `clearance` computes the same distance in float64, the environment's ground truth.
     ``circles`` and ``boxes`` (the static obstacles of a `DubinsLayout`) are empty.
+
+    ``wobble`` (m) > 0 makes the disks stray from their paths by that much, on a circle of period
+    ``wobble_period`` about the path with a phase per disk (drawn per episode): a pattern the
+    solver knows only by its bound, as the disks grown by ``wobble`` in `obstacle_function`.
     """
 
     width: float = 2.0
@@ -65,23 +69,30 @@ class MovingDisksLayout:
     goal: tuple[float, float] = (1.0, 3.4)
     goal_radius: float = 0.3
     horizon: float = 16.0
+    wobble: float = 0.0
+    wobble_period: float = 4.0
     circles: tuple = ()
     boxes: tuple = ()
 
-    def disk_centers(self, t) -> np.ndarray:
-        """The disks' centres at the times ``t`` (any shape): an array (*t.shape, k, 2)."""
+    def disk_centers(self, t, phases=None) -> np.ndarray:
+        """The disks' centres at the times ``t`` (any shape): an array (*t.shape, k, 2); with
+        ``phases`` (*t.shape, k) and a ``wobble``, where the wobbling disks are."""
         d = np.asarray(self.disks, np.float64)
-        t = np.asarray(t, np.float64)[..., None, None]
-        return d[:, :2] + d[:, 2:4] * t
+        t = np.asarray(t, np.float64)
+        centres = d[:, :2] + d[:, 2:4] * t[..., None, None]
+        if phases is not None and self.wobble:
+            a = 2 * np.pi * t[..., None] / self.wobble_period + np.asarray(phases, np.float64)
+            centres = centres + self.wobble * np.stack([np.cos(a), np.sin(a)], axis=-1)
+        return centres
 
     def disk_radii(self) -> np.ndarray:
         return np.asarray(self.disks, np.float64)[:, 4]
 
     def obstacle_function(self) -> TimeUnion:
-        """o(x, t): the signed distance from the robot's disk to the moving disks and the walls
-        (o <= 0: they touch)."""
+        """o(x, t): the signed distance from the robot's disk to the moving disks (grown by
+        ``wobble``: anywhere they may be) and the walls (o <= 0: they may touch)."""
         d, r = np.asarray(self.disks, np.float32), self.robot_radius
-        moving = MovingSpheres(d[:, :2], d[:, 2:4], d[:, 4] + r, dims=(0, 1))
+        moving = MovingSpheres(d[:, :2], d[:, 2:4], d[:, 4] + r + self.wobble, dims=(0, 1))
         walls = Complement(Rectangle((r, r), (self.width - r, self.length - r), dims=(0, 1)))
         return TimeUnion(walls, moving)
 
@@ -89,12 +100,13 @@ class MovingDisksLayout:
         """l(x): the signed distance from the car's centre to the goal disk (l <= 0: reached)."""
         return Sphere(self.goal, self.goal_radius, dims=(0, 1))
 
-    def clearance(self, xy: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """The robot's clearance at positions ``xy`` (N, 2) at times ``t`` (N,), in float64: the
-        distance from its centre to the nearest disk or wall minus its radius, negative when they
-        overlap (outside the room, minus the distance to it)."""
+    def clearance(self, xy: np.ndarray, t: np.ndarray, phases=None) -> np.ndarray:
+        """The robot's clearance at positions ``xy`` (N, 2) at times ``t`` (N,) (the disks where
+        they are: wobbling with ``phases`` (N, k) if given), in float64: the distance from its
+        centre to the nearest disk or wall minus its radius, negative when they overlap (outside
+        the room, minus the distance to it)."""
         xy = np.asarray(xy, np.float64)
-        c = self.disk_centers(t)  # (N, k, 2)
+        c = self.disk_centers(t, phases)  # (N, k, 2)
         disks = np.min(np.linalg.norm(xy[:, None, :] - c, axis=-1) - self.disk_radii(), axis=-1)
         x, y = xy[:, 0], xy[:, 1]
         walls = np.minimum(np.minimum(x, self.width - x), np.minimum(y, self.length - y))
@@ -147,5 +159,8 @@ class RocketLayout:
 
 DUBINS_LAYOUT = DubinsLayout()
 MOVING_DISKS_LAYOUT = MovingDisksLayout()
+#: the same room with disks that stray up to 5 cm from their paths (``hjgym/DubinsMovingObstacles-v0``,
+#: ``disks="wobbling"``)
+WOBBLING_DISKS_LAYOUT = MovingDisksLayout(wobble=0.05)
 BLIMP_LAYOUT = BlimpLayout()
 ROCKET_LAYOUT = RocketLayout()

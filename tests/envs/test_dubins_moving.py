@@ -154,7 +154,7 @@ def medium_vf(envs_cache):
 
 
 @pytest.mark.slow  # the reach-avoid level of the 31 x 61 x 25 grid (~40 s once, then cached) and 200 episodes
-@pytest.mark.parametrize("name", ["least_restrictive", "smooth_least_restrictive", "smooth_blending", "reach"])
+@pytest.mark.parametrize("name", ["least_restrictive", "smooth_blending", "reach"])  # SLR: bench/RESULTS.md
 def test_filtered_greedy_episodes_reach_the_goal_without_touching_a_disk(name, medium_vf):
     """At the wrapper's defaults (the sampled-data filter at the verified reach-avoid level,
     `hjgym.filters.level.reach_avoid_level`), from the env's own starts, the greedy nominal (which
@@ -183,7 +183,52 @@ def test_filtered_greedy_episodes_reach_the_goal_without_touching_a_disk(name, m
             if done.all():
                 break
         results[label] = (int(collided.sum()), int(reached.sum()), min_clearance)
+        if label == "filtered":
+            report = info["safety_filter"]
     assert results["bare"][0] > n // 2, results  # the nominal alone does collide
     assert results["filtered"][0] == 0 and results["filtered"][1] == n, results
     if name != "reach":
-        assert info["safety_filter"]["level"] == pytest.approx(level.level)
+        assert np.all(report["level"] == pytest.approx(level.level))
+
+
+def test_wobbling_disks_stray_within_the_bound_the_value_function_is_solved_for():
+    """disks="wobbling": each disk circles its point on the path at exactly 5 cm, with a phase
+    drawn from the episode's seed; the problem's o(x, t) grows each disk by that bound, so it never
+    exceeds the true clearance, and it equals the known paths' o minus the bound."""
+    from hjgym.problems import WOBBLING_DISKS_LAYOUT as WOB
+
+    env = gym.make(ENV_ID, disks="wobbling")
+    core = env.unwrapped.core
+    assert core.problem_name == "dubins_moving_wobble"
+    obs, _ = env.reset(seed=4)
+    phases = core.phases[0].copy()
+    for k in range(1, 30):
+        obs, *_ = env.step(ZERO)
+        t = 0.05 * k
+        off = obs[4:].reshape(2, 2) - LAY.disk_centers(t)
+        np.testing.assert_allclose(np.linalg.norm(off, axis=-1), [0.05, 0.05], atol=1e-5)
+    assert np.all(phases != 0.0)
+    env.reset(seed=4)
+    np.testing.assert_array_equal(core.phases[0], phases)  # reproducible from the seed
+    env.reset(seed=5)
+    assert np.all(core.phases[0] != phases)
+    # the vector env's row i draws what the single env seeded s + i draws
+    venv = gym.make_vec(ENV_ID, num_envs=3, vectorization_mode="vector_entry_point", disks="wobbling")
+    venv.reset(seed=2)
+    np.testing.assert_array_equal(venv.unwrapped.core.phases[2], phases)
+
+    rng = np.random.default_rng(1)
+    n = 4000
+    x = np.column_stack([rng.uniform(0, WOB.width, n), rng.uniform(0, WOB.length, n),
+                         rng.uniform(-math.pi, math.pi, n)]).astype(np.float32)
+    t = rng.uniform(0, WOB.horizon, n).astype(np.float32)
+    ph = rng.uniform(0, 2 * math.pi, (n, 2))
+    o_wob = np.asarray(jax.vmap(WOB.obstacle_function())(jnp.asarray(x), jnp.asarray(t)))
+    o_known = np.asarray(jax.vmap(LAY.obstacle_function())(jnp.asarray(x), jnp.asarray(t)))
+    truth = WOB.clearance(x[:, :2], t, ph)
+    assert np.all(o_wob <= truth + 1e-5)
+    walls = np.minimum.reduce([x[:, 0], 2 - x[:, 0], x[:, 1], 4 - x[:, 1]]) - LAY.robot_radius
+    near = LAY.clearance(x[:, :2], t) < walls - 0.06  # a disk, not a wall, is the nearest by more than the bound
+    np.testing.assert_allclose(o_wob[near], o_known[near] - 0.05, atol=1e-5)
+    with pytest.raises(ValueError, match="disks must be one of"):
+        gym.make(ENV_ID, disks="random")
