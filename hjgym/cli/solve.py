@@ -25,7 +25,8 @@ def add_parser(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--step", type=float, default=0.05, metavar="SECONDS",
                    help="also find (or load) the safe level of the sampled-data filters at this control step "
-                        "(hjgym.filters.level; default 0.05 s, the environments' dt; 0: skip)")
+                        "(hjgym.filters.level: a safety or a reach-avoid level; default 0.05 s, the environments' "
+                        "dt; 0: skip)")
     p.set_defaults(func=run)
 
 
@@ -73,13 +74,14 @@ def run(args) -> int:
 
     if args.step > 0 and not supports_level(vf, problem.mode):
         print(f"no safe level for a {problem.mode} problem with a time-varying value function (hjgym.filters.level "
-              "checks time-invariant safety ones): give the filters a margin epsilon")
+              "checks time-invariant safety ones and reach-avoid ones): give the filters a margin epsilon")
     elif args.step > 0:
         from hjgym.filters.level import cached_safe_level
 
         started = time.perf_counter()
         found = cached_safe_level(problem.dynamics, vf.with_options(out_of_domain="clamp"), problem.target, args.step,
-                                  args.cache_dir or cache_dir())
+                                  args.cache_dir or cache_dir(),
+                                  obstacle=problem.obstacle if problem.mode == "reach_avoid" else None)
         print(f"{found.summary()} [{time.perf_counter() - started:.1f} s]")
     print(f"cache folder: {args.cache_dir or cache_dir()}")
     if args.plot:

@@ -232,3 +232,14 @@ def test_wobbling_disks_stray_within_the_bound_the_value_function_is_solved_for(
     np.testing.assert_allclose(o_wob[near], o_known[near] - 0.05, atol=1e-5)
     with pytest.raises(ValueError, match="disks must be one of"):
         gym.make(ENV_ID, disks="random")
+
+
+@pytest.mark.slow  # a solve and a level on an 11 x 21 x 9 grid: 16 s
+def test_hjgym_solve_prints_the_reach_avoid_level(tmp_path, capsys):
+    from hjgym.cli import main
+
+    args = ["solve", "dubins_moving", "--grid", "11,21,9", "--cache-dir", str(tmp_path), "--quiet", "--step", "0.1"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "the target reachable unharmed, at t = 0" in out and "reach-avoid level c = -" in out, out
+    assert len(list(tmp_path.glob("safe-level-*.json"))) == 1
