@@ -128,9 +128,9 @@ class DubinsMovingObstaclesEnv(HJEnv):
 
     ## Starting State
     ``MOVING_DISKS_LAYOUT.start`` = (1.0, 0.5, 0.0) plus noise uniform in +-``start_noise`` =
-    (0.3 m, 0.2 m, 0.5 rad); every such start lies inside the reach-avoid set {V(x, 0) <= -0.13}
-    of the default grid (tests/envs/test_dubins_moving.py). ``reset(options={"state": (x, y, phi)})``
-    starts from a given state.
+    (0.3 m, 0.2 m, 0.5 rad): inside the filters' set {V(x, 0) <= c} (on the default grid
+    V(x, 0) <= -0.136 at 2,000 sampled starts, against c = -0.068; tests/envs/test_dubins_moving.py
+    checks its 31 x 61 x 25 grid's). ``reset(options={"state": (x, y, phi)})`` starts from a given state.
 
     ## Episode End
     Terminates on a collision (the clearance -- distance from the robot's centre to the nearest

@@ -170,6 +170,9 @@ def test_filtered_greedy_episodes_reach_the_goal_without_touching_a_disk(name, m
     results = {}
     for label, env in (("filtered", wrapped), ("bare", bare)):
         obs, _ = env.reset(seed=11)
+        if label == "filtered" and level is not None:  # every start inside the set the filter keeps
+            v0 = np.asarray(medium_vf.value(jnp.asarray(obs[:, :3]), 0.0))
+            assert v0.max() < level.level, (v0.max(), level.level)
         done = np.zeros(n, bool)
         collided, reached = np.zeros(n, bool), np.zeros(n, bool)
         min_clearance = np.inf
