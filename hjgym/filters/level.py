@@ -288,6 +288,15 @@ def _in_batches(fn, xs: np.ndarray, batch: int, progress=None):
     return [np.concatenate(parts) for parts in zip(*outs, strict=True)]
 
 
+def _in_cells(xs: np.ndarray, grid, rng: np.random.Generator) -> np.ndarray:
+    """One random state in each node's cell (|x - x_k| <= h / 2 per dimension), clipped into the
+    domain in the dimensions that are not periodic: float32 (N, n)."""
+    half = np.asarray(grid.spacings, np.float32) / 2
+    lo, hi = np.asarray(grid.lo, np.float32), np.asarray(grid.hi, np.float32)
+    jitter = xs + rng.uniform(-half, half, xs.shape).astype(np.float32)
+    return np.where(np.asarray(grid.is_periodic), jitter, np.clip(jitter, lo, hi)).astype(np.float32)
+
+
 def _node_states(grid, flat_index: np.ndarray) -> np.ndarray:
     idx = np.unravel_index(flat_index, grid.shape)
     return np.stack([grid.lo[i] + grid.spacings[i] * idx[i] for i in range(grid.ndim)], axis=-1).astype(np.float32)
@@ -379,12 +388,7 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
     starts, v_starts = xs, v_nodes
     if settings.samples_per_node:
         rng = np.random.default_rng(settings.seed)
-        half = np.asarray(grid.spacings, np.float32) / 2
-        lo, hi = np.asarray(grid.lo, np.float32), np.asarray(grid.hi, np.float32)
-        periodic = np.asarray(grid.is_periodic)
-        jitter = np.concatenate([xs + rng.uniform(-half, half, xs.shape).astype(np.float32)
-                                 for _ in range(settings.samples_per_node)])
-        jitter = np.where(periodic, jitter, np.clip(jitter, lo, hi)).astype(np.float32)
+        jitter = np.concatenate([_in_cells(xs, grid, rng) for _ in range(settings.samples_per_node)])
         v_jitter = np.concatenate(_in_batches(jax.jit(lambda z: (vf.value(z),)), jitter, settings.batch))
         starts = np.concatenate([xs, jitter])
         v_starts = np.concatenate([v_nodes, v_jitter.astype(np.float64)])
@@ -588,17 +592,11 @@ def reach_avoid_level(dynamics, value_function, target, obstacle, step: float, s
     starts, w_starts = xts, w_nodes
     if settings.samples_per_node:
         rng = np.random.default_rng(settings.seed)
-        half = np.asarray(grid.spacings, np.float32) / 2
-        lo, hi = np.asarray(grid.lo, np.float32), np.asarray(grid.hi, np.float32)
-        periodic = np.asarray(grid.is_periodic)
         dt_half = (float(np.min(np.diff(times))) / 2) if len(times) > 1 else 0.0
-        t_end = float(times[-1])
         jitter = []
         for _ in range(settings.samples_per_node):
-            jx = np.where(periodic, xs + rng.uniform(-half, half, xs.shape),
-                          np.clip(xs + rng.uniform(-half, half, xs.shape), lo, hi))
-            jt = np.clip(ts + rng.uniform(-dt_half, dt_half, ts.shape), 0.0, t_end)
-            jitter.append(np.concatenate([jx, jt[:, None]], axis=1).astype(np.float32))
+            jt = np.clip(ts + rng.uniform(-dt_half, dt_half, ts.shape), 0.0, float(times[-1]))
+            jitter.append(np.concatenate([_in_cells(xs, grid, rng), jt[:, None]], axis=1).astype(np.float32))
         jitter = np.concatenate(jitter)
         w_jitter = np.concatenate(_in_batches(jax.jit(lambda z: (-jax.vmap(vf.value)(z[:, :-1], z[:, -1]),)),
                                               jitter, settings.batch))
