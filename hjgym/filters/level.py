@@ -108,7 +108,8 @@ class SafeLevel:
     resolution: float
     max_level: float
     nodes_checked: int
-    failing_at_zero: int
+    #: band states whose rollouts fail at c = 0 (None for reach-avoid: 0 is under its interpolation floor)
+    failing_at_zero: int | None
     min_l: float | None
     returned_share: float | None
     domain_share: float | None
@@ -611,22 +612,31 @@ def reach_avoid_level(dynamics, value_function, target, obstacle, step: float, s
     def fn(z):
         return rollout(z[:, :-1], z[:, -1])
 
-    levels = np.arange(0.0, max_level + 0.5 * resolution, resolution)
-    done, level, failing_at_zero, level_min_o, checked, returned = None, None, 0, None, 0, None
-    for c in levels:  # c = -level: W >= c is V <= -c
-        a, b = np.searchsorted(w_starts, c - below, "left"), np.searchsorted(w_starts, c + band, "right")
-        done = a if done is None else max(done, a)
-        while done < b:
-            end = min(done + settings.batch, len(starts))
-            min_o[done:end], reached[done:end], max_w[done:end] = _in_batches(fn, starts[done:end], settings.batch)
-            done = end
+    have = np.zeros(len(starts), bool)  # which sorted starts have their rollouts
+
+    def roll(a: int, b: int) -> None:
+        """The rollouts of the sorted starts [a, b) not yet rolled out, in whole batches (the
+        last one reaching ahead of b: one compiled shape, few calls)."""
+        missing = a + np.flatnonzero(~have[a:b])
+        while len(missing):
+            lo = int(missing[0])
+            idx = lo + np.flatnonzero(~have[lo:lo + settings.batch])
+            min_o[idx], reached[idx], max_w[idx] = _in_batches(fn, starts[idx], settings.batch)
+            have[idx] = True
+            missing = missing[missing >= lo + settings.batch]
             if progress is not None:
-                progress(done, len(starts))
+                progress(int(have.sum()), len(starts))
+
+    # c = -level: W >= c is V <= -c. Below the interpolation floor (plus the band's lower reach)
+    # V <= -c does not keep o > 0 between the nodes whatever the rollouts say: those levels,
+    # c = 0 among them, are not rolled out (so ``failing_at_zero`` is None)
+    levels = np.arange(0.0, max_level + 0.5 * resolution, resolution)
+    levels = levels[levels > floor + below]
+    level, level_min_o, checked, returned = None, None, 0, None
+    for c in levels:
+        a, b = np.searchsorted(w_starts, c - below, "left"), np.searchsorted(w_starts, c + band, "right")
+        roll(a, b)
         ok = min_o[a:b] > 0
-        if c == 0.0:
-            failing_at_zero = int(np.sum(~ok))
-        if c <= floor + below:  # V <= -c does not yet keep o > 0 between the nodes
-            continue
         if b > a and np.all(ok):
             level, level_min_o, checked = -float(c), float(np.min(min_o[a:b])), int(b - a)
             returned = float(np.mean(reached[a:b] | (max_w[a:b] >= c)))
@@ -637,7 +647,7 @@ def reach_avoid_level(dynamics, value_function, target, obstacle, step: float, s
         share = float(np.sum(inside & (flat < -level)) / max(1, np.sum(inside)))
     return SafeLevel(level=level, step=step, horizon=steps * step, band=band, band_below=below,
                      resolution=float(resolution), max_level=float(max_level), nodes_checked=checked,
-                     failing_at_zero=failing_at_zero, min_l=level_min_o, returned_share=returned, domain_share=share,
+                     failing_at_zero=None, min_l=level_min_o, returned_share=returned, domain_share=share,
                      certified_one_step=None, one_step_cover=0.0, one_step_shortfall=math.inf,
                      interpolation_floor=float(floor),
                      lipschitz=tuple(float(v) for v in lips),

@@ -120,15 +120,15 @@ def level(problem):
 
 
 def test_the_reach_avoid_level_is_found_from_fallback_rollouts(problem, level):
-    """The level is < 0 and below both checks: at c = 0 some of the fallback's rollouts from the
-    band touch the moving disk (held steps along its edge), at the level none does; and it lies
-    below the interpolation floor, which here is its closed form: o is a distance (slope 1) on a
-    0.05 m grid, moving 0.9 m/s between snapshots 0.1 s apart, so between the nodes o can lie
-    below -V by 0.05 / 2 + 0.05 / 2 + 0.9 * 0.1 / 2 = 0.095 (the sampled LR at V = -0.003, where
-    the rollouts alone put the level, touched the disk in 4 of 200 runs)."""
+    """The level is < 0 and passes both checks: at the level none of the fallback's rollouts from
+    the band touches the moving disk, and it lies below the interpolation floor, which here is its
+    closed form: o is a distance (slope 1) on a 0.05 m grid, moving 0.9 m/s between snapshots
+    0.1 s apart, so between the nodes o can lie below -V by 0.05 / 2 + 0.05 / 2 + 0.9 * 0.1 / 2 =
+    0.095 (the sampled LR at V = -0.003, where the rollouts alone put the level, touched the disk
+    in 4 of 200 runs). Levels closer to 0 than the floor are not rolled out, c = 0 among them."""
     dyn, vf = problem
     assert level.mode == "reach_avoid" and level.level is not None and -0.3 < level.level < 0, level.summary()
-    assert level.failing_at_zero > 0 and level.min_l > 0 and level.nodes_checked > 100, level.summary()
+    assert level.failing_at_zero is None and level.min_l > 0 and level.nodes_checked > 100, level.summary()
     assert level.interpolation_floor == pytest.approx(0.095, abs=0.003)
     assert level.level < -level.interpolation_floor
     values = np.asarray(vf.values)
