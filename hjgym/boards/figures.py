@@ -56,68 +56,19 @@ def save_figure(fig, path) -> Path:
 CONTOUR_COLOR = "#7b3294"
 
 
-def _scene(ax, env_id: str) -> tuple[int, int]:
-    """Draw the environment's obstacles and goal as its own pictures do (`hjgym.envs.rendering`);
-    return the state indices of the plot's axes."""
-    from hjgym.envs import rendering
+def _core(env_id: str):
+    from hjgym.envs import env_core_class
+    from hjgym.envs.base import Core
 
-    if "Dubins" in env_id:
-        from hjgym.problems import DUBINS_LAYOUT, MOVING_DISKS_LAYOUT
-
-        lay = MOVING_DISKS_LAYOUT if "DubinsMoving" in env_id else DUBINS_LAYOUT
-        rendering.draw_dubins_arena(ax, lay, zorder=1, wall_width=1.5)
-        if lay is MOVING_DISKS_LAYOUT:
-            rendering.draw_disk_paths(ax, lay, zorder=1)
-        ax.set_xlim(0, lay.width)
-        ax.set_ylim(0, lay.length)
-        ax.set_xticks([0, 1, 2])
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        return 0, 1
-    if "Blimp" in env_id:
-        from hjgym.problems import BLIMP_LAYOUT as lay
-
-        rendering.draw_blimp_footprints(ax, lay)
-        ax.set_xlim(0, lay.size[0])
-        ax.set_ylim(0, lay.size[1])
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        return 0, 1
-    if "Rocket" in env_id:
-        from hjgym.problems import ROCKET_LAYOUT as pad
-
-        rendering.draw_rocket_ground(ax, pad, -10.0)
-        ax.set_xlim(-150, 150)
-        ax.set_ylim(-10, 150)
-        ax.set_xlabel("y [m]")
-        ax.set_ylabel("z [m]")
-        return 0, 1
-    ax.set_xlabel("x0")
-    ax.set_ylabel("x1")
-    return 0, 1
+    return env_core_class(env_id) or Core
 
 
-def _scene_legend(env_id: str, *, paths: bool = True, contour: str = ""):
-    """Legend handles for what `_scene`, `_segments` and `_value_contour` draw."""
+def _legend(env_handles: list, *, paths: bool = True, contour: str = "") -> list:
+    """Legend handles: what the environment's plan view drew (`Core.draw_plan`), then the paths'
+    colours and the V = 0 contour."""
     from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch
 
-    from hjgym.envs.rendering import GOAL_COLOR, GROUND_COLOR, OBSTACLE_COLOR
-
-    handles = []
-    if "Rocket" in env_id:
-        handles += [Patch(color=GROUND_COLOR, label="ground"), Patch(color=GOAL_COLOR, label="landing pad (target)")]
-    elif "Blimp" in env_id:
-        handles += [Patch(fc="0.88", ec="0.6", label="obstacle sphere (seen from above)"),
-                    Patch(color=GOAL_COLOR, label="goal")]
-    else:
-        handles += [Patch(color=OBSTACLE_COLOR, label="obstacle"), Patch(color=GOAL_COLOR, label="goal")]
-        if "DubinsMoving" in env_id:
-            handles.append(Line2D([], [], ls=":", color="0.35", lw=1.0,
-                                  label="moving disk: at t = 0 (light) and its centre's path to the horizon"))
-        elif "Dubins" in env_id:
-            handles.append(Line2D([], [], ls="--", color="0.3", lw=0.8,
-                                  label="obstacle grown by the robot's radius (collision boundary)"))
+    handles = list(env_handles)
     if paths:
         handles += [Line2D([], [], color=NOMINAL_COLOR, lw=1.6, label="nominal action applied"),
                     Line2D([], [], color=FILTERED_COLOR, lw=1.6, label="filter intervened"),
@@ -181,7 +132,8 @@ def plot_trajectories(traces: Mapping[str, Trace], env_id: str, path, title: str
     is drawn in every panel (``dynamics`` names the slice in the legend)."""
     plt = _plt()
     n = max(len(traces), 1)
-    tall = "Dubins" in env_id
+    core = _core(env_id)
+    tall = core.plan_tall
     fig, axes = plt.subplots(1, n, figsize=(1.9 * n + 0.6, 6.0) if tall else (3.2 * n, 4.2), squeeze=False,
                              sharey=True)
     contour = ""
@@ -189,8 +141,9 @@ def plot_trajectories(traces: Mapping[str, Trace], env_id: str, path, title: str
         where = _slice_text(dynamics, fixed) if dynamics is not None else ", ".join(f"x{i} = {v:g}"
                                                                                    for i, v in fixed.items())
         contour = f"V = 0 on the slice {where} (the unsafe set's edge there)"
+    env_handles = []
     for ax, (label, tr) in zip(axes[0], traces.items(), strict=False):
-        i, j = _scene(ax, env_id)
+        (i, j), env_handles = core.draw_plan(ax)
         if contour:
             _value_contour(ax, value_function, fixed, (i, j))
         _segments(ax, tr.state[:, [i, j]], tr.intervened)
@@ -199,12 +152,12 @@ def plot_trajectories(traces: Mapping[str, Trace], env_id: str, path, title: str
         ax.set_title(_wrap(label, 16 if tall else 30), fontsize=8)
         if ax is not axes[0][0]:
             ax.set_ylabel("")
-    handles = _scene_legend(env_id, contour=contour)
-    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 4 if n > 3 else 2), fontsize=7,
-               frameon=False)
+    handles = _legend(env_handles, contour=contour)
+    ncol = min(len(handles), 4 if n > 3 else 2 if n > 1 else 1)  # one panel: one column fits its width
+    fig.legend(handles=handles, loc="lower center", ncol=ncol, fontsize=7, frameon=False)
     fig.suptitle(_wrap(title or "trajectories (blue: nominal applied, red: filter intervened)",
                        max(50, (20 if tall else 35) * n)), fontsize=10)
-    rows = -(-len(handles) // min(len(handles), 4 if n > 3 else 2))
+    rows = -(-len(handles) // ncol)
     height = fig.get_figheight()
     fig.tight_layout(rect=(0, (0.22 * rows + 0.3) / height, 1, 1 - 0.3 / height))  # the legend below the panels
     return save_figure(fig, path)
@@ -347,9 +300,10 @@ def plot_timestep(traces: Mapping[str, Trace], env_id: str, path, title: str = "
     """The trajectories of one filter under different control steps delta (and margins), on one
     plot, like the paper's time-step figure."""
     plt = _plt()
-    tall = "Dubins" in env_id
+    core = _core(env_id)
+    tall = core.plan_tall
     fig, ax = plt.subplots(figsize=(3.4, 6.0) if tall else (5.0, 4.0))
-    i, j = _scene(ax, env_id)
+    (i, j), _ = core.draw_plan(ax)
     cmap = plt.get_cmap("tab10")
     for k, (label, tr) in enumerate(traces.items()):
         ax.plot(tr.state[:, i], tr.state[:, j], color=cmap(k), lw=1.4, label=label, zorder=3)

@@ -13,7 +13,7 @@ import importlib
 __all__ = ["ENVIRONMENTS", "ENV_ALIASES", "BlimpEnv", "BlimpVectorEnv", "BlimpWallsEnv", "BlimpWallsVectorEnv",
            "DubinsClutterEnv", "DubinsClutterPhysicsEnv", "DubinsClutterPhysicsVectorEnv", "DubinsClutterVectorEnv",
            "DubinsMovingObstaclesEnv", "DubinsMovingObstaclesVectorEnv",
-           "RocketLandingEnv", "RocketLandingVectorEnv", "register_envs", "resolve_env_id"]
+           "RocketLandingEnv", "RocketLandingVectorEnv", "env_core_class", "register_envs", "resolve_env_id"]
 
 #: id -> (module, single-environment class, vector-environment class)
 ENVIRONMENTS = {
@@ -48,6 +48,23 @@ def resolve_env_id(name: str, *, hjgym_only: bool = False) -> str:
         raise ValueError(f"unknown environment {name!r}; expected one of {sorted(ENVIRONMENTS)} "
                          f"or {sorted(ENV_ALIASES)}")
     return env_id
+
+
+def env_core_class(env_id: str):
+    """The `Core` class behind a registered environment id or short name (what draws its arena in
+    the boards' figures, `Core.draw_plan`), or None for an environment not built on one."""
+    import importlib
+
+    import gymnasium as gym
+
+    try:
+        entry = gym.spec(resolve_env_id(env_id)).entry_point
+    except gym.error.Error:
+        return None
+    if isinstance(entry, str):
+        module, _, name = entry.partition(":")
+        entry = getattr(importlib.import_module(module), name)
+    return getattr(entry, "core_class", None)
 
 
 def register_envs() -> None:

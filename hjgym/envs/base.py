@@ -103,6 +103,18 @@ class Core:
     #: Dynamics object itself, or the Dynamics' disturbance bound covers the difference); the filter
     #: wrappers warn that their safe level does not cover it
     model_mismatch: str | None = None
+    #: the boards' trajectory figures: the arena's plan view is taller than wide (the Dubins rooms)
+    plan_tall: bool = False
+
+    @classmethod
+    def draw_plan(cls, ax) -> tuple[tuple[int, int], list]:
+        """Draw the arena on matplotlib axes for plots of trajectories (the boards' figures), as
+        this environment's frames draw it (`hjgym.envs.rendering`); return the state indices on
+        the plot's x and y axes and legend handles naming what was drawn. The default draws
+        nothing and plots the first two states."""
+        ax.set_xlabel("x0")
+        ax.set_ylabel("x1")
+        return (0, 1), []
 
     def _setup(self, num_envs: int, dynamics, target_function, reach_mode: str, summary, dt: float, substeps: int,
                horizon: float | None, obs_low, obs_high, *, terminate_on_collision: bool = True,

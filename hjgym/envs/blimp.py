@@ -107,6 +107,13 @@ class BlimpCore(_BlimpCoreBase):
     problem_name = "blimp"
     title = "Blimp-v0"
 
+    @classmethod
+    def draw_plan(cls, ax):
+        from hjgym.envs.rendering import blimp_plan
+        from hjgym.problems import BLIMP_LAYOUT
+
+        return blimp_plan(ax, BLIMP_LAYOUT)
+
 
 class BlimpWallsCore(_BlimpCoreBase):
     """The core of ``hjgym/BlimpWalls-v0`` (see `BlimpWallsEnv`): l(x) of the spheres and the arena's
@@ -114,6 +121,13 @@ class BlimpWallsCore(_BlimpCoreBase):
 
     problem_name = "blimp_walls"
     title = "BlimpWalls-v0"
+
+    @classmethod
+    def draw_plan(cls, ax):
+        from hjgym.envs.rendering import blimp_plan
+        from hjgym.problems import BLIMP_LAYOUT
+
+        return blimp_plan(ax, BLIMP_LAYOUT, walls=True)
 
 
 class _BlimpScene:

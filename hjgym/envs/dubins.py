@@ -36,6 +36,14 @@ class DubinsCore(Core):
     """The kinematic car: RK4 of `Dubins3D` in a pymunk world (see `DubinsClutterEnv`)."""
 
     problem_name = "dubins"
+    plan_tall = True
+
+    @classmethod
+    def draw_plan(cls, ax):
+        from hjgym.envs.rendering import dubins_plan
+        from hjgym.problems import DUBINS_LAYOUT
+
+        return dubins_plan(ax, DUBINS_LAYOUT)
 
     def __init__(self, num_envs: int = 1, *, dt: float = 0.05, substeps: int = 5, horizon: float | None = 30.0,
                  start_noise=(0.1, 0.1, 0.3), terminate_on_collision: bool = True, violation_penalty: float = 0.0,

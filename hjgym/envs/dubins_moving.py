@@ -23,6 +23,14 @@ class DubinsMovingCore(Core):
     """The kinematic car among moving disks (see `DubinsMovingObstaclesEnv`)."""
 
     problem_name = "dubins_moving"
+    plan_tall = True
+
+    @classmethod
+    def draw_plan(cls, ax):
+        from hjgym.envs.rendering import dubins_plan
+        from hjgym.problems import MOVING_DISKS_LAYOUT
+
+        return dubins_plan(ax, MOVING_DISKS_LAYOUT, moving=True)
 
     def __init__(self, num_envs: int = 1, *, dt: float = 0.05, substeps: int = 5, horizon: float | None = None,
                  start_noise=(0.3, 0.2, 0.5), disks: str = "known", terminate_on_collision: bool = True,

@@ -33,6 +33,14 @@ class DubinsPhysicsCore(Core):
     """
 
     problem_name = "dubins_physics"
+    plan_tall = True
+
+    @classmethod
+    def draw_plan(cls, ax):
+        from hjgym.envs.rendering import dubins_plan
+        from hjgym.problems import DUBINS_LAYOUT
+
+        return dubins_plan(ax, DUBINS_LAYOUT)
 
     def __init__(self, num_envs: int = 1, *, dt: float = 0.05, substeps: int = 5, horizon: float | None = 30.0,
                  start_noise=(0.1, 0.1, 0.3), turn_lag: float = 0.1, drive_lag: float = 0.05, mass: float = 3.3,

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["BRT_COLOR", "GOAL_COLOR", "GROUND_COLOR", "OBSTACLE_COLOR", "Scene", "Window", "draw_blimp_footprints",
-           "draw_disk_paths", "draw_dubins_arena", "draw_rocket_ground", "rounded_box", "values_on"]
+__all__ = ["BRT_COLOR", "GOAL_COLOR", "GROUND_COLOR", "OBSTACLE_COLOR", "Scene", "Window", "blimp_plan",
+           "draw_blimp_footprints", "draw_disk_paths", "draw_dubins_arena", "draw_rocket_ground", "dubins_plan",
+           "rocket_plan", "rounded_box", "values_on"]
 
 BRT_COLOR = (0.20, 0.45, 0.85, 0.35)  # the BRT slice {V <= 0}, translucent blue
 OBSTACLE_COLOR = "0.35"
@@ -104,6 +105,69 @@ def draw_rocket_ground(ax, layout, z_bottom: float) -> None:
     ax.axhspan(z_bottom, 0.0, color=GROUND_COLOR, zorder=0)
     ax.add_patch(Rectangle((-layout.pad_half_width, 0.0), 2 * layout.pad_half_width, layout.pad_height,
                            color=GOAL_COLOR, zorder=2))
+
+
+# ---- plan views: an environment's arena in the boards' trajectory figures ---------------------
+# Each returns the state indices on the plot's x and y axes and legend handles naming what it drew;
+# the environments' cores call them from `Core.draw_plan`.
+
+def dubins_plan(ax, layout, *, moving: bool = False) -> tuple[tuple[int, int], list]:
+    """The Dubins room from above (x, y): `draw_dubins_arena`, and with ``moving`` the disks'
+    paths (`draw_disk_paths`)."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    draw_dubins_arena(ax, layout, zorder=1, wall_width=1.5)
+    handles = [Patch(color=OBSTACLE_COLOR, label="obstacle"), Patch(color=GOAL_COLOR, label="goal")]
+    if moving:
+        draw_disk_paths(ax, layout, zorder=1)
+        handles.append(Line2D([], [], ls=":", color="0.35", lw=1.0,
+                              label="moving disk: at t = 0 (light) and its centre's path to the horizon"))
+    else:
+        handles.append(Line2D([], [], ls="--", color="0.3", lw=0.8,
+                              label="obstacle grown by the robot's radius (collision boundary)"))
+    ax.set_xlim(0, layout.width)
+    ax.set_ylim(0, layout.length)
+    ax.set_xticks([0, 1, 2])
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    return (0, 1), handles
+
+
+def blimp_plan(ax, layout, *, walls: bool = False) -> tuple[tuple[int, int], list]:
+    """The blimp arena from above (x, y): the spheres' footprints and the goal; with ``walls``
+    the arena's boundary, an obstacle in ``hjgym/BlimpWalls-v0``, drawn as a wall."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch, Rectangle
+
+    draw_blimp_footprints(ax, layout)
+    sx, sy, _ = layout.size
+    handles = [Patch(fc="0.88", ec="0.6", label="obstacle sphere (seen from above)"),
+               Patch(color=GOAL_COLOR, label="goal")]
+    if walls:
+        ax.add_patch(Rectangle((0, 0), sx, sy, fill=False, lw=2.5, ec=OBSTACLE_COLOR, zorder=1))
+        handles.append(Line2D([], [], color=OBSTACLE_COLOR, lw=2.5, label="walls (an obstacle; floor and ceiling too)"))
+        margin = 0.3
+        ax.set_xlim(-margin, sx + margin)
+        ax.set_ylim(-margin, sy + margin)
+    else:
+        ax.set_xlim(0, sx)
+        ax.set_ylim(0, sy)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    return (0, 1), handles
+
+
+def rocket_plan(ax, layout) -> tuple[tuple[int, int], list]:
+    """The rocket's (y, z) plane: the ground and the landing pad."""
+    from matplotlib.patches import Patch
+
+    draw_rocket_ground(ax, layout, -10.0)
+    ax.set_xlim(-150, 150)
+    ax.set_ylim(-10, 150)
+    ax.set_xlabel("y [m]")
+    ax.set_ylabel("z [m]")
+    return (0, 1), [Patch(color=GROUND_COLOR, label="ground"), Patch(color=GOAL_COLOR, label="landing pad (target)")]
 
 
 def values_on(vf, points: np.ndarray, t: float) -> np.ndarray:

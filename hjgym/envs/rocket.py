@@ -48,6 +48,13 @@ class RocketCore(Core):
 
     problem_name = "rocket"
 
+    @classmethod
+    def draw_plan(cls, ax):
+        from hjgym.envs.rendering import rocket_plan
+        from hjgym.problems import ROCKET_LAYOUT
+
+        return rocket_plan(ax, ROCKET_LAYOUT)
+
     def __init__(self, num_envs: int = 1, *, sim_dt: float = 0.0005, action_repeat: int = 1,
                  horizon: float | None = 1.0, violation_penalty: float = 0.0, value_function=None,
                  value_level: str = "verified"):

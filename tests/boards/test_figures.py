@@ -48,3 +48,45 @@ def test_every_figure_draws(tmp_path, dubins_vf):
         figures.plot_value_slice(dubins_vf, problem.target, problem.dynamics, tmp_path / "s.png", {2: 0.0}),
     ]
     assert all(p.stat().st_size > 10_000 for p in made)
+
+
+def test_each_environment_draws_its_own_arena_in_the_figures(monkeypatch, tmp_path):
+    """The figures draw an arena through the environment's core (`Core.draw_plan`, one place per
+    environment), found from the registry: every hjgym id (and its short name) maps to the core
+    its single and vector classes run, and what the figure's legend names is what that core drew
+    (the walled blimp arena has walls, the open one none)."""
+    import importlib
+
+    import matplotlib.pyplot as plt
+
+    from hjgym.envs import ENV_ALIASES, ENVIRONMENTS, env_core_class
+    from hjgym.envs.base import Core
+
+    for env_id, (module, single, vector) in ENVIRONMENTS.items():
+        mod = importlib.import_module(module)
+        core = env_core_class(env_id)
+        assert core is getattr(mod, single).core_class is getattr(mod, vector).core_class, env_id
+        assert core.draw_plan.__func__ is not Core.draw_plan.__func__, f"{env_id} draws no arena of its own"
+    for alias, env_id in ENV_ALIASES.items():
+        assert env_core_class(alias) is env_core_class(env_id)
+    assert env_core_class("NoSuchEnv-v0") is None and env_core_class("CartPole-v1") is None
+
+    def labels(env_id):
+        fig, ax = plt.subplots()
+        try:
+            return [h.get_label() for h in (env_core_class(env_id) or Core).draw_plan(ax)[1]]
+        finally:
+            plt.close(fig)
+
+    assert any("walls" in t for t in labels("blimp_walls")) and not any("walls" in t for t in labels("blimp"))
+    assert any("moving disk" in t for t in labels("dubins_moving"))
+    assert labels("CartPole-v1") == []
+    drawn = []
+    monkeypatch.setattr(env_core_class("blimp_walls"), "draw_plan",
+                        classmethod(lambda cls, ax: drawn.append(cls) or ((0, 1), [])))
+    k = 5
+    trace = Trace(time=np.arange(k + 1) * 0.1, state=np.ones((k + 1, 4)), action=np.zeros((k, 2)),
+                  nominal_action=np.zeros((k, 2)), intervened=np.zeros(k, bool), value=np.zeros(k + 1),
+                  signed_distance=np.ones(k + 1))
+    figures.plot_trajectories({"a": trace, "b": trace}, "hjgym/BlimpWalls-v0", tmp_path / "t.png")
+    assert len(drawn) == 2  # one arena per panel, drawn by the environment's core
