@@ -35,7 +35,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hjgym.boards.tables import markdown_table, summarize
+from hjgym.boards.tables import COLUMNS, markdown_table, summarize
 from hjgym.envs import resolve_env_id
 from hjgym.harness.rows import FORMATS, EvalConfig, ResultStore, software_version
 from hjgym.harness.specs import SpecError, is_import_path
@@ -146,7 +146,7 @@ def load_manifest(path: str | os.PathLike, *, quick: bool = False, allow_code: I
     if not is_board_manifest(data):
         raise SpecError(f"{path} is not a leaderboard manifest (it has no 'groups'); it may belong to another "
                         "experiment")
-    _check_keys(data, {"board", "title", "description", "defaults", "quick", "groups", "notes"}, str(path))
+    _check_keys(data, {"board", "title", "description", "defaults", "quick", "groups", "notes", "paper"}, str(path))
     defaults = dict(data.get("defaults") or {})
     quick_over = dict(data.get("quick") or {}) if quick else {}
     groups = []
@@ -191,9 +191,57 @@ def load_manifest(path: str | os.PathLike, *, quick: bool = False, allow_code: I
         groups.append(Group(g.get("name", f"group{gi}"), g.get("title", g.get("name", "")), g.get("description", ""),
                             env_id, tuple(entries), figures, g.get("baseline", "pi*"),
                             tuple(g.get("control_names", ()))))
-    settings = {"defaults": defaults, "quick": quick_over, "notes": data.get("notes", "")}
+    settings = {"defaults": defaults, "quick": quick_over, "notes": data.get("notes", ""),
+                "paper": _paper_findings(data.get("paper") or [], groups, str(path))}
     return Board(data.get("board", path.parent.name), data.get("title", path.parent.name),
                  data.get("description", ""), path.parent, tuple(groups), quick, settings)
+
+
+#: a finding's verdict in a board's "paper" table
+VERDICTS = ("holds", "partly", "differs")
+_FINDING_KEYS = {"section", "finding", "cells", "verdict", "why"}
+
+
+def _paper_findings(findings, groups, where: str) -> tuple[dict, ...]:
+    """A manifest's ``"paper"`` list: the paper's findings the board checks, each with its section,
+    its words, the board's cells that measure it (``[group, entry label, column]``: the numbers come
+    from the board's rows when its README is written), a verdict and why."""
+    columns = {c[0] for c in COLUMNS}
+    labels = {g.name: {e.label for e in g.entries} for g in groups}
+    out = []
+    for i, f in enumerate(findings):
+        fwhere = f"{where}: paper finding {i}"
+        _check_keys(f, _FINDING_KEYS, fwhere)
+        if f.get("verdict") not in VERDICTS:
+            raise SpecError(f"{fwhere}: verdict must be one of {list(VERDICTS)}; got {f.get('verdict')!r}")
+        for cell in f.get("cells", []):
+            if not (isinstance(cell, list) and len(cell) == 3):
+                raise SpecError(f"{fwhere}: a cell is [group, entry label, column]; got {cell!r}")
+            group, label, column = cell
+            if group not in labels:
+                raise SpecError(f"{fwhere}: unknown group {group!r}; expected one of {sorted(labels)}")
+            if label not in labels[group]:
+                raise SpecError(f"{fwhere}: group {group!r} has no entry {label!r}; it has {sorted(labels[group])}")
+            if column not in columns:
+                raise SpecError(f"{fwhere}: unknown column {column!r}; expected one of {sorted(columns)}")
+        out.append({k: f.get(k, "") for k in ("section", "finding", "verdict", "why")} | {"cells": f.get("cells", [])})
+    return tuple(out)
+
+
+def _paper_table(findings, summaries: dict) -> list[str]:
+    """The README's table of the paper's findings, each with the board's numbers beside it."""
+    cell_of = dict(COLUMNS)
+    lines = ["## What this board reproduces", "",
+             "The paper's findings this board measures, in the paper's words, with this board's numbers (from the "
+             "tables below) and whether the finding holds here.", "",
+             "| paper | finding | this board | verdict | why |", "|---|---|---|---|---|"]
+    for f in findings:
+        cells = []
+        for group, label, column in f["cells"]:
+            s = summaries.get((group, label))
+            cells.append(f"{label} ({group}): {column} {cell_of[column](s) if s is not None else 'not run'}")
+        lines.append(f"| {f['section']} | {f['finding']} | {'; '.join(cells)} | {f['verdict']} | {f['why']} |")
+    return lines + [""]
 
 
 def _agent_missing(config: EvalConfig) -> str:
@@ -355,6 +403,14 @@ def _board_readme(board, entries, rows_by_entry, blocked, result, summary, figur
                   + " -- not the paper's; run `hjgym leaderboard " + board.name + "` for the full board.", ""]
     if board.settings.get("notes"):
         lines += [board.settings["notes"], ""]
+    if board.settings.get("paper"):
+        by_cell, start = {}, 0
+        for g in board.groups:
+            for i in range(start, start + len(g.entries)):
+                if i in rows_by_entry:
+                    by_cell[(g.name, entries[i].label)] = summarize(entries[i].label, rows_by_entry[i])
+            start += len(g.entries)
+        lines += _paper_table(board.settings["paper"], by_cell)
     index = 0
     for g in board.groups:
         lines += [f"## {g.title}", ""]

@@ -280,8 +280,9 @@ class BlimpWallsEnv(HJEnv):
     ``violation_penalty`` applies to it (with the default penalty of 0 the reward alone still
     prefers leaving, as it prefers a crash into a sphere: pass a penalty -- the shipped agents
     were trained with 200 -- or treat ``cost`` as a constraint). v0 stays as it is: the paper's
-    experiment, the shipped agents and the leaderboards are on it (and a ``Blimp-v1`` id would make
-    Gymnasium warn every ``Blimp-v0`` user to upgrade to a different task).
+    experiment as written and the shipped agents are on it (and a ``Blimp-v1`` id would make
+    Gymnasium warn every ``Blimp-v0`` user to upgrade to a different task). The blimp leaderboard
+    runs on this environment (the paper's arena is enclosed), with a table on v0 beside it.
 
     ## Action Space
     ``Box([-1, -pi], [1, pi], (2,), float32)``: (u1 climb rate [m/s], u2 turn rate [rad/s]).

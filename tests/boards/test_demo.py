@@ -122,12 +122,19 @@ def test_leaderboard_from_a_manifest_resumes(tmp_path, capsys):
                          {"label": "SB gamma=2", "filter": "sb", "params": {"gamma": 2.0}},
                          {"label": "SB gamma=0.5", "filter": "sb", "params": {"gamma": 0.5}}]},
         ],
+        "paper": [{"section": "V-E", "finding": "SB keeps a positive distance", "verdict": "holds", "why": "w",
+                   "cells": [["main", "SB gamma=2", "success"], ["main", "later", "success"]]}],
     }
     (root / "tiny" / "manifest.json").write_text(json.dumps(manifest))
     assert main(["leaderboard", "tiny", "--quick", "--root", str(root), "--quiet"]) == 0
     board = root / "tiny" / "quick"  # a preview never replaces the full board
     readme = (board / "README.md").read_text()
     assert "| free | 0/1 |" in readme and "blocked: waiting for something" in readme
+    # the paper's findings with the board's own numbers: the same cell as the group's table
+    sb_row = next(line for line in readme.splitlines() if line.startswith("| SB gamma=2 |"))
+    success = sb_row.split("|")[2].strip()
+    assert (f"| V-E | SB keeps a positive distance | SB gamma=2 (main): success {success}; later (main): success "
+            "not run | holds | w |") in readme
     assert "blocked: no trained agent 'no-such-agent'" in readme and "Reduced settings" in readme
     for name in ("tiny-main-trajectories.png", "tiny-main-controls.png", "tiny-main-metrics.png",
                  "tiny-gamma-gamma.png"):
@@ -209,3 +216,32 @@ def test_a_manifest_runs_no_code_unless_allowed(tmp_path, capsys):
     assert main(["leaderboard", "evil", "--root", str(root), "--quiet", "--no-figures", "--allow-code", "logging"]) == 2
     assert "not controllers" in capsys.readouterr().err
     assert victim.read_text() == "keep me"
+
+
+@pytest.mark.parametrize("finding,message", [
+    ({"cells": [["nogroup", "free", "success"]]}, "unknown group 'nogroup'"),
+    ({"cells": [["main", "nobody", "success"]]}, "group 'main' has no entry 'nobody'"),
+    ({"cells": [["main", "free", "speed"]]}, "unknown column 'speed'"),
+    ({"cells": [["main", "free"]]}, "a cell is \\[group, entry label, column\\]"),
+    ({"verdict": "maybe"}, "verdict must be one of"),
+    ({"source": "x"}, "source"),
+], ids=["group", "entry", "column", "cell-shape", "verdict", "unknown-key"])
+def test_a_bad_paper_finding_names_what_is_wrong(tmp_path, finding, message):
+    from hjgym.harness.specs import SpecError
+
+    manifest = {"board": "tiny", "defaults": {"env_id": "dubins", "nominal": "zero"},
+                "groups": [{"name": "main", "entries": [{"label": "free", "filter": "none"}]}],
+                "paper": [{"section": "V", "finding": "f", "verdict": "holds", "why": "", "cells": []} | finding]}
+    path = tmp_path / "manifest.json"
+    path.write_text(json.dumps(manifest))
+    with pytest.raises(SpecError, match=message):
+        load_manifest(path)
+
+
+def test_the_shipped_boards_paper_findings_name_their_cells():
+    """Every shipped board's findings name cells of that board (load_manifest checks them)."""
+    from hjgym.boards.leaderboard import is_board_manifest
+
+    counts = {p.parent.name: len(load_manifest(p).settings["paper"]) for p in LEADERBOARDS.glob("*/manifest.json")
+              if is_board_manifest(json.loads(p.read_text()))}
+    assert counts["blimp"] >= 8, counts
