@@ -352,6 +352,38 @@ def test_negative_margin_is_legal_for_liveness(dubins_medium):
 
 
 @pytest.mark.slow
+def test_one_sided_gradients_restore_smooth_blending_at_a_kink(converged_disk):
+    """The paper's section VII-B: driving straight at the disk on its symmetry axis, a left and a
+    right turn are equally good, V has a kink in the heading, and its central gradient in phi is
+    (to rounding) zero, so SB's constraint says nothing about the turn and its set is empty: it
+    falls back to pi*'s bang-bang turn. The left and right one-sided gradients see the two turns
+    (slopes of opposite signs), and SB's projection is feasible again, with a turn of each side
+    well inside the control bound (bench/kink_gradients.py runs the episodes)."""
+    dyn, vf = converged_disk
+    x, zero = jnp.asarray([0.0, -1.5, 0.0], jnp.float32), jnp.zeros(1, jnp.float32)
+    central = SmoothBlending(dyn, vf, "safety", gamma=2.0)
+    for _ in range(200):  # drive straight until SB (central) first intervenes: the kink
+        _, info = central(x, zero)
+        if bool(info.intervened):
+            break
+        x = x + 0.05 * dyn(x, zero)
+    assert bool(info.intervened) and float(info.value) > 0, "SB never engaged before the disk"
+    slopes, actions = {}, {}
+    for scheme in ("central", "left", "right"):
+        v = vf.with_options(gradient_scheme=scheme)
+        slopes[scheme] = float(v.gradient(x)[2])
+        u, info = SmoothBlending(dyn, v, "safety", gamma=2.0)(x, zero)
+        actions[scheme] = (float(u[0]), bool(info.fallback))
+    scale = max(abs(slopes["left"]), abs(slopes["right"]))
+    assert scale > 0.05 and abs(slopes["central"]) < 1e-3 * scale, slopes
+    assert slopes["left"] * slopes["right"] < 0, slopes
+    assert actions["central"][1] and abs(actions["central"][0]) == pytest.approx(0.75), actions
+    assert not actions["left"][1] and not actions["right"][1], actions
+    assert actions["left"][0] * actions["right"][0] < 0 and max(abs(actions["left"][0]),
+                                                                 abs(actions["right"][0])) < 0.5, actions
+
+
+@pytest.mark.slow
 def test_margin_matters_at_the_boundary(converged_disk):
     """Section VII-A on one disk: with epsilon = 0, SLR switches too late and enters the obstacle
     (the paper's simulations), while SB's approach to the boundary only grazes it, within the
