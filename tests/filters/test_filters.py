@@ -356,7 +356,7 @@ def test_one_sided_gradients_restore_smooth_blending_at_a_kink(converged_disk):
     """The paper's section VII-B: driving straight at the disk on its symmetry axis, a left and a
     right turn are equally good, V has a kink in the heading, and its central gradient in phi is
     (to rounding) zero, so SB's constraint says nothing about the turn and its set is empty: it
-    falls back to pi*'s bang-bang turn. The left and right one-sided gradients see the two turns
+    falls back to pi*. The left and right one-sided gradients see the two turns
     (slopes of opposite signs), and SB's projection is feasible again, with a turn of each side
     well inside the control bound (bench/kink_gradients.py runs the episodes)."""
     dyn, vf = converged_disk
@@ -377,7 +377,9 @@ def test_one_sided_gradients_restore_smooth_blending_at_a_kink(converged_disk):
     scale = max(abs(slopes["left"]), abs(slopes["right"]))
     assert scale > 0.05 and abs(slopes["central"]) < 1e-3 * scale, slopes
     assert slopes["left"] * slopes["right"] < 0, slopes
-    assert actions["central"][1] and abs(actions["central"][0]) == pytest.approx(0.75), actions
+    # falls back to pi* (bang-bang on the rounding's sign; the centre of the box if the slope is exactly 0)
+    pi_star = float(ReachabilityController(dyn, vf, "safety")(x, zero)[0][0])
+    assert actions["central"][1] and actions["central"][0] == pi_star, (actions, pi_star)
     assert not actions["left"][1] and not actions["right"][1], actions
     assert actions["left"][0] * actions["right"][0] < 0 and max(abs(actions["left"][0]),
                                                                  abs(actions["right"][0])) < 0.5, actions
