@@ -26,7 +26,6 @@ leaves the nominal action.
 from __future__ import annotations
 
 import argparse
-import platform
 import time
 
 import equinox as eqx
@@ -35,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import hjgym
+from hjgym._machine import cpu_model
 from hjgym.filters import make_filter
 from hjgym.problems import get_problem
 from hjgym.wrappers.safety_filter import _compiled, _host_info
@@ -42,16 +42,6 @@ from hjgym.wrappers.safety_filter import _compiled, _host_info
 FILTERS = [("pi*", "reach", {}), ("LR", "least_restrictive", {}), ("SLR", "smooth_least_restrictive", {}),
            ("SB gamma=2", "smooth_blending", {"gamma": 2.0})]
 ENV_STEP = {"dubins": 0.05, "blimp_walls": 0.05, "blimp": 0.05}
-
-
-def _cpu() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _states(problem, vf, n, rng):
@@ -135,7 +125,7 @@ def main():
     rows = []
     for name in args.envs.split(","):
         rows += bench_env(name, args.states, args.wrapper_calls)
-    print(f"\n{_cpu()}, {jax.__version__=}, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}\n")
+    print(f"\n{cpu_model()}, {jax.__version__=}, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}\n")
     print("| problem | filter form | filter | compute, one state (us) | compute, batched (us per state) | "
           "wrapper call (us) | LR switched |")
     print("|---|---|---|---:|---:|---:|---:|")

@@ -21,13 +21,13 @@ from __future__ import annotations
 
 import argparse
 import math
-import platform
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hjgym._machine import cpu_model
 from hjgym.dynamics import Dubins3D, rk4_step
 from hjgym.filters import LeastRestrictive, SmoothBlending, SmoothLeastRestrictive
 from hjgym.reach import Convergence, Grid, solve
@@ -36,16 +36,6 @@ from hjgym.sets import Sphere
 DT, SECONDS = 0.05, 20.0
 START = (0.0, -1.5, 0.0)
 GOAL, GOAL_RADIUS = (0.0, 1.6), 0.25
-
-
-def _cpu() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def value_function(shape):
@@ -109,7 +99,7 @@ def main():
             min_l, reached, first = episode(dyn, target, flt)
             rows.append((scheme, label, min_l, reached, first))
             print(f"{scheme:8s} {label:24s} min l {min_l:+.3f} goal {reached}  first intervention {first}", flush=True)
-    print(f"\n{_cpu()}, grid {args.grid}, safe level {level:.4f} at {DT} s, "
+    print(f"\n{cpu_model()}, grid {args.grid}, safe level {level:.4f} at {DT} s, "
           f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}\n")
     print("| gradient | filter | min l (m) | goal | first intervention: V, dV/dphi, u | projection set empty there |")
     print("|---|---|---:|---|---|---|")
