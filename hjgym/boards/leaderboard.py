@@ -403,12 +403,13 @@ def _board_readme(board, entries, rows_by_entry, blocked, result, summary, figur
                   + " -- not the paper's; run `hjgym leaderboard " + board.name + "` for the full board.", ""]
     if board.settings.get("notes"):
         lines += [board.settings["notes"], ""]
+    summary_of = {i: summarize(entries[i].label, rows) for i, rows in rows_by_entry.items()}
     if board.settings.get("paper"):
         by_cell, start = {}, 0
         for g in board.groups:
             for i in range(start, start + len(g.entries)):
-                if i in rows_by_entry:
-                    by_cell[(g.name, entries[i].label)] = summarize(entries[i].label, rows_by_entry[i])
+                if i in summary_of:
+                    by_cell[(g.name, entries[i].label)] = summary_of[i]
             start += len(g.entries)
         lines += _paper_table(board.settings["paper"], by_cell)
     index = 0
@@ -421,7 +422,7 @@ def _board_readme(board, entries, rows_by_entry, blocked, result, summary, figur
         done = [i for i in group_entries if i in rows_by_entry]
         if done:
             lines += [_group_settings([entries[i].config for i in done]), ""]
-        summaries = [summarize(entries[i].label, rows_by_entry[i]) for i in done]
+        summaries = [summary_of[i] for i in done]
         lines += [markdown_table(summaries, blocked=[(entries[i].label, blocked[i]) for i in group_entries
                                                      if i in blocked]), ""]
         notes = [f"- {entries[i].label}: {entries[i].note}" for i in group_entries if entries[i].note]

@@ -612,30 +612,21 @@ def reach_avoid_level(dynamics, value_function, target, obstacle, step: float, s
     def fn(z):
         return rollout(z[:, :-1], z[:, -1])
 
-    have = np.zeros(len(starts), bool)  # which sorted starts have their rollouts
-
-    def roll(a: int, b: int) -> None:
-        """The rollouts of the sorted starts [a, b) not yet rolled out, in whole batches (the
-        last one reaching ahead of b: one compiled shape, few calls)."""
-        missing = a + np.flatnonzero(~have[a:b])
-        while len(missing):
-            lo = int(missing[0])
-            idx = lo + np.flatnonzero(~have[lo:lo + settings.batch])
-            min_o[idx], reached[idx], max_w[idx] = _in_batches(fn, starts[idx], settings.batch)
-            have[idx] = True
-            missing = missing[missing >= lo + settings.batch]
-            if progress is not None:
-                progress(int(have.sum()), len(starts))
-
     # c = -level: W >= c is V <= -c. Below the interpolation floor (plus the band's lower reach)
     # V <= -c does not keep o > 0 between the nodes whatever the rollouts say: those levels,
     # c = 0 among them, are not rolled out (so ``failing_at_zero`` is None)
     levels = np.arange(0.0, max_level + 0.5 * resolution, resolution)
     levels = levels[levels > floor + below]
-    level, level_min_o, checked, returned = None, None, 0, None
+    done, level, level_min_o, checked, returned = None, None, None, 0, None
     for c in levels:
         a, b = np.searchsorted(w_starts, c - below, "left"), np.searchsorted(w_starts, c + band, "right")
-        roll(a, b)
+        done = a if done is None else max(done, a)
+        while done < b:  # whole batches ahead of the band: one compiled shape, few calls
+            end = min(done + settings.batch, len(starts))
+            min_o[done:end], reached[done:end], max_w[done:end] = _in_batches(fn, starts[done:end], settings.batch)
+            done = end
+            if progress is not None:
+                progress(done, len(starts))
         ok = min_o[a:b] > 0
         if b > a and np.all(ok):
             level, level_min_o, checked = -float(c), float(np.min(min_o[a:b])), int(b - a)
