@@ -53,8 +53,6 @@ def resolve_env_id(name: str, *, hjgym_only: bool = False) -> str:
 def env_core_class(env_id: str):
     """The `Core` class behind a registered environment id or short name (what draws its arena in
     the boards' figures, `Core.draw_plan`), or None for an environment not built on one."""
-    import importlib
-
     import gymnasium as gym
 
     try:
