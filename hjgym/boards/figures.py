@@ -63,16 +63,15 @@ def _core(env_id: str):
     return env_core_class(env_id) or Core
 
 
-def _legend(env_handles: list, *, paths: bool = True, contour: str = "") -> list:
+def _legend(env_handles: list, *, contour: str = "") -> list:
     """Legend handles: what the environment's plan view drew (`Core.draw_plan`), then the paths'
     colours and the V = 0 contour."""
     from matplotlib.lines import Line2D
 
     handles = list(env_handles)
-    if paths:
-        handles += [Line2D([], [], color=NOMINAL_COLOR, lw=1.6, label="nominal action applied"),
-                    Line2D([], [], color=FILTERED_COLOR, lw=1.6, label="filter intervened"),
-                    Line2D([], [], ls="", marker="o", ms=3, color="black", label="start")]
+    handles += [Line2D([], [], color=NOMINAL_COLOR, lw=1.6, label="nominal action applied"),
+                Line2D([], [], color=FILTERED_COLOR, lw=1.6, label="filter intervened"),
+                Line2D([], [], ls="", marker="o", ms=3, color="black", label="start")]
     if contour:
         handles.append(Line2D([], [], color=CONTOUR_COLOR, lw=0.9, label=contour))
     return handles
