@@ -149,6 +149,29 @@ class Core:
         self._summary_fn = batched_summary(summary)
 
     # ---- hooks -------------------------------------------------------------------------------
+    def functional_parts(self) -> dict:
+        """What `functional` needs beyond the core's own settings, in JAX: ``start`` (a callable
+        of a key giving a start state, `sample_start`'s distribution), and optionally
+        ``clearance`` (the l(x) standing in for `ground_truth`), ``disturbance`` and ``wind``
+        (`disturbances`), ``value_function`` (an adversarial disturbance's) and
+        ``unfinished_is_cost`` (`cost` is 1 where an episode ends without success)."""
+        raise NotImplementedError(f"{type(self).__name__} has no pure JAX form: it runs on the Python path only")
+
+    def functional(self):
+        """This environment as a pure JAX `hjgym.envs.functional.FunctionalEnv` (jit-, vmap- and
+        scan-able), with the same dynamics, summary, step, horizon and cost."""
+        import jax.numpy as jnp
+
+        from hjgym.envs.functional import FunctionalEnv
+
+        parts = dict(self.functional_parts())
+        return FunctionalEnv(
+            dynamics=self.dynamics, summary=self.summary, start=parts.pop("start"),
+            obs_low=jnp.asarray(self.obs_low), obs_high=jnp.asarray(self.obs_high),
+            violation_penalty=jnp.float32(self.violation_penalty), wind=jnp.float32(parts.pop("wind", 0.0)),
+            dt=self.dt, substeps=self.substeps, horizon_steps=self.horizon_steps,
+            terminate_on_collision=self.terminate_on_collision, reach_mode=self.reach_mode, **parts)
+
     def sample_start(self, rng: np.random.Generator) -> np.ndarray:
         """A start state (n,) drawn with ``rng``."""
         raise NotImplementedError

@@ -78,6 +78,16 @@ class _BlimpCoreBase(Core):
         towards = math.atan2(self.layout.goal[1] - p[1], self.layout.goal[0] - p[0])
         return np.array([*p, towards + rng.uniform(-self.heading_noise, self.heading_noise)])
 
+    def functional_parts(self):
+        from hjgym.envs.functional import BlimpStart
+
+        lo, hi = self.layout.start_region
+        parts = {"start": BlimpStart(lo, hi, self.layout.goal[:2], self.heading_noise),
+                 "disturbance": self.disturbance, "wind": self.wind}
+        if self.disturbance == "adversarial":
+            parts["value_function"] = self.value_function()
+        return parts
+
     def disturbances(self, rngs, active):
         if self.disturbance != "random":
             return self._no_disturbance

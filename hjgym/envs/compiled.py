@@ -22,7 +22,8 @@ import numpy as np
 
 from hjgym._jit import shared_jit
 
-__all__ = ["adversarial_stepper", "batched_summary", "join_arrays", "rk4_jit", "rk4_stepper", "split_arrays"]
+__all__ = ["adversarial_stepper", "batched_summary", "held_step", "join_arrays", "rk4_jit", "rk4_stepper",
+           "split_arrays", "wrap_angle_dims"]
 
 
 def split_arrays(tree) -> tuple[tuple, Hashable]:
@@ -63,27 +64,41 @@ def rk4_jit(spec, h: float, substeps: int) -> Callable:
     return shared_jit(("rk4", spec, h, substeps), lambda: _build_rk4(spec, h, substeps))
 
 
-def _build_rk4(spec, h: float, substeps: int):
-    import jax
+def held_step(dynamics, summary, x, u, d, h: float, substeps: int):
+    """One environment step of one state: ``substeps`` RK4 steps of ``h`` seconds with ``u`` and
+    ``d`` held, the angles of ``dynamics.angle_dims`` wrapped into [-pi, pi), then
+    ``[x', summary(x', u)]`` (n + 5,). The one step of every core, jitted here batched
+    (`rk4_jit`) and inside the pure JAX environments (`hjgym.envs.functional`)."""
     import jax.numpy as jnp
     from jax import lax
 
     from hjgym.dynamics.base import rk4_step
 
+    def body(_, y):
+        return rk4_step(lambda z: dynamics(z, u, d), y, h)
+
+    y = wrap_angle_dims(dynamics, lax.fori_loop(0, substeps, body, x))
+    return jnp.concatenate([y, summary(y, u)])
+
+
+def wrap_angle_dims(dynamics, x):
+    """``x`` (n,) with the components ``dynamics.angle_dims`` wrapped into [-pi, pi), in JAX."""
+    import jax.numpy as jnp
+
+    dims = list(dynamics.angle_dims)
+    if not dims:
+        return x
     pi = np.float32(math.pi)
+    a = jnp.mod(x[jnp.array(dims)] + pi, 2 * pi) - pi
+    return x.at[jnp.array(dims)].set(jnp.where(a >= pi, -pi, a))
+
+
+def _build_rk4(spec, h: float, substeps: int):
+    import jax
 
     def one(arrays, x, u, d):
         dynamics, summary = join_arrays(arrays, spec)
-        dims = list(dynamics.angle_dims)
-
-        def body(_, y):
-            return rk4_step(lambda z: dynamics(z, u, d), y, h)
-
-        y = lax.fori_loop(0, substeps, body, x)
-        if dims:
-            a = jnp.mod(y[jnp.array(dims)] + pi, 2 * pi) - pi
-            y = y.at[jnp.array(dims)].set(jnp.where(a >= pi, -pi, a))
-        return jnp.concatenate([y, summary(y, u)])
+        return held_step(dynamics, summary, x, u, d, h, substeps)
 
     return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
 

@@ -68,6 +68,13 @@ class DubinsCore(Core):
     def sample_start(self, rng):
         return dubins_start(self.layout, self.start_noise, rng)
 
+    def functional_parts(self):
+        """The start of `dubins_start`; the clearance is l(x), the geometry pymunk is built from
+        inflated by the robot's radius (equal to pymunk's but near the arena's corners)."""
+        from hjgym.envs.functional import NoisyStart
+
+        return {"start": NoisyStart(self.layout.start, self.start_noise), "clearance": self.target_function}
+
     def ground_truth(self, l_values, collision):
         clearance = self.world.clearances(self.space, self.states[:, :2])
         return clearance, clearance <= 0.0

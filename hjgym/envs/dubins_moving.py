@@ -66,6 +66,11 @@ class DubinsMovingCore(Core):
         """Where each row's disks are now: (N, k, 2)."""
         return self.layout.disk_centers(self.times, self.phases)
 
+    def functional_parts(self):
+        raise NotImplementedError(f"{type(self).__name__} has no pure JAX form: "
+                                  "not yet: the disks' clock and wobble phases live in this Python core; it runs "
+                                  "on the Python path")
+
     def sample_start(self, rng):
         return dubins_start(self.layout, self.start_noise, rng)
 

@@ -99,6 +99,11 @@ class DubinsPhysicsCore(Core):
     def release(self):
         self.spaces, self.bodies = [], []
 
+    def functional_parts(self):
+        raise NotImplementedError(f"{type(self).__name__} has no pure JAX form: "
+                                  "its body is a pymunk simulation (actuator lag, contacts), which does not run "
+                                  "inside a JAX program: it stays on the Python path")
+
     def sample_start(self, rng):
         return dubins_start(self.layout, self.start_noise, rng)
 

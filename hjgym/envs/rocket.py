@@ -89,6 +89,12 @@ class RocketCore(Core):
         side = 1.0 if rng.uniform() < 0.5 else -1.0
         return np.array([side * rng.uniform(alo, ahi), rng.uniform(zlo, zhi), 0.0, 0.0, 0.0, 0.0])
 
+    def functional_parts(self):
+        from hjgym.envs.functional import RocketStart
+
+        (alo, zlo), (ahi, zhi) = START
+        return {"start": RocketStart((alo, zlo), (ahi, zhi)), "unfinished_is_cost": True}
+
     def cost(self, collision, success, terminated, truncated):
         """The liveness constraint: 1.0 on the step an episode ends without landing."""
         return ((terminated | truncated) & ~success).astype(np.float64)

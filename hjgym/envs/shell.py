@@ -79,3 +79,8 @@ class CoreShell:
         """The environment's value function: the one passed to the constructor, else solved or
         loaded on first use (see `hjgym.envs.base.Core.value_function`)."""
         return self.core.value_function()
+
+    def functional(self):
+        """This environment as a pure JAX `hjgym.envs.functional.FunctionalEnv` (the core's, see
+        `hjgym.envs.base.Core.functional`); NotImplementedError, saying why, where there is none."""
+        return self.core.functional()

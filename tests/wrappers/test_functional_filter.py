@@ -1,0 +1,107 @@
+"""The filter inside the pure JAX environment (hjgym.wrappers.functional) against the filter wrappers."""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hjgym.envs.functional import EnvState, rollout, step
+from hjgym.filters import BRANCHES
+from hjgym.problems import DUBINS_LAYOUT
+from hjgym.wrappers import VectorSafetyFilterWrapper
+from hjgym.wrappers.functional import make_filtered
+
+ENV = "hjgym/DubinsClutter-v0"
+
+
+def _towards_goal(obs):
+    """Turn as fast as allowed towards the goal, ignoring the obstacles (phi from the y axis)."""
+    gx, gy = DUBINS_LAYOUT.goal
+    want = jnp.arctan2(gx - obs[..., 0], gy - obs[..., 1])
+    err = jnp.mod(want - obs[..., 2] + math.pi, 2 * math.pi) - math.pi
+    return jnp.clip(3.0 * err, -0.75, 0.75)[..., None]
+
+
+@pytest.mark.parametrize("name, params", [("least_restrictive", {}), ("smooth_least_restrictive", {}),
+                                          ("smooth_blending", {"gamma": 4.0})], ids=["lr", "slr", "sb4"])
+def test_decisions_are_the_vector_wrapper_s(name, params, dubins_vf):
+    """At the defaults of both (sampled-data at dt, the safe level), on the states of a filtered run
+    under random actions: the same applied actions and the same branches."""
+    n = 48
+    env = make_filtered(ENV, name, value_function=dubins_vf, **params)
+    venv = gym.make_vec(ENV, num_envs=n, vectorization_mode="vector_entry_point", value_function=dubins_vf,
+                        autoreset_mode="Disabled")
+    wrapped = VectorSafetyFilterWrapper(venv, name, **params)
+    assert float(env.filter.level) == pytest.approx(wrapped.safe_level.level)
+    assert float(env.filter.control_step) == pytest.approx(venv.unwrapped.dt)
+    wrapped.reset(seed=4)
+    decide = jax.jit(jax.vmap(env.decide))
+    rng = np.random.default_rng(4)
+    intervened, worst = 0, 0.0
+    for _ in range(80):
+        a = rng.uniform(-0.75, 0.75, (n, 1)).astype(np.float32)
+        core = venv.unwrapped.core
+        u, info = decide(EnvState(jnp.asarray(core.states), jnp.asarray(venv.unwrapped._steps, jnp.int32)),
+                         jnp.asarray(a))
+        *_, infos = wrapped.step(a)
+        report = infos["safety_filter"]
+        worst = max(worst, float(np.max(np.abs(np.asarray(u) - report["action"]))))
+        assert [BRANCHES[int(b)] for b in np.asarray(info.branch)] == report["branch"].tolist()
+        intervened += int(report["intervened"].sum())
+    assert intervened > n  # the filter did act
+    assert worst <= 1e-6 * 0.75, worst  # float32 rounding of the action's scale
+
+
+@pytest.mark.parametrize("name", ["least_restrictive", "smooth_blending"], ids=["lr", "sb"])
+def test_a_jitted_batch_of_filtered_greedy_episodes_never_collides(name, dubins_vf_medium):
+    """256 episodes of the greedy nominal (which alone collides in most of them) in one compiled
+    program, at the wrapper's defaults: no step touches an obstacle or a wall."""
+    env = make_filtered(ENV, name, value_function=dubins_vf_medium)
+    bare = env.env
+
+    def policy(obs, key):
+        return _towards_goal(obs)
+
+    @functools.partial(jax.jit, static_argnums=1)
+    def episodes(key, filtered):
+        keys = jax.random.split(key, 256)
+
+        def one(k):
+            k0, k1 = jax.random.split(k)
+            e = env if filtered else bare
+            _, state = e.reset(k0)
+            _, trace = rollout(e, policy, k1, state, 400)
+            done = jnp.cumsum(trace[4]) - trace[4] > 0  # steps after the first episode ended
+            info = trace[5]
+            return (jnp.any(info["collision"] & ~done), jnp.any(info["is_success"] & ~done),
+                    jnp.min(jnp.where(done, jnp.inf, info["signed_distance"])))
+
+        return jax.vmap(one)(keys)
+
+    collided, reached, clearance = (np.asarray(v) for v in episodes(jax.random.key(0), True))
+    assert collided.sum() == 0 and clearance.min() > 0.0, (collided.sum(), clearance.min())
+    assert reached.mean() > 0.5, reached.mean()  # safety is not bought by never arriving
+    bare_collided, *_ = (np.asarray(v) for v in episodes(jax.random.key(0), False))
+    assert bare_collided.mean() > 0.5  # the nominal alone does collide
+
+
+def test_the_step_reports_what_the_filter_did(dubins_vf):
+    env = make_filtered(ENV, "least_restrictive", value_function=dubins_vf)
+    # heading straight at the first disk's edge, close: the filter must take over
+    state = EnvState(jnp.array([0.65, 1.3, 0.0], jnp.float32), jnp.zeros((), jnp.int32))
+    obs, new, reward, cost, done, info = jax.jit(step)(jax.random.key(0), state, jnp.array([0.0]), env)
+    report = info["safety_filter"]
+    assert bool(report["intervened"]) and BRANCHES[int(report["branch"])] == "reachability_controller"
+    assert float(report["nominal_action"][0]) == 0.0 and abs(float(report["action"][0])) == pytest.approx(0.75)
+    assert float(report["level"]) == pytest.approx(float(env.filter.level)) and not bool(report["nominal_clipped"])
+
+
+def test_an_env_without_a_pure_jax_form_is_refused_before_any_solve():
+    with pytest.raises(NotImplementedError, match="pymunk"):
+        make_filtered("hjgym/DubinsClutterPhysics-v0", "least_restrictive")
