@@ -34,6 +34,8 @@ __all__ = ["AGENTS_DIR", "ALGORITHMS", "SB3_SERIALIZED_ENTRIES", "ObservationSca
 AGENTS_DIR = Path(__file__).resolve().parent / "agents"
 
 ALGORITHMS = ("ppo", "sac")
+#: an agent folder's network: stable-baselines3's archive, or the JAX backend's (`hjgym.baselines.jax_ppo`)
+AGENT_FILES = ("model.zip", "policy.npz")
 
 
 def scale_observation(obs, low, high) -> np.ndarray:
@@ -88,7 +90,7 @@ def find_agent(path) -> Path | None:
     if path.suffix == ".zip":
         path = path.parent
     for folder in (path, AGENTS_DIR / path):
-        if (folder / "config.json").is_file() and (folder / "model.zip").is_file():
+        if (folder / "config.json").is_file() and any((folder / f).is_file() for f in AGENT_FILES):
             return folder
     return None
 
@@ -96,8 +98,8 @@ def find_agent(path) -> Path | None:
 def _folder(path) -> Path:
     folder = find_agent(path)
     if folder is None:
-        raise FileNotFoundError(f"{path} is not an agent folder (it needs model.zip and config.json); shipped "
-                                f"agents: {shipped_agents()}")
+        raise FileNotFoundError(f"{path} is not an agent folder (it needs config.json and model.zip or policy.npz); "
+                                f"shipped agents: {shipped_agents()}")
     return folder
 
 
@@ -187,6 +189,14 @@ def load_agent(path, *, deterministic: bool = True, action_space=None) -> SB3Con
     (`load_policy`)."""
     folder = _folder(path)
     config = json.loads((folder / "config.json").read_text())
+    if (folder / "policy.npz").is_file():  # trained by the jax backend
+        from hjgym.baselines.jax_ppo import JaxPolicyController, load_jax_policy
+
+        model, header = load_jax_policy(folder / "policy.npz")
+        meta = header["meta"]
+        controller = JaxPolicyController(model, meta["action_low"], meta["action_high"], name=folder.name)
+        controller.config = config
+        return controller
     policy = load_policy(folder / "model.zip", config["train"]["algo"])
     scaling = config["observation_scaling"]
     controller = SB3Controller(policy, deterministic=deterministic, action_space=action_space,

@@ -1,4 +1,5 @@
-"""``hjgym train``: a stable-baselines3 agent trained under a safety filter (see `hjgym.baselines.training`).
+"""``hjgym train``: an agent trained under a safety filter: stable-baselines3 (`hjgym.baselines.training`) or
+PPO in JAX with the filter in the compiled loop (``--backend jax``, `hjgym.baselines.jax_training`).
 
 Parsing the command line loads neither torch nor stable-baselines3; they load when it runs.
 """
@@ -13,29 +14,58 @@ from hjgym.cli._options import MergeOptions
 __all__ = ["add_parser", "run"]
 
 
+#: environments per backend when --n-envs is not given (a compiled loop makes many cheap)
+DEFAULT_ENVS = {"sb3": 4, "jax": 64}
+
+
 def run(args) -> int:
     from hjgym._extras import MissingExtra, require
 
-    try:
-        require("rl", "hjgym train")
-    except MissingExtra as exc:
-        print(f"hjgym train: {exc}", file=sys.stderr)
-        return 2
-    from hjgym.baselines.training import TrainConfig, resolve_env_id, train, train_command
+    if args.backend == "sb3":
+        try:
+            require("rl", "hjgym train")
+        except MissingExtra as exc:
+            print(f"hjgym train: {exc} (or train with --backend jax, which needs neither torch nor "
+                  "stable-baselines3)", file=sys.stderr)
+            return 2
+    from hjgym.baselines.train_setup import TrainConfig, resolve_env_id, train_command
 
+    n_envs = DEFAULT_ENVS[args.backend] if args.n_envs is None else args.n_envs
     try:
         config = TrainConfig(env_id=args.env, algo=args.algo, filter=args.filter, gamma=args.gamma,
-                             epsilon=args.epsilon, steps=args.steps, seed=args.seed, n_envs=args.n_envs,
+                             epsilon=args.epsilon, steps=args.steps, seed=args.seed, n_envs=n_envs,
                              env_kwargs=args.env_kwargs, value_grid=args.value_grid, algo_kwargs=args.algo_kwargs,
-                             eval_episodes=args.eval_episodes, threads=args.threads)
+                             eval_episodes=args.eval_episodes, threads=args.threads, backend=args.backend)
+        if config.backend == "jax":
+            from hjgym.baselines.jax_training import ppo_config
+
+            ppo = ppo_config(config)
     except ValueError as exc:
         print(f"hjgym train: {exc}", file=sys.stderr)
         return 2
     short = resolve_env_id(args.env).split("/")[-1].split("-")[0].lower()
-    out = args.out or f"runs/{short}-{config.algo}-{config.filter}-s{config.seed}"
+    suffix = "-jax" if config.backend == "jax" else ""
+    out = args.out or f"runs/{short}-{config.algo}{suffix}-{config.filter}-s{config.seed}"
     command = train_command(config, out)
-    print(f"training {config.algo} on {config.env_id} under filter {config.filter!r} for {config.steps:,} steps "
-          f"(seed {config.seed}, {config.n_envs} envs) -> {out}")
+    print(f"training {config.algo} ({config.backend}) on {config.env_id} under filter {config.filter!r} for "
+          f"{config.steps:,} steps (seed {config.seed}, {config.n_envs} envs) -> {out}")
+    if config.backend == "jax":
+        from hjgym.baselines.jax_training import train_jax
+
+        rollout = ppo.num_envs * ppo.num_steps
+        if ppo.updates * rollout != config.steps:
+            print(f"note: PPO collects rollouts of {rollout:,} steps ({ppo.num_envs} envs x num_steps "
+                  f"{ppo.num_steps}), so it trains {ppo.updates * rollout:,} steps")
+        result = train_jax(config, out, progress=not args.quiet, command=command)
+        s = result.summary
+        t = s["training"]
+        print(f"done in {s['wall_time_s']:.1f} s ({t['steps_per_s']:,.0f} steps/s): {t['episodes']} episodes, "
+              f"{t['violations']:g} violations, {t['interventions']} interventions during training")
+        _print_evaluation(s)
+        print(f"saved {out}/policy.npz, config.json, updates.csv")
+        return 0
+    from hjgym.baselines.training import train
+
     if config.algo == "ppo":  # PPO collects whole rollouts of n_steps per env
         from hjgym.baselines.training import ALGO_DEFAULTS
 
@@ -49,12 +79,16 @@ def run(args) -> int:
     t = s["training"]
     print(f"done in {s['wall_time_s']:.1f} s: {t['episodes']} episodes, {t['violations']:g} violations, "
           f"{t['interventions']} interventions during training")
-    for name, ev in s["evaluation"].items():
+    _print_evaluation(s)
+    print(f"saved {out}/model.zip, config.json, episodes.csv")
+    return 0
+
+
+def _print_evaluation(summary: dict) -> None:
+    for name, ev in summary["evaluation"].items():
         print(f"final policy, {name} ({ev['episodes']} episodes): return {ev['mean_return']:.2f} "
               f"+- {ev['std_return']:.2f}, violation rate {ev['violation_rate']:.2f}, "
               f"success rate {ev['success_rate']:.2f}")
-    print(f"saved {out}/model.zip, config.json, episodes.csv")
-    return 0
 
 
 def add_parser(sub) -> None:
@@ -64,7 +98,10 @@ def add_parser(sub) -> None:
                                    "from the action it proposed; the filter is part of its environment. Violations "
                                    "(info['cost']) and interventions are recorded per episode.")
     p.add_argument("env", help="an hjgym id (hjgym/DubinsClutter-v0) or dubins, dubins_physics, blimp, rocket")
-    p.add_argument("--algo", choices=["ppo", "sac"], default="ppo", help="the stable-baselines3 algorithm")
+    p.add_argument("--algo", choices=["ppo", "sac"], default="ppo", help="the algorithm (the jax backend: ppo)")
+    p.add_argument("--backend", choices=["sb3", "jax"], default="sb3",
+                   help="sb3: stable-baselines3 over SafetyFilterWrapper (the rl extra); jax: PPO in JAX with the "
+                        "filter inside the compiled loop (hjgym.baselines.jax_ppo; no torch)")
     p.add_argument("--filter", default="none",
                    help="none, least_restrictive (lr), smooth_least_restrictive (slr), smooth_blending (sb), "
                         "cbf or reach")
@@ -72,13 +109,15 @@ def add_parser(sub) -> None:
     p.add_argument("--epsilon", type=float, default=None, help="the filter's switching margin epsilon")
     p.add_argument("--steps", type=int, default=50_000, help="environment steps (all envs together)")
     p.add_argument("--seed", type=int, default=0, help="the training seed")
-    p.add_argument("--n-envs", type=int, default=4, help="environments in SB3's DummyVecEnv")
+    p.add_argument("--n-envs", type=int, default=None,
+                   help="environments: SB3's DummyVecEnv (default 4) or the jax backend's vmap (default 64)")
     p.add_argument("--value-grid", type=grid_shape, default=None,
                    help="grid of the filter's value function, e.g. 41,101,61")
     p.add_argument("--env-kwargs", action=MergeOptions, metavar="JSON|KEY=VALUE",
                    help="keyword arguments for gym.make: a JSON object or KEY=VALUE (repeatable, merged)")
     p.add_argument("--algo-kwargs", action=MergeOptions, metavar="JSON|KEY=VALUE",
-                   help="hyperparameters for the SB3 algorithm: a JSON object or KEY=VALUE (repeatable, merged)")
+                   help="hyperparameters: the SB3 algorithm's, or the jax backend's PPOConfig fields (num_steps, "
+                        "epochs, minibatches, learning_rate, ...): a JSON object or KEY=VALUE (repeatable, merged)")
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes to evaluate the final policy on")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--out", default=None, help="output folder (default runs/<env>-<algo>-<filter>-s<seed>)")

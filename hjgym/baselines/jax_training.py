@@ -1,0 +1,137 @@
+"""``hjgym train --backend jax``: PPO in JAX with the safety filter inside the compiled loop.
+
+The same `TrainConfig` as the stable-baselines3 path (`hjgym.baselines.training`), the same
+filter (built by the wrappers' code: sampled-data at the env's ``dt``, the certified safe level),
+the same evaluation of the final policy through `SafetyFilterWrapper` with and without the filter;
+what differs is who steps and learns: `hjgym.wrappers.functional.FilteredEnv` vmapped over
+``n_envs`` environments and `hjgym.baselines.jax_ppo.train_ppo`. No torch or stable-baselines3.
+
+Outputs (in ``out_dir``): ``policy.npz`` (the network, `hjgym.baselines.jax_ppo.save_jax_policy`:
+arrays and a checked header, no pickles), ``config.json`` (as the SB3 path writes it, with
+``"backend": "jax"`` and the PPO settings) and ``updates.csv`` (one row per PPO update: steps so
+far, violations, episodes, successes, the share of filtered steps, mean return, losses, wall time).
+`hjgym.baselines.load_agent` loads the folder as a controller, as it loads an SB3 agent.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+
+from hjgym._files import atomic_write_bytes
+from hjgym._machine import machine_info
+from hjgym.baselines.train_setup import (
+    TrainConfig,
+    TrainResult,
+    _versions,
+    evaluate_policy,
+    make_training_env,
+    training_value_function,
+)
+
+__all__ = ["ppo_config", "train_jax"]
+
+#: the columns of updates.csv
+UPDATE_FIELDS = ("update", "steps", "violations", "episodes", "successes", "interventions", "mean_return",
+                 "policy_loss", "value_loss", "std", "wall_s")
+
+
+def ppo_config(config: TrainConfig):
+    """The `PPOConfig` of a `TrainConfig`: its steps, envs and seed, and ``algo_kwargs`` for PPO's
+    own settings (a ValueError names an unknown one)."""
+    from dataclasses import fields
+
+    from hjgym.baselines.jax_ppo import PPOConfig
+
+    names = {f.name for f in fields(PPOConfig)} - {"total_steps", "num_envs", "seed"}
+    unknown = sorted(set(config.algo_kwargs) - names)
+    if unknown:
+        raise ValueError(f"unknown PPO settings {unknown} for the jax backend; expected some of {sorted(names)}")
+    return PPOConfig(total_steps=config.steps, num_envs=config.n_envs, seed=config.seed, **config.algo_kwargs)
+
+
+def train_jax(config: TrainConfig, out_dir, *, progress: bool = True, command: str | None = None,
+              value_function=None) -> TrainResult:
+    """Train PPO in JAX on ``config.env_id`` under ``config.filter``; save and return it (see the module)."""
+    from hjgym.baselines.jax_ppo import JaxPolicyController, config_dict, save_jax_policy, train_ppo
+    from hjgym.wrappers.functional import make_filtered
+
+    if config.backend != "jax":
+        raise ValueError(f"train_jax runs the jax backend; the config asks for {config.backend!r}")
+    ppo = ppo_config(config)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    vf = value_function if value_function is not None else training_value_function(config, progress=progress)
+    kwargs = dict(config.env_kwargs)
+    if vf is not None:
+        kwargs["value_function"] = vf
+    env = gym.make(config.env_id, **kwargs)
+    params = {"gamma": config.gamma, "epsilon": config.epsilon}
+    filtered = make_filtered(env, config.filter, **{k: v for k, v in params.items() if v is not None})
+    env.close()
+    bar = None
+    if progress:
+        from hjgym._progress import progress_bar
+
+        bar = progress_bar(total=ppo.updates * ppo.num_envs * ppo.num_steps, unit="step", desc="training (jax)",
+                           dynamic_ncols=True)
+
+    def report(i, row):
+        if bar is not None:
+            bar.update(row["steps"] - bar.n)
+            bar.set_postfix(violations=int(row["violations"]), episodes=int(row["episodes"]), refresh=False)
+
+    started = time.perf_counter()
+    model, history = train_ppo(filtered, ppo, progress=report)
+    wall = time.perf_counter() - started
+    if bar is not None:
+        bar.close()
+    base = filtered.env
+    meta = {"train": _train_dict(config), "ppo": config_dict(ppo), "backend": "jax",
+            "action_low": base.action_low.tolist(), "action_high": base.action_high.tolist()}
+    save_jax_policy(model, out / "policy.npz", meta)
+    table = io.StringIO()
+    writer = csv.DictWriter(table, fieldnames=UPDATE_FIELDS)
+    writer.writeheader()
+    for i, row in enumerate(history):
+        writer.writerow({"update": i, **{k: row[k] for k in UPDATE_FIELDS if k != "update"}})
+    atomic_write_bytes(out / "updates.csv", table.getvalue().encode())
+
+    controller = JaxPolicyController(model, base.action_low, base.action_high)
+    evaluation = {}
+    if config.eval_episodes:
+        for name in [config.filter] + ([] if config.filter == "none" else ["none"]):
+            eval_env = make_training_env(config, vf, filter=name).env  # raw observations
+            evaluation["filtered" if name != "none" else "unfiltered"] = evaluate_policy(
+                controller, eval_env, config.eval_episodes)
+            eval_env.close()
+    batch = ppo.num_envs * ppo.num_steps
+    last = history[-min(len(history), 5):]
+    ended = sum(r["episodes"] for r in last)
+    summary = {
+        "train": _train_dict(config), "backend": "jax", "ppo": config_dict(ppo), "learn_from": "proposed",
+        "observation_scaling": {"low": base.obs_low.tolist(), "high": base.obs_high.tolist()},
+        "command": command or " ".join(sys.argv), "wall_time_s": wall,
+        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "machine": machine_info(), "versions": _versions(),
+        "training": {"timesteps": int(history[-1]["steps"]), "updates": len(history),
+                     "episodes": int(sum(r["episodes"] for r in history)),
+                     "violations": float(sum(r["violations"] for r in history)),
+                     "interventions": int(round(sum(r["interventions"] * batch for r in history))),
+                     "steps_per_s": history[-1]["steps"] / wall,
+                     "last_updates_success_rate": sum(r["successes"] for r in last) / ended if ended else None},
+        "evaluation": evaluation,
+    }
+    atomic_write_bytes(out / "config.json", (json.dumps(summary, indent=2) + "\n").encode())
+    return TrainResult(model, out, summary)
+
+
+def _train_dict(config: TrainConfig) -> dict:
+    from dataclasses import asdict
+
+    return {**asdict(config), "value_grid": None if config.value_grid is None else list(config.value_grid)}
