@@ -9,13 +9,15 @@ Rows, all in one process (the machine's noise hits both sides alike):
   updates together: the end-to-end throughput a user waits on);
 * ``vector wrapper``: `VectorSafetyFilterWrapper` over the native vector env, random actions, no
   learning (the fastest the Python path steps);
+* ``JAX PPO train``: ``hjgym train --backend jax`` -- `hjgym.baselines.jax_ppo.train_ppo` on the
+  filtered functional env, collection and updates together, the compiled update's first call left out;
 * ``jitted loop``: `hjgym.wrappers.functional.make_filtered` stepped by `hjgym.envs.functional.rollout`
   (``lax.scan`` over time, ``vmap`` over ``N`` environments), with a random policy and with a
   2 x 64 tanh MLP Gaussian policy of SB3's default size drawing the actions (PPO's collection
   stage without the update); compile time reported apart, the best of ``--repeats`` runs.
 
-The ratio against ``SB3 PPO learn`` is the issue's target (>= 100x end to end); the jitted loop
-has no PPO update yet, so its rows bound the collection side only.
+The ratio of ``JAX PPO train`` against ``SB3 PPO learn`` is the issue's target (>= 100x end to
+end); the jitted loop's rows have no update, so they bound the collection side.
 
     python bench/training.py [--env dubins] [--grid 41x101x61] [--filters least_restrictive,smooth_blending]
 """
@@ -96,7 +98,7 @@ def _jitted(env, n, steps, repeats, policy_kind):
         return jnp.clip(mean + 0.3 * jax.random.normal(key, (m,)), lo, hi)
 
     @jax.jit
-    def run(key):
+    def run(env, key):  # the env is an argument: its value function stays data, not constants
         def one(k):
             k0, k1 = jax.random.split(k)
             _, state = env.reset(k0)
@@ -106,14 +108,26 @@ def _jitted(env, n, steps, repeats, policy_kind):
         return jax.vmap(one)(jax.random.split(key, n))
 
     started = time.perf_counter()
-    jax.block_until_ready(run(jax.random.key(0)))
+    jax.block_until_ready(run(env, jax.random.key(0)))
     compile_s = time.perf_counter() - started
     best = np.inf
     for r in range(repeats):
         started = time.perf_counter()
-        cost, intervened = jax.block_until_ready(run(jax.random.key(r + 1)))
+        cost, intervened = jax.block_until_ready(run(env, jax.random.key(r + 1)))
         best = min(best, time.perf_counter() - started)
     return n * steps / best, compile_s, float(np.sum(cost)), float(np.mean(intervened))
+
+
+def _jax_ppo(env, n, steps):
+    """End-to-end PPO training throughput (`hjgym.baselines.jax_ppo`, 128 steps per env and update,
+    10 epochs x 8 minibatches as SB3's defaults): steps/s after the first update (its compilation)."""
+    from hjgym.baselines.jax_ppo import PPOConfig, train_ppo
+
+    config = PPOConfig(total_steps=steps, num_envs=n, num_steps=128)
+    _, history = train_ppo(env, config)
+    first = history[0]
+    rate = (history[-1]["steps"] - first["steps"]) / (history[-1]["wall_s"] - first["wall_s"])
+    return rate, first["wall_s"], sum(r["violations"] for r in history), np.mean([r["interventions"] for r in history])
 
 
 def main():
@@ -127,6 +141,8 @@ def main():
     ap.add_argument("--batches", default="16,1024,8192", help="numbers of environments of the jitted loop")
     ap.add_argument("--steps", type=int, default=200, help="steps per environment of the jitted loop")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--ppo-envs", default="64,256", help="numbers of environments of the JAX PPO rows")
+    ap.add_argument("--ppo-steps", type=int, default=300_000, help="steps of each JAX PPO row")
     args = ap.parse_args()
     from hjgym.envs import resolve_env_id
 
@@ -145,6 +161,11 @@ def main():
         print(f"| {name} | vector wrapper, random actions | {args.wrapper_envs} | {wrapper:,.0f} | "
               f"{wrapper / sb3:.1f}x | no learning |", flush=True)
         env = make_filtered(env_id, name, value_function=vf, **PARAMS.get(name, {}))
+        for n in (int(b) for b in args.ppo_envs.split(",")):
+            rate, first_s, violations, intervened = _jax_ppo(env, n, args.ppo_steps)
+            print(f"| {name} | JAX PPO train (hjgym.baselines.jax_ppo) | {n} | {rate:,.0f} | {rate / sb3:,.0f}x | "
+                  f"{args.ppo_steps} steps; first update (compile) {first_s:.1f} s; violations {violations:g}; "
+                  f"intervened {intervened:.1%} |", flush=True)
         for kind in ("random", "mlp"):
             for n in (int(b) for b in args.batches.split(",")):
                 rate, compile_s, cost, intervened = _jitted(env, n, args.steps, args.repeats, kind)

@@ -20,11 +20,12 @@ def _snippets() -> list[str]:
 
 
 def test_the_readme_has_its_snippets():
-    assert len(_snippets()) == 5
+    assert len(_snippets()) == 6
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("index", range(5), ids=["value_function", "wrapper", "own_problem", "air3d", "reach_avoid"])
+@pytest.mark.parametrize("index", range(6), ids=["value_function", "wrapper", "own_problem", "air3d", "reach_avoid",
+                                                 "jax_loop"])
 def test_readme_snippet_runs_as_written(index, envs_cache, monkeypatch):
     monkeypatch.setenv("HJGYM_CACHE_DIR", str(envs_cache))
     code = _snippets()[index]
@@ -37,3 +38,6 @@ def test_readme_snippet_runs_as_written(index, envs_cache, monkeypatch):
     assert printed.strip(), "every snippet shows its result"
     if index in (2, 3, 4):  # the own problem, Air3D and reach-avoid print a value their comments say is <= 0
         assert float(printed.split()[-1].strip("[]")) <= 0, printed
+    if index == 5:  # the filtered jitted episodes: no collision, and the filter did act
+        violations, intervened = (float(v) for v in printed.split())
+        assert violations == 0 and 0.05 < intervened < 0.95, printed

@@ -147,18 +147,21 @@ def _metrics_of(trace_cost, trace_done, trace_info, ended_returns):
             "return_sum": jnp.sum(ended_returns)}
 
 
-def make_update(env, config: PPOConfig):
-    """``update(carry) -> (carry, metrics)``: one PPO update (see the module), pure and jittable.
-    ``carry = (model, opt_state, env_states, obs, episode_returns, key)``."""
-    base = env.env if hasattr(env, "filter") else env
-    lo, hi = base.action_low, base.action_high
+def make_update(config: PPOConfig):
+    """``update(env, carry) -> (carry, metrics)``: one PPO update (see the module), pure and
+    jittable; ``carry = (model, opt_state, env_states, obs, episode_returns, key)``. The env is an
+    argument, not a constant of the program: its arrays (a value function's grid) stay data, so
+    the compilation is quick and serves every env of the same structure."""
     optimizer = optax.chain(optax.clip_by_global_norm(config.max_grad_norm),
                             optax.adam(config.learning_rate, eps=1e-5))
     n_envs, n_steps = config.num_envs, config.num_steps
     batch = n_envs * n_steps
-    step_all = jax.vmap(env.step)
 
-    def collect(model, states, obs, returns, key):
+    def collect(env, model, states, obs, returns, key):
+        base = env.env if hasattr(env, "filter") else env
+        lo, hi = base.action_low, base.action_high
+        step_all = jax.vmap(env.step)
+
         def body(carry, k):
             states, obs, returns = carry
             ka, ks = jax.random.split(k)
@@ -202,10 +205,10 @@ def make_update(env, config: PPOConfig):
 
     grad = eqx.filter_value_and_grad(loss, has_aux=True)
 
-    def update(carry):
+    def update(env, carry):
         model, opt_state, states, obs, returns, key = carry
         key, kc, ke = jax.random.split(key, 3)
-        states, obs, returns, traj, metrics = collect(model, states, obs, returns, kc)
+        states, obs, returns, traj, metrics = collect(env, model, states, obs, returns, kc)
         adv, target = advantages(model, traj, obs)
         data = {k: v.reshape(batch, *v.shape[2:]) for k, v in {**traj, "adv": adv, "target": target}.items()
                 if k not in ("reward", "done", "value")}
@@ -244,14 +247,14 @@ def train_ppo(env, config: PPOConfig, *, progress: Callable[[int, dict], None] |
     k_model, k_reset, key = jax.random.split(key, 3)
     model = ActorCritic.init(k_model, base.obs_low, base.obs_high, base.dynamics.control_dim, config.hidden,
                              config.log_std_init)
-    update, optimizer = make_update(env, config)
+    update, optimizer = make_update(config)
     opt_state = optimizer.init(eqx.filter(model, eqx.is_inexact_array))
     obs, states = jax.vmap(env.reset)(jax.random.split(k_reset, config.num_envs))
     carry = (model, opt_state, states, obs, jnp.zeros(config.num_envs), key)
     step = eqx.filter_jit(update)
     history, started = [], time.perf_counter()
     for i in range(config.updates):
-        carry, metrics = step(carry)
+        carry, metrics = step(env, carry)
         row = {k: float(v) for k, v in metrics.items()}
         row["mean_return"] = row.pop("return_sum") / row["episodes"] if row["episodes"] else float("nan")
         row["steps"] = (i + 1) * config.num_envs * config.num_steps

@@ -93,10 +93,14 @@ def _print_evaluation(summary: dict) -> None:
 
 def add_parser(sub) -> None:
     """Add the ``train`` subcommand to ``hjgym``'s subparsers."""
-    p = sub.add_parser("train", help="train a stable-baselines3 agent (PPO or SAC), optionally under a safety filter",
-                       description="Train a stable-baselines3 agent inside SafetyFilterWrapper. The agent learns "
-                                   "from the action it proposed; the filter is part of its environment. Violations "
-                                   "(info['cost']) and interventions are recorded per episode.")
+    p = sub.add_parser("train", help="train an RL agent (stable-baselines3 PPO or SAC, or PPO in JAX), optionally "
+                                     "under a safety filter",
+                       description="Train an agent under a safety filter: stable-baselines3 inside "
+                                   "SafetyFilterWrapper (--backend sb3), or PPO in JAX with the filter inside the "
+                                   "compiled loop over vmapped pure JAX environments (--backend jax; not for "
+                                   "dubins_physics or dubins_moving). The agent learns from the action it proposed; "
+                                   "the filter is part of its environment. Violations (info['cost']) and "
+                                   "interventions are recorded (per episode for sb3, per update for jax).")
     p.add_argument("env", help="an hjgym id (hjgym/DubinsClutter-v0) or dubins, dubins_physics, blimp, rocket")
     p.add_argument("--algo", choices=["ppo", "sac"], default="ppo", help="the algorithm (the jax backend: ppo)")
     p.add_argument("--backend", choices=["sb3", "jax"], default="sb3",

@@ -28,8 +28,11 @@ def _towards_goal(obs):
     return jnp.clip(3.0 * err, -0.75, 0.75)[..., None]
 
 
-@pytest.mark.parametrize("name, params", [("least_restrictive", {}), ("smooth_least_restrictive", {}),
-                                          ("smooth_blending", {"gamma": 4.0})], ids=["lr", "slr", "sb4"])
+@pytest.mark.parametrize("name, params", [
+    ("least_restrictive", {}),
+    pytest.param("smooth_least_restrictive", {}, marks=pytest.mark.slow),  # one more compilation each
+    pytest.param("smooth_blending", {"gamma": 4.0}, marks=pytest.mark.slow),
+], ids=["lr", "slr", "sb4"])
 def test_decisions_are_the_vector_wrapper_s(name, params, dubins_vf):
     """At the defaults of both (sampled-data at dt, the safe level), on the states of a filtered run
     under random actions: the same applied actions and the same branches."""
@@ -58,7 +61,8 @@ def test_decisions_are_the_vector_wrapper_s(name, params, dubins_vf):
     assert worst <= 1e-6 * 0.75, worst  # float32 rounding of the action's scale
 
 
-@pytest.mark.parametrize("name", ["least_restrictive", "smooth_blending"], ids=["lr", "sb"])
+@pytest.mark.parametrize("name", ["least_restrictive", pytest.param("smooth_blending", marks=pytest.mark.slow)],
+                         ids=["lr", "sb"])
 def test_a_jitted_batch_of_filtered_greedy_episodes_never_collides(name, dubins_vf_medium):
     """256 episodes of the greedy nominal (which alone collides in most of them) in one compiled
     program, at the wrapper's defaults: no step touches an obstacle or a wall."""

@@ -1,0 +1,118 @@
+"""PPO in JAX (hjgym.baselines.jax_ppo) and ``hjgym train --backend jax`` (hjgym.baselines.jax_training)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hjgym.baselines import load_agent
+from hjgym.baselines.jax_ppo import ActorCritic, PPOConfig, load_jax_policy, save_jax_policy, train_ppo
+from hjgym.cli import main
+from hjgym.dynamics import Dubins3D
+from hjgym.envs.base import summary_vector
+from hjgym.envs.functional import FunctionalEnv, NoisyStart
+from hjgym.wrappers.functional import make_filtered
+
+
+class _Goal(eqx.Module):
+    """A goal disk of radius 0.4 m at (0, 2) in an open 8 x 8 m square; the reward rate is minus the distance."""
+
+    def __call__(self, x, u):
+        d = jnp.hypot(x[0], x[1] - 2.0)
+        return summary_vector(1.0, d <= 0.4, False, (jnp.abs(x[0]) > 4) | (jnp.abs(x[1]) > 4), -d)
+
+
+def _goal_env():
+    """A fast car (1 m/s, 1.5 rad/s) starting at the origin with any heading, 4 s to reach the goal:
+    a random policy reaches it in about one episode in ten."""
+    box = jnp.array([4.0, 4.0, math.pi], jnp.float32)
+    return FunctionalEnv(dynamics=Dubins3D.with_turn_rate(1.5, speed=1.0), summary=_Goal(),
+                         start=NoisyStart((0.0, 0.0, 0.0), (0.0, 0.0, math.pi)), obs_low=-box, obs_high=box,
+                         violation_penalty=jnp.float32(0.0), wind=jnp.float32(0.0), dt=0.1, substeps=2,
+                         horizon_steps=40)
+
+
+@pytest.mark.slow  # 90k steps, ~15 s
+def test_ppo_learns_to_drive_to_a_goal():
+    """90k steps: the return rises and the policy reaches the goal several times as often as at
+    the start (a broken gradient, advantage or update would leave both where they began)."""
+    config = PPOConfig(total_steps=90_000, num_envs=32, num_steps=64, minibatches=4, seed=1)
+    model, history = train_ppo(_goal_env(), config)
+    assert len(history) == config.updates and history[-1]["steps"] == config.updates * 32 * 64
+    first, last = history[:3], history[-3:]
+
+    def rate(rows):
+        return sum(r["successes"] for r in rows) / sum(r["episodes"] for r in rows)
+
+    def ret(rows):
+        return np.mean([r["mean_return"] for r in rows])
+
+    assert ret(last) > ret(first) + 4.0, (ret(first), ret(last))
+    assert rate(last) > max(0.35, 3 * rate(first)), (rate(first), rate(last))
+    assert history[-1]["std"] < history[0]["std"]  # the policy's exploration narrows as it learns
+
+
+def test_config_names_bad_settings():
+    with pytest.raises(ValueError, match="num_envs must be a positive integer; got 0"):
+        PPOConfig(num_envs=0)
+    with pytest.raises(ValueError, match="must be divisible by minibatches = 7"):
+        PPOConfig(num_envs=4, num_steps=8, minibatches=7)
+    with pytest.raises(ValueError, match="learning_rate must be a finite number; got nan"):
+        PPOConfig(learning_rate=float("nan"))
+
+
+@pytest.mark.slow  # the filtered update's compilation, ~20 s (the CLI test below compiles it in the fast loop)
+def test_training_under_the_filter_never_violates(dubins_vf_medium):
+    """Five updates of 16 Dubins cars under LR at its defaults (the medium grid's safe level): the
+    filter acts on a share of the steps and no step of training collides. (The shapes are the CLI
+    test's below: the compiled update is shared through the compilation cache.)"""
+    env = make_filtered("hjgym/DubinsClutter-v0", "least_restrictive", value_function=dubins_vf_medium)
+    _, history = train_ppo(env, PPOConfig(total_steps=5 * 16 * 64, num_envs=16, num_steps=64))
+    assert sum(r["violations"] for r in history) == 0
+    assert all(0.05 < r["interventions"] < 0.95 for r in history), [r["interventions"] for r in history]
+
+
+def test_saved_policy_loads_bitwise_and_damage_is_refused(tmp_path):
+    model = ActorCritic.init(jax.random.key(0), -np.ones(3), np.ones(3), 1)
+    path = save_jax_policy(model, tmp_path / "policy.npz", {"note": "test"})
+    loaded, header = load_jax_policy(path)
+    obs = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (16, 3)), jnp.float32)
+    assert np.array_equal(np.asarray(loaded.mean(obs)), np.asarray(model.mean(obs)))
+    assert np.array_equal(np.asarray(loaded.value(obs)), np.asarray(model.value(obs)))
+    assert header["meta"] == {"note": "test"}
+    blob = bytearray(path.read_bytes())
+    blob[len(blob) // 2] ^= 0xFF
+    (tmp_path / "bad.npz").write_bytes(bytes(blob))
+    with pytest.raises(ValueError, match="bad.npz"):
+        load_jax_policy(tmp_path / "bad.npz")
+
+
+def test_cli_trains_with_the_jax_backend_and_the_agent_loads(tmp_path, capsys, dubins_vf_medium):
+    out = tmp_path / "dubins-jax"
+    rc = main(["train", "dubins", "--backend", "jax", "--filter", "lr", "--steps", "5000", "--n-envs", "16",
+               "--value-grid", "41,101,61", "--algo-kwargs", "num_steps=64", "--eval-episodes", "1", "--quiet",
+               "--out", str(out)])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "rollouts of 1,024 steps (16 envs x num_steps 64), so it trains 5,120 steps" in text
+    assert "saved" in text and "policy.npz" in text
+    config = json.loads((out / "config.json").read_text())
+    assert config["backend"] == "jax" and config["training"]["timesteps"] == 5120
+    assert config["training"]["violations"] == 0 and config["learn_from"] == "proposed"
+    assert "--backend jax" in config["command"]
+    assert (out / "updates.csv").read_text().count("\n") == 5 + 1
+    controller = load_agent(out)
+    model, _ = load_jax_policy(out / "policy.npz")
+    x = np.array([1.0, 0.6, 0.1], np.float32)
+    assert np.array_equal(controller(x), np.clip(np.asarray(model.mean(jnp.asarray(x))), -0.75, 0.75))
+    # the jax backend trains PPO only, and says so before any work
+    assert main(["train", "dubins", "--backend", "jax", "--algo", "sac", "--quiet"]) == 2
+    assert "trains ppo only" in capsys.readouterr().err
+    assert main(["train", "dubins", "--backend", "jax", "--algo-kwargs", "n_steps=64", "--quiet"]) == 2
+    assert "unknown PPO settings ['n_steps']" in capsys.readouterr().err
