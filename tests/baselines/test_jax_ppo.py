@@ -93,9 +93,11 @@ def test_saved_policy_loads_bitwise_and_damage_is_refused(tmp_path):
         load_jax_policy(tmp_path / "bad.npz")
 
 
-def test_cli_trains_with_the_jax_backend_and_the_agent_loads(tmp_path, capsys, dubins_vf_medium):
+@pytest.mark.parametrize("filter_name", [pytest.param("lr", marks=pytest.mark.slow), "none"])
+def test_cli_trains_with_the_jax_backend_and_the_agent_loads(filter_name, tmp_path, capsys, dubins_vf_medium):
+    """The command trains, writes and loads; with the filter (slow: its compilation) no step violates."""
     out = tmp_path / "dubins-jax"
-    rc = main(["train", "dubins", "--backend", "jax", "--filter", "lr", "--steps", "5000", "--n-envs", "16",
+    rc = main(["train", "dubins", "--backend", "jax", "--filter", filter_name, "--steps", "5000", "--n-envs", "16",
                "--value-grid", "41,101,61", "--algo-kwargs", "num_steps=64", "--eval-episodes", "1", "--quiet",
                "--out", str(out)])
     assert rc == 0
@@ -104,7 +106,9 @@ def test_cli_trains_with_the_jax_backend_and_the_agent_loads(tmp_path, capsys, d
     assert "saved" in text and "policy.npz" in text
     config = json.loads((out / "config.json").read_text())
     assert config["backend"] == "jax" and config["training"]["timesteps"] == 5120
-    assert config["training"]["violations"] == 0 and config["learn_from"] == "proposed"
+    assert config["learn_from"] == "proposed" and config["train"]["filter"] in ("least_restrictive", "none")
+    if filter_name == "lr":
+        assert config["training"]["violations"] == 0 and config["training"]["interventions"] > 0
     assert "--backend jax" in config["command"]
     assert (out / "updates.csv").read_text().count("\n") == 5 + 1
     controller = load_agent(out)

@@ -61,8 +61,8 @@ def test_decisions_are_the_vector_wrapper_s(name, params, dubins_vf):
     assert worst <= 1e-6 * 0.75, worst  # float32 rounding of the action's scale
 
 
-@pytest.mark.parametrize("name", ["least_restrictive", pytest.param("smooth_blending", marks=pytest.mark.slow)],
-                         ids=["lr", "sb"])
+@pytest.mark.slow  # two 400-step programs per filter (~15 s); the fast loop checks the decisions above
+@pytest.mark.parametrize("name", ["least_restrictive", "smooth_blending"], ids=["lr", "sb"])
 def test_a_jitted_batch_of_filtered_greedy_episodes_never_collides(name, dubins_vf_medium):
     """256 episodes of the greedy nominal (which alone collides in most of them) in one compiled
     program, at the wrapper's defaults: no step touches an obstacle or a wall."""
