@@ -1,5 +1,6 @@
-"""Nominal controllers behind one protocol: sampling MPC (MPPI) and shooting MPC in JAX, and
-stable-baselines3 agents, trained under a safety filter with ``hjgym train``.
+"""Nominal controllers behind one protocol: sampling MPC (MPPI) and shooting MPC in JAX, and RL
+agents trained under a safety filter with ``hjgym train``: stable-baselines3 (`train`) or PPO in
+JAX with the filter inside the compiled loop (`train_jax`, `train_ppo`; no torch).
 
 Anything with ``__call__(obs) -> action`` (and optionally ``reset(seed)``) is a `Controller`;
 `SB3Controller` adapts any model with ``predict``. ``make_controller(name, env)`` builds one by
@@ -22,7 +23,9 @@ __all__ = [
     "Cost",
     "FunctionController",
     "GoalDistance",
+    "JaxPolicyController",
     "MPPIConfig",
+    "PPOConfig",
     "RandomController",
     "RocketLandingCost",
     "SB3Controller",
@@ -44,6 +47,8 @@ __all__ = [
     "shipped_agents",
     "shooting_update",
     "train",
+    "train_jax",
+    "train_ppo",
 ]
 
 #: where each name lives: the baselines' own modules, and the controller protocol below them
@@ -56,7 +61,10 @@ _MODULES = {
     "hjgym.baselines.factory": ("CONTROLLERS", "MPPI_PRESETS", "NOMINALS", "SHOOTING_PRESETS", "default_nominal",
                                 "make_controller"),
     "hjgym.baselines.sb3": ("AGENTS_DIR", "load_agent", "shipped_agents"),
-    "hjgym.baselines.training": ("SafetyRecorder", "TrainConfig", "evaluate_policy", "make_training_env", "train"),
+    "hjgym.baselines.train_setup": ("TrainConfig", "evaluate_policy", "make_training_env"),
+    "hjgym.baselines.training": ("SafetyRecorder", "train"),
+    "hjgym.baselines.jax_ppo": ("JaxPolicyController", "PPOConfig", "train_ppo"),
+    "hjgym.baselines.jax_training": ("train_jax",),
 }
 _WHERE = {name: module for module, names in _MODULES.items() for name in names}
 
