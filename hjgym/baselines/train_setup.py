@@ -43,7 +43,8 @@ class TrainConfig:
     """What `train` does. ``filter`` is a SafetyFilterWrapper name (``"none"`` trains without one),
     with ``gamma`` / ``epsilon``; ``value_grid`` the grid shape of the filter's value function
     (None: the problem's default grid); ``env_kwargs`` go to ``gym.make``; ``algo_kwargs`` override
-    `ALGO_DEFAULTS`; ``eval_episodes`` deterministic episodes of the final policy; ``threads`` for torch."""
+    `ALGO_DEFAULTS` (for the jax backend: `hjgym.baselines.jax_ppo.PPOConfig`'s fields); ``eval_episodes``
+    deterministic episodes of the final policy; ``threads`` for torch; ``backend`` one of `BACKENDS`."""
 
     env_id: str
     algo: str = "ppo"

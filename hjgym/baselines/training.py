@@ -114,7 +114,12 @@ class SafetyRecorder(BaseCallback):
 
 def train(config: TrainConfig, out_dir, *, progress: bool = True, command: str | None = None,
           value_function=None) -> TrainResult:
-    """Train ``config.algo`` on ``config.env_id`` under ``config.filter``; save and return it."""
+    """Train ``config.algo`` on ``config.env_id`` under ``config.filter``; save and return it. A config
+    with ``backend="jax"`` is trained by `hjgym.baselines.jax_training.train_jax` instead."""
+    if config.backend == "jax":
+        from hjgym.baselines.jax_training import train_jax
+
+        return train_jax(config, out_dir, progress=progress, command=command, value_function=value_function)
     import torch
     from stable_baselines3.common.env_util import make_vec_env
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import equinox as eqx
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
@@ -161,11 +162,8 @@ def test_envs_without_a_pure_jax_form_say_why(env_id, why):
 def test_params_are_data_one_compilation_serves_other_values():
     """The module's arrays are arguments of the compiled step: another wind bound or speed is a new
     value, not a new program, and vmapping over them works."""
-    a, b = make("hjgym/Blimp-v0", disturbance="random"), make("hjgym/Blimp-v0", disturbance="random")
-    b = jax.tree_util.tree_map(lambda v: v, b)
-    import equinox as eqx
-
-    b = eqx.tree_at(lambda p: p.wind, b, jnp.float32(0.0))
+    a = make("hjgym/Blimp-v0", disturbance="random")
+    b = eqx.tree_at(lambda p: p.wind, a, jnp.float32(0.0))
     traced = []
 
     @jax.jit
