@@ -3,7 +3,9 @@
 Registration uses string entry points, so importing this package loads neither JAX nor pymunk;
 the environment classes load on first use (``hjgym.envs.DubinsClutterEnv`` or ``gym.make``).
 Every id has a native vector entry point: ``gym.make_vec(id, num_envs=N,
-vectorization_mode="vector_entry_point")`` steps N environments in one array call.
+vectorization_mode="vector_entry_point")`` steps N environments in one array call, and all but
+the pymunk twin and the moving disks have a pure JAX form, `hjgym.envs.functional` (jit-, vmap- and
+scan-able: the filter inside a compiled loop is `hjgym.wrappers.functional`).
 """
 
 from __future__ import annotations
