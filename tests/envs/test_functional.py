@@ -44,11 +44,14 @@ def _compare_with_gymnasium(env_id, params, n, steps, seed, **kwargs):
         # velocities reach hundreds of m/s)
         scale = 1.0 + np.abs(x)
         worst = max(worst, float(np.max(np.abs(x - y) / scale, initial=0.0)))
+        # events are compared off the obstacles' edges: within float32 rounding of l = 0 the two
+        # programs (and pymunk's float64 clearance, for the Dubins car) may round either way
+        clear = live & (np.abs(info["signed_distance"]) > 1e-5)
         for key in EVENTS:
-            differ[key] += int(np.sum((np.asarray(info2[key]) != info[key])[live]))
-            seen[key] += int(np.sum(info[key][live]))
-        differ["cost"] += int(np.sum((np.asarray(cost) != info["cost"])[live]))
-        differ["done"] += int(np.sum((np.asarray(t2 | tr2) != (term | trunc))[live]))
+            differ[key] += int(np.sum((np.asarray(info2[key]) != info[key])[clear]))
+            seen[key] += int(np.sum(info[key][clear]))
+        differ["cost"] += int(np.sum((np.asarray(cost) != info["cost"])[clear]))
+        differ["done"] += int(np.sum((np.asarray(t2 | tr2) != (term | trunc))[clear]))
         np.testing.assert_allclose(np.asarray(r)[live], reward[live], rtol=1e-5, atol=1e-6 * (1 + np.abs(reward).max()))
         compared += int(live.sum())
         live &= ~(term | trunc)

@@ -46,7 +46,7 @@ def test_decisions_are_the_vector_wrapper_s(name, params, dubins_vf):
     wrapped.reset(seed=4)
     decide = jax.jit(jax.vmap(env.decide))
     rng = np.random.default_rng(4)
-    intervened, worst = 0, 0.0
+    intervened, worst, differ = 0, 0.0, 0
     for _ in range(80):
         a = rng.uniform(-0.75, 0.75, (n, 1)).astype(np.float32)
         core = venv.unwrapped.core
@@ -54,10 +54,14 @@ def test_decisions_are_the_vector_wrapper_s(name, params, dubins_vf):
                          jnp.asarray(a))
         *_, infos = wrapped.step(a)
         report = infos["safety_filter"]
-        worst = max(worst, float(np.max(np.abs(np.asarray(u) - report["action"]))))
-        assert [BRANCHES[int(b)] for b in np.asarray(info.branch)] == report["branch"].tolist()
+        same = np.array([BRANCHES[int(b)] for b in np.asarray(info.branch)]) == report["branch"]
+        differ += int((~same).sum())
+        worst = max(worst, float(np.max(np.abs(np.asarray(u) - report["action"])[same], initial=0.0)))
         intervened += int(report["intervened"].sum())
     assert intervened > n  # the filter did act
+    # two compiled programs: a state within float32 rounding of a switching threshold may go either
+    # way (none did on the CPUs tried); a real difference would show in many of the 3,840 decisions
+    assert differ <= 2, differ
     assert worst <= 1e-6 * 0.75, worst  # float32 rounding of the action's scale
 
 
