@@ -130,6 +130,10 @@ def train(config: TrainConfig, out_dir, *, progress: bool = True, command: str |
     vec = make_vec_env(lambda: make_training_env(config, vf), n_envs=config.n_envs, seed=config.seed)
     kwargs = {**ALGO_DEFAULTS[config.algo], **config.algo_kwargs}
     model = algorithm_class(config.algo)("MlpPolicy", vec, seed=config.seed, device="cpu", verbose=0, **kwargs)
+    # a logger with no outputs: SB3's default makes an empty /tmp/SB3-<date> folder on every learn
+    from stable_baselines3.common.logger import Logger
+
+    model.set_logger(Logger(folder=None, output_formats=[]))
     recorder = SafetyRecorder(config.steps, progress=progress)
     started = time.perf_counter()
     model.learn(total_timesteps=config.steps, callback=recorder)

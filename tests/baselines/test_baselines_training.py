@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import tempfile
 import types
 
 import numpy as np
@@ -89,7 +90,10 @@ def test_short_ppo_run_under_smooth_blending_has_no_violations(tmp_path, dubins_
 
 
 @pytest.mark.slow
-def test_cli_train(tmp_path, capsys):
+def test_cli_train(tmp_path, capsys, monkeypatch):
+    scratch = tmp_path / "tmp"  # where stable-baselines3's default logger would make an SB3-<date> folder
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
     out = tmp_path / "blimp-ppo"
     rc = main(["train", "blimp", "--algo", "ppo", "--steps", "300", "--seed", "3", "--n-envs", "2", "--quiet",
                "--eval-episodes", "1", "--algo-kwargs", json.dumps(SMALL_PPO), "--out", str(out)])
@@ -103,6 +107,7 @@ def test_cli_train(tmp_path, capsys):
     assert config["command"].startswith("hjgym train blimp") and "--seed 3" in config["command"]
     assert config["machine"]["cores"] >= 1 and "stable-baselines3" in config["versions"]
     assert main(["train", "rocket", "--filter", "bogus", "--quiet"]) == 2
+    assert not list(scratch.glob("SB3-*"))  # no empty logger folder left behind (torch keeps its own cache)
 
 
 @pytest.mark.slow
