@@ -9,7 +9,8 @@ Rows, all in one process (the machine's noise hits both sides alike):
   updates together: the end-to-end throughput a user waits on);
 * ``vector wrapper``: `VectorSafetyFilterWrapper` over the native vector env, random actions, no
   learning (the fastest the Python path steps);
-* ``JAX PPO train``: ``hjgym train --backend jax`` -- `hjgym.baselines.jax_ppo.train_ppo` on the
+* ``JAX PPO train``: ``hjgym train --backend jax`` -- `hjgym.baselines.jax_ppo.train_ppo` (4 epochs
+  per update by default, ``--ppo-epochs 10`` for SB3's) on the
   filtered functional env, collection and updates together, the compiled update's first call left out;
 * ``jitted loop``: `hjgym.wrappers.functional.make_filtered` stepped by `hjgym.envs.functional.rollout`
   (``lax.scan`` over time, ``vmap`` over ``N`` environments), with a random policy and with a
@@ -118,12 +119,13 @@ def _jitted(env, n, steps, repeats, policy_kind):
     return n * steps / best, compile_s, float(np.sum(cost)), float(np.mean(intervened))
 
 
-def _jax_ppo(env, n, steps):
+def _jax_ppo(env, n, steps, epochs=None):
     """End-to-end PPO training throughput (`hjgym.baselines.jax_ppo`, 128 steps per env and update,
-    10 epochs x 8 minibatches as SB3's defaults): steps/s after the first update (its compilation)."""
+    8 minibatches, ``epochs`` passes: PPOConfig's 4 by default, SB3's 10 with ``--ppo-epochs 10``):
+    steps/s after the first update (its compilation)."""
     from hjgym.baselines.jax_ppo import PPOConfig, train_ppo
 
-    config = PPOConfig(total_steps=steps, num_envs=n, num_steps=128)
+    config = PPOConfig(total_steps=steps, num_envs=n, num_steps=128, **({} if epochs is None else {"epochs": epochs}))
     _, history = train_ppo(env, config)
     first = history[0]
     rate = (history[-1]["steps"] - first["steps"]) / (history[-1]["wall_s"] - first["wall_s"])
@@ -143,6 +145,9 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--ppo-envs", default="64,256", help="numbers of environments of the JAX PPO rows")
     ap.add_argument("--ppo-steps", type=int, default=300_000, help="steps of each JAX PPO row")
+    ap.add_argument("--ppo-epochs", type=int, default=None,
+                    help="PPO epochs per update (default: PPOConfig's 4; SB3's default is 10)")
+    ap.add_argument("--skip-loop", action="store_true", help="leave out the jitted-loop rows")
     args = ap.parse_args()
     from hjgym.envs import resolve_env_id
 
@@ -162,11 +167,13 @@ def main():
               f"{wrapper / sb3:.1f}x | no learning |", flush=True)
         env = make_filtered(env_id, name, value_function=vf, **PARAMS.get(name, {}))
         for n in (int(b) for b in args.ppo_envs.split(",")):
-            rate, first_s, violations, intervened = _jax_ppo(env, n, args.ppo_steps)
-            print(f"| {name} | JAX PPO train (hjgym.baselines.jax_ppo) | {n} | {rate:,.0f} | {rate / sb3:,.0f}x | "
+            rate, first_s, violations, intervened = _jax_ppo(env, n, args.ppo_steps, args.ppo_epochs)
+            epochs = "" if args.ppo_epochs is None else f", {args.ppo_epochs} epochs"
+            print(f"| {name} | JAX PPO train (hjgym.baselines.jax_ppo{epochs}) | {n} | {rate:,.0f} | "
+                  f"{rate / sb3:,.0f}x | "
                   f"{args.ppo_steps} steps; first update (compile) {first_s:.1f} s; violations {violations:g}; "
                   f"intervened {intervened:.1%} |", flush=True)
-        for kind in ("random", "mlp"):
+        for kind in () if args.skip_loop else ("random", "mlp"):
             for n in (int(b) for b in args.batches.split(",")):
                 rate, compile_s, cost, intervened = _jitted(env, n, args.steps, args.repeats, kind)
                 print(f"| {name} | jitted loop, {kind} policy | {n} | {rate:,.0f} | {rate / sb3:,.0f}x | "

@@ -42,13 +42,16 @@ POLICY_KIND = "jax-ppo-policy"
 
 @dataclass
 class PPOConfig:
-    """PPO's settings (defaults: stable-baselines3's PPO where it has one, with many more
-    environments, which a compiled loop makes cheap)."""
+    """PPO's settings: stable-baselines3's PPO defaults but for the batch -- many more environments,
+    which a compiled loop makes cheap -- and ``epochs`` = 4 (SB3: 10). Measured on the Dubins arms of
+    the training_under_filter board (bench/RESULTS.md, 3 seeds, 100k steps): 4 epochs learn as well
+    as 10 or better (final returns -47 / -47 under LR / SB against -51 / -51, the goal reached by one
+    seed of three against none) at 2.5 times the throughput (148x SB3's end to end with 256 envs)."""
 
     total_steps: int = 200_000
     num_envs: int = 64
     num_steps: int = 128  # per environment and update
-    epochs: int = 10
+    epochs: int = 4
     minibatches: int = 8
     learning_rate: float = 3e-4
     gamma: float = 0.99

@@ -42,7 +42,8 @@ def _goal_env():
 def test_ppo_learns_to_drive_to_a_goal():
     """90k steps: the return rises and the policy reaches the goal several times as often as at
     the start (a broken gradient, advantage or update would leave both where they began)."""
-    config = PPOConfig(total_steps=90_000, num_envs=32, num_steps=64, minibatches=4, seed=1)
+    # 10 epochs (SB3's) on this small batch: the machinery's check, not the default's sample efficiency
+    config = PPOConfig(total_steps=90_000, num_envs=32, num_steps=64, minibatches=4, epochs=10, seed=1)
     model, history = train_ppo(_goal_env(), config)
     assert len(history) == config.updates and history[-1]["steps"] == config.updates * 32 * 64
     first, last = history[:3], history[-3:]
