@@ -37,11 +37,13 @@ def main():
     ap.add_argument("--episodes", type=int, default=2048)
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--level", default="auto", help="the filter's level: 'auto' (the safe level) or a number")
     args = ap.parse_args()
     env_id = resolve_env_id(args.env, hjgym_only=True)
     grid = None if args.grid == "default" else tuple(int(s) for s in args.grid.split("x"))
     vf = hjgym.value_function(env_core_class(env_id).problem_name, grid_shape=grid, out_of_domain="clamp")
-    env = make_filtered(gym.make(env_id, value_function=vf), args.filter)
+    level = args.level if args.level == "auto" else float(args.level)
+    env = make_filtered(gym.make(env_id, value_function=vf), args.filter, level=level)
     level = float(getattr(env.filter, "level", 0.0))
     lo, hi = env.env.action_low, env.env.action_high
 

@@ -17,22 +17,19 @@ from __future__ import annotations
 
 import csv
 import io
-import json
-import sys
 import time
 from pathlib import Path
 
 import gymnasium as gym
 
 from hjgym._files import atomic_write_bytes
-from hjgym._machine import machine_info
 from hjgym.baselines.train_setup import (
     TrainConfig,
     TrainResult,
-    _versions,
-    evaluate_policy,
-    make_training_env,
+    config_record,
+    evaluate_final,
     training_value_function,
+    write_summary,
 )
 
 __all__ = ["ppo_config", "train_jax"]
@@ -93,7 +90,7 @@ def train_jax(config: TrainConfig, out_dir, *, progress: bool = True, command: s
     if bar is not None:
         bar.close()
     base = filtered.env
-    meta = {"train": _train_dict(config), "ppo": config_dict(ppo), "backend": "jax",
+    meta = {"train": config_record(config), "ppo": config_dict(ppo), "backend": "jax",
             "action_low": base.action_low.tolist(), "action_high": base.action_high.tolist()}
     save_jax_policy(model, out / "policy.npz", meta)
     table = io.StringIO()
@@ -104,34 +101,18 @@ def train_jax(config: TrainConfig, out_dir, *, progress: bool = True, command: s
     atomic_write_bytes(out / "updates.csv", table.getvalue().encode())
 
     controller = JaxPolicyController(model, base.action_low, base.action_high)
-    evaluation = {}
-    if config.eval_episodes:
-        for name in [config.filter] + ([] if config.filter == "none" else ["none"]):
-            eval_env = make_training_env(config, vf, filter=name).env  # raw observations
-            evaluation["filtered" if name != "none" else "unfiltered"] = evaluate_policy(
-                controller, eval_env, config.eval_episodes)
-            eval_env.close()
     batch = ppo.num_envs * ppo.num_steps
     last = history[-min(len(history), 5):]
     ended = sum(r["episodes"] for r in last)
-    summary = {
-        "train": _train_dict(config), "backend": "jax", "ppo": config_dict(ppo), "learn_from": "proposed",
-        "observation_scaling": {"low": base.obs_low.tolist(), "high": base.obs_high.tolist()},
-        "command": command or " ".join(sys.argv), "wall_time_s": wall,
-        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "machine": machine_info(), "versions": _versions(),
-        "training": {"timesteps": int(history[-1]["steps"]), "updates": len(history),
-                     "episodes": int(sum(r["episodes"] for r in history)),
-                     "violations": float(sum(r["violations"] for r in history)),
-                     "interventions": int(round(sum(r["interventions"] * batch for r in history))),
-                     "steps_per_s": history[-1]["steps"] / wall,
-                     "last_updates_success_rate": sum(r["successes"] for r in last) / ended if ended else None},
-        "evaluation": evaluation,
-    }
-    atomic_write_bytes(out / "config.json", (json.dumps(summary, indent=2) + "\n").encode())
+    training = {"timesteps": int(history[-1]["steps"]), "updates": len(history),
+                "episodes": int(sum(r["episodes"] for r in history)),
+                "violations": float(sum(r["violations"] for r in history)),
+                "interventions": int(round(sum(r["interventions"] * batch for r in history))),
+                "steps_per_s": history[-1]["steps"] / wall,
+                "last_updates_success_rate": sum(r["successes"] for r in last) / ended if ended else None}
+    summary = write_summary(out, config, command=command, wall=wall,
+                            scaling={"low": base.obs_low.tolist(), "high": base.obs_high.tolist()},
+                            training=training, evaluation=evaluate_final(controller, config, vf),
+                            backend="jax", ppo=config_dict(ppo))
     return TrainResult(model, out, summary)
 
-
-def _train_dict(config: TrainConfig) -> dict:
-    from dataclasses import asdict
-
-    return {**asdict(config), "value_grid": None if config.value_grid is None else list(config.value_grid)}

@@ -17,8 +17,9 @@ from hjgym.baselines.sb3 import ALGORITHMS, ObservationScaler
 from hjgym.envs import ENV_ALIASES
 from hjgym.envs import resolve_env_id as _resolve
 
-__all__ = ["ALGO_DEFAULTS", "BACKENDS", "TrainConfig", "TrainResult", "evaluate_policy", "make_training_env",
-           "resolve_env_id", "train_command", "training_value_function"]
+__all__ = ["ALGO_DEFAULTS", "BACKENDS", "TrainConfig", "TrainResult", "config_record", "evaluate_final",
+           "evaluate_policy", "make_training_env", "resolve_env_id", "train_command", "training_value_function",
+           "write_summary"]
 
 #: who runs the learning: stable-baselines3 (torch, the `rl` extra) or PPO in JAX over the pure JAX envs
 BACKENDS = ("sb3", "jax")
@@ -168,6 +169,48 @@ def evaluate_policy(controller, env: gym.Env, episodes: int, seed: int = 10_000)
             "mean_interventions": float(np.mean(interventions))}
 
 
+
+
+def config_record(config: TrainConfig) -> dict:
+    """The configuration as JSON data (what config.json and a policy archive's header keep)."""
+    from dataclasses import asdict
+
+    return {**asdict(config), "value_grid": None if config.value_grid is None else list(config.value_grid)}
+
+
+def evaluate_final(controller, config: TrainConfig, value_function) -> dict:
+    """The trained policy's ``config.eval_episodes`` deterministic episodes, under its filter
+    ("filtered") and, when it has one, without ("unfiltered"), on raw observations (the controller
+    scales its own)."""
+    evaluation = {}
+    if config.eval_episodes:
+        for name in [config.filter] + ([] if config.filter == "none" else ["none"]):
+            env = make_training_env(config, value_function, filter=name).env
+            evaluation["filtered" if name != "none" else "unfiltered"] = evaluate_policy(
+                controller, env, config.eval_episodes)
+            env.close()
+    return evaluation
+
+
+def write_summary(out: Path, config: TrainConfig, *, command: str | None, wall: float, scaling: dict,
+                  training: dict, evaluation: dict, **extra) -> dict:
+    """``out/config.json`` (written atomically): the run's configuration, what the agent learnt
+    from, its observation scaling, the command, wall time, date, machine and versions, the training
+    totals and the evaluation; ``extra`` adds a backend's own keys. Returns the summary."""
+    import sys
+    import time
+
+    from hjgym._files import atomic_write_bytes
+    from hjgym._machine import machine_info
+
+    summary = {
+        "train": config_record(config), **extra, "learn_from": "proposed", "observation_scaling": scaling,
+        "command": command or " ".join(sys.argv), "wall_time_s": wall,
+        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "machine": machine_info(), "versions": _versions(),
+        "training": training, "evaluation": evaluation,
+    }
+    atomic_write_bytes(Path(out) / "config.json", (json.dumps(summary, indent=2) + "\n").encode())
+    return summary
 
 
 def _versions() -> dict:

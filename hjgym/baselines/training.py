@@ -25,10 +25,7 @@ cumulative violations and interventions).
 from __future__ import annotations
 
 import csv
-import json
-import sys
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -41,12 +38,13 @@ from hjgym.baselines.train_setup import (
     TrainConfig,
     TrainResult,
     _intervened,
-    _versions,
+    evaluate_final,
     evaluate_policy,
     make_training_env,
     resolve_env_id,
     train_command,
     training_value_function,
+    write_summary,
 )
 
 __all__ = ["ALGO_DEFAULTS", "SafetyRecorder", "TrainConfig", "TrainResult", "evaluate_policy",
@@ -149,31 +147,13 @@ def train(config: TrainConfig, out_dir, *, progress: bool = True, command: str |
     from hjgym.controllers import SB3Controller
 
     controller = SB3Controller(model, obs_transform=ObservationScaler(scaling["low"], scaling["high"]))
-    evaluation = {}
-    if config.eval_episodes:
-        filters = [config.filter] + ([] if config.filter == "none" else ["none"])
-        for name in filters:
-            env = make_training_env(config, vf, filter=name).env  # raw observations: the controller scales
-            evaluation["filtered" if name != "none" else "unfiltered"] = evaluate_policy(
-                controller, env, config.eval_episodes)
-            env.close()
     rows = recorder.rows
     last = rows[-min(len(rows), 20):]
-    summary = {
-        "train": {**asdict(config), "value_grid": None if config.value_grid is None else list(config.value_grid)},
-        "learn_from": "proposed",
-        "observation_scaling": scaling,
-        "command": command or " ".join(sys.argv),
-        "wall_time_s": wall,
-        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "machine": machine_info(),
-        "versions": _versions(),
-        "training": {"timesteps": int(model.num_timesteps), "episodes": len(rows),
-                     "violations": recorder.violations, "interventions": recorder.interventions,
-                     "last_episodes_mean_return": float(np.mean([r["return"] for r in last])) if last else None,
-                     "last_episodes_violation_rate": float(np.mean([r["violations"] > 0 for r in last]))
-                     if last else None},
-        "evaluation": evaluation,
-    }
-    (out / "config.json").write_text(json.dumps(summary, indent=2) + "\n")
+    training = {"timesteps": int(model.num_timesteps), "episodes": len(rows),
+                "violations": recorder.violations, "interventions": recorder.interventions,
+                "last_episodes_mean_return": float(np.mean([r["return"] for r in last])) if last else None,
+                "last_episodes_violation_rate": float(np.mean([r["violations"] > 0 for r in last]))
+                if last else None}
+    summary = write_summary(out, config, command=command, wall=wall, scaling=scaling, training=training,
+                            evaluation=evaluate_final(controller, config, vf))
     return TrainResult(model, out, summary)

@@ -36,59 +36,47 @@ def run(args) -> int:
                              epsilon=args.epsilon, steps=args.steps, seed=args.seed, n_envs=n_envs,
                              env_kwargs=args.env_kwargs, value_grid=args.value_grid, algo_kwargs=args.algo_kwargs,
                              eval_episodes=args.eval_episodes, threads=args.threads, backend=args.backend)
-        if config.backend == "jax":
-            from hjgym.baselines.jax_training import ppo_config
-
-            ppo = ppo_config(config)
+        train, rollout, trained, files = _backend(config)
     except ValueError as exc:
         print(f"hjgym train: {exc}", file=sys.stderr)
         return 2
     short = resolve_env_id(args.env).split("/")[-1].split("-")[0].lower()
     suffix = "-jax" if config.backend == "jax" else ""
     out = args.out or f"runs/{short}-{config.algo}{suffix}-{config.filter}-s{config.seed}"
-    command = train_command(config, out)
     print(f"training {config.algo} ({config.backend}) on {config.env_id} under filter {config.filter!r} for "
           f"{config.steps:,} steps (seed {config.seed}, {config.n_envs} envs) -> {out}")
-    if config.backend == "jax":
-        from hjgym.baselines.jax_training import train_jax
-
-        rollout = ppo.num_envs * ppo.num_steps
-        if ppo.updates * rollout != config.steps:
-            print(f"note: PPO collects rollouts of {rollout:,} steps ({ppo.num_envs} envs x num_steps "
-                  f"{ppo.num_steps}), so it trains {ppo.updates * rollout:,} steps")
-        result = train_jax(config, out, progress=not args.quiet, command=command)
-        s = result.summary
-        t = s["training"]
-        print(f"done in {s['wall_time_s']:.1f} s ({t['steps_per_s']:,.0f} steps/s): {t['episodes']} episodes, "
-              f"{t['violations']:g} violations, {t['interventions']} interventions during training")
-        _print_evaluation(s)
-        print(f"saved {out}/policy.npz, config.json, updates.csv")
-        return 0
-    from hjgym.baselines.training import train
-
-    if config.algo == "ppo":  # PPO collects whole rollouts of n_steps per env
-        from hjgym.baselines.training import ALGO_DEFAULTS
-
-        rollout = int({**ALGO_DEFAULTS["ppo"], **(config.algo_kwargs or {})}["n_steps"]) * config.n_envs
-        total = -(-config.steps // rollout) * rollout
-        if total != config.steps:
-            print(f"note: PPO collects rollouts of {rollout:,} steps ({config.n_envs} envs x n_steps), so it "
-                  f"trains {total:,} steps")
-    result = train(config, out, progress=not args.quiet, command=command)
-    s = result.summary
+    if trained != config.steps:
+        print(f"note: PPO collects rollouts of {rollout:,} steps ({config.n_envs} envs x its steps per env), so it "
+              f"trains {trained:,} steps")
+    s = train(config, out, progress=not args.quiet, command=train_command(config, out)).summary
     t = s["training"]
-    print(f"done in {s['wall_time_s']:.1f} s: {t['episodes']} episodes, {t['violations']:g} violations, "
+    rate = f" ({t['steps_per_s']:,.0f} steps/s)" if "steps_per_s" in t else ""
+    print(f"done in {s['wall_time_s']:.1f} s{rate}: {t['episodes']} episodes, {t['violations']:g} violations, "
           f"{t['interventions']} interventions during training")
-    _print_evaluation(s)
-    print(f"saved {out}/model.zip, config.json, episodes.csv")
-    return 0
-
-
-def _print_evaluation(summary: dict) -> None:
-    for name, ev in summary["evaluation"].items():
+    for name, ev in s["evaluation"].items():
         print(f"final policy, {name} ({ev['episodes']} episodes): return {ev['mean_return']:.2f} "
               f"+- {ev['std_return']:.2f}, violation rate {ev['violation_rate']:.2f}, "
               f"success rate {ev['success_rate']:.2f}")
+    print(f"saved {out}/{files}")
+    return 0
+
+
+def _backend(config):
+    """The backend's trainer, the rollout its algorithm collects (steps, all envs together), the steps
+    it will train (whole rollouts) and the files it writes."""
+    if config.backend == "jax":
+        from hjgym.baselines.jax_training import ppo_config, train_jax
+
+        ppo = ppo_config(config)
+        rollout = ppo.num_envs * ppo.num_steps
+        return train_jax, rollout, ppo.updates * rollout, "policy.npz, config.json, updates.csv"
+    from hjgym.baselines.training import ALGO_DEFAULTS, train
+
+    trained, rollout = config.steps, None
+    if config.algo == "ppo":  # PPO collects whole rollouts of n_steps per env
+        rollout = int({**ALGO_DEFAULTS["ppo"], **(config.algo_kwargs or {})}["n_steps"]) * config.n_envs
+        trained = -(-config.steps // rollout) * rollout
+    return train, rollout, trained, "model.zip, config.json, episodes.csv"
 
 
 def add_parser(sub) -> None:

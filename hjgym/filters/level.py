@@ -13,19 +13,24 @@ nodes: on a coarse grid that is where the fallback fails), where w is the larges
 change of V seen at the nodes and e how much lower than its d* prediction a held step can end
 there, plus one level step (a filter whose look-ahead keeps V >= c enters its fallback only from
 that band), the fallback is
-rolled out for ``horizon`` seconds: the sampled-data pi* of `hjgym.filters` (the candidate
+rolled out: the sampled-data pi* of `hjgym.filters` (the candidate
 control whose held step ends at the highest V) against the worst held disturbance of each step
 among d* and the disturbance set's extreme points (a greedy one-step adversary, stronger than
 the environments' d*). c is verified when every such rollout keeps l > 0 at the end of every
-step. ``returned_share`` is the share of those rollouts that come back to V >= c within the
-horizon, handing back to the nominal inside {V >= c}: where one does not, the fallback runs on
-past the checked horizon. So the statement is: on the grid nodes of the band, the fallback stays
-safe for at least ``horizon`` seconds against held disturbances at the checked points; it is not
-a proof between nodes or beyond the horizon, and the stress runs of bench/safety_stress.py test
-it with thousands of episodes. (Asking every rollout to return to {V >= c}, which would close an
-induction over the fallback's phases, fails at every level on the paper's grids: a V that is
-converged near its zero level only is still falling at higher levels, and a converged one is
-held constant by pi*, so a state just below c stays there.)
+step of the ``horizon`` (10 s by default) and comes back to V >= c within it, where the filter may
+hand back to the nominal (``returned_share`` is then 1). The return closes an induction over the
+fallback's phases at the checked points: each phase that starts in the band is safe and hands
+back in bounded time, after which a next phase starts in the band again; the long horizon covers
+the states between the checked ones that a closed loop mixing nominal and fallback steps visits
+while it rides the level. So the statement is: for the checked states (the band's nodes and cell
+samples), against held disturbances, at the step ends; it is not a proof between the checked
+states, and the stress runs of bench/safety_stress.py and bench/jitted_stress.py test it with
+thousands of episodes. (With rollouts of 3 s and no return asked, as this module had before, LR
+and SLR collided in 27 and 50 of 32,768 random-nominal episodes on a coarse 21 x 51 x 31 Dubins
+grid, after fallback phases of 7 s; at this level, none: bench/RESULTS.md, "The safe level's
+horizon". The paper grids' levels did not change.) A first pass of ``screen`` seconds rejects
+levels whose band fails early before the rest of the horizon is rolled out; it changes the time
+taken, not the result.
 
 **One-step certificate** (``SafeLevel.certified_one_step``): the sound check of the level's
 invariance. For every node of the band widened by the
@@ -60,7 +65,13 @@ from hjgym.dynamics.base import rk4_step
 __all__ = ["LevelFileError", "LevelSettings", "SafeLevel", "cached_safe_level", "reach_avoid_level", "safe_level",
            "supports_level"]
 
-LEVEL_FORMAT = 3
+LEVEL_FORMAT = 4
+
+#: seconds of a safety level's fallback rollouts: long enough for the fallback phases that ride the
+#: level (7 s measured on a coarse grid; every band rollout of the paper grids is back within it)
+SAFETY_HORIZON = 10.0
+#: seconds of a reach-avoid level's rollouts (they end at the target sooner)
+REACH_AVOID_HORIZON = 3.0
 
 
 class LevelFileError(ValueError):
@@ -69,13 +80,17 @@ class LevelFileError(ValueError):
 
 @dataclass(frozen=True)
 class LevelSettings:
-    """How `safe_level` searches: rollouts of ``horizon`` seconds from the band's nodes and from
-    ``samples_per_node`` random states in each node's cell (drawn with ``seed``); levels on a grid
+    """How `safe_level` searches: fallback rollouts from the band's nodes and from
+    ``samples_per_node`` random states in each node's cell (drawn with ``seed``), of ``horizon``
+    seconds (None: `SAFETY_HORIZON` for `safe_level`, whose rollouts must also come back to
+    V >= c within it; `REACH_AVOID_HORIZON` for `reach_avoid_level`, whose rollouts also end at the
+    target), after a first pass of ``screen`` seconds (speed only); levels on a grid
     of ``resolution`` up to ``max_level`` (None: 1/200 and 1/2 of the largest V); ``batch``
     states per compiled call; ``time_stride`` (`reach_avoid_level` only) the spacing of the
     checked output times of a time-varying V."""
 
-    horizon: float = 3.0
+    horizon: float | None = None
+    screen: float = 3.0
     resolution: float | None = None
     max_level: float | None = None
     samples_per_node: int = 1
@@ -86,7 +101,7 @@ class LevelSettings:
     time_stride: float = 1.0
 
     def __post_init__(self):
-        for name in ("horizon", "resolution", "max_level", "time_stride"):
+        for name in ("horizon", "screen", "resolution", "max_level", "time_stride"):
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v > 0):
                 raise ValueError(f"LevelSettings.{name} must be a positive number of seconds/units; got {v}")
@@ -142,9 +157,8 @@ class SafeLevel:
         else:
             share = "" if self.domain_share is None else f", gives up {100 * self.domain_share:.1f}% of the safe set"
             head = (f"safe level c = {self.level:.4g} at step {self.step:g} s (fallback rollouts of {self.horizon:g} s "
-                    f"from {self.nodes_checked} band states (nodes and cell samples) keep l > 0, "
-                    f"min l {self.min_l:+.4f}, "
-                    f"{100 * self.returned_share:.1f}% back to V >= c{share})")
+                    f"from {self.nodes_checked} band states (nodes and cell samples) keep l > 0 and come back to "
+                    f"V >= c, min l {self.min_l:+.4f}{share})")
         one = ("one-step certificate: none (V must rise by "
                f"{self.one_step_cover:.3g} per step between nodes; short by {self.one_step_shortfall:.3g})"
                if self.certified_one_step is None else f"one-step certificate c = {self.certified_one_step:.4g}")
@@ -227,8 +241,9 @@ def _candidates(input_set, dim: int) -> np.ndarray:
     return np.asarray(input_set.extreme_points(), np.float32).reshape(-1, dim)
 
 
-def _build(dynamics, vf, target, step: float, steps: int):
-    """The compiled per-state checks: the one-step margins and the fallback rollout."""
+def _build(dynamics, vf, target, step: float, steps: int, more_steps: int):
+    """The compiled per-state checks: the one-step margins, the fallback's rollout over ``steps``
+    steps and its continuation over ``more_steps`` more."""
     from hjgym.filters.filters import ReachabilityController
 
     flt = ReachabilityController(dynamics, vf, "safety", step=step)
@@ -256,21 +271,27 @@ def _build(dynamics, vf, target, step: float, steps: int):
         worst = jnp.min(ends, axis=1)
         return jnp.max(worst), jnp.max(jnp.abs(ends - value)), jnp.max(ends[:, 0] - worst)
 
+    def body(carry, _):
+        x, min_l, max_v = carry
+        _, u, _, _, _ = flt.linearise(x, jnp.zeros((), jnp.float32))
+        ds = disturbances(x, vf.gradient(x))
+        ends = jax.vmap(lambda d: held(x, u, d if has_d else None))(ds)
+        worst = ends[jnp.argmin(vf.value(ends))]
+        return (worst, jnp.minimum(min_l, target(worst)), jnp.maximum(max_v, vf.value(worst))), None
+
     def rollout(x0):
-        """min l at the step ends and max V after the first step, along the fallback."""
-        def body(carry, _):
-            x, min_l, max_v = carry
-            _, u, _, _, _ = flt.linearise(x, jnp.zeros((), jnp.float32))
-            ds = disturbances(x, vf.gradient(x))
-            ends = jax.vmap(lambda d: held(x, u, d if has_d else None))(ds)
-            worst = ends[jnp.argmin(vf.value(ends))]
-            return (worst, jnp.minimum(min_l, target(worst)), jnp.maximum(max_v, vf.value(worst))), None
-
+        """min l at the step ends, max V after the first step and the last state, along the fallback."""
         init = (x0, jnp.asarray(jnp.inf, jnp.float32), jnp.asarray(-jnp.inf, jnp.float32))
-        (_, min_l, max_v), _ = jax.lax.scan(body, init, None, length=steps)
-        return min_l, max_v
+        (x, min_l, max_v), _ = jax.lax.scan(body, init, None, length=steps)
+        return min_l, max_v, x
 
-    return jax.jit(jax.vmap(one_step)), jax.jit(jax.vmap(rollout))
+    def extend(z):
+        """`rollout` continued from its last state, min l and max V (packed as one row)."""
+        n = dynamics.state_dim
+        (x, min_l, max_v), _ = jax.lax.scan(body, (z[:n], z[n], z[n + 1]), None, length=max(1, more_steps))
+        return min_l, max_v, x
+
+    return jax.jit(jax.vmap(one_step)), jax.jit(jax.vmap(rollout)), jax.jit(jax.vmap(extend))
 
 
 def _in_batches(fn, xs: np.ndarray, batch: int, progress=None):
@@ -343,8 +364,10 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
     half_cell = float(np.sum(lips * np.asarray(grid.spacings)) / 2)  # sum_i L_i h_i / 2
 
     # the a-priori band for the one-step pass: |V(Phi) - V| <= delta sum_i L_i max|f_i|
-    steps = max(1, int(math.ceil(settings.horizon / step - 1e-9)))
-    one_step, rollout = _build(dynamics, vf, target, step, steps)
+    horizon = SAFETY_HORIZON if settings.horizon is None else settings.horizon
+    total = max(1, int(math.ceil(horizon / step - 1e-9)))
+    steps = min(total, max(1, int(math.ceil(settings.screen / step - 1e-9))))
+    one_step, rollout, extend = _build(dynamics, vf, target, step, steps, total - steps)
     sample = np.flatnonzero((flat > -half_cell) & (flat < max_level + half_cell))
     xs_sample = _node_states(grid, sample)
     speed = np.asarray(jax.vmap(dynamics.dissipation_bound)(jnp.asarray(xs_sample)))
@@ -397,6 +420,8 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
         starts, v_starts = starts[order], v_starts[order]
     min_l = np.full(len(starts), np.nan)
     max_v = np.full(len(starts), np.nan)
+    ends = np.zeros_like(starts)
+    extended = np.zeros(len(starts), bool)  # rolled out for the whole horizon
     done = None  # the sorted nodes [first, done) have their rollouts; the bands move up with c
     level, failing_at_zero, level_min_l, checked, returned = None, 0, None, 0, None
     for c in levels:
@@ -404,11 +429,17 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
         done = a if done is None else max(done, a)
         while done < b:  # whole batches ahead of the band: one compiled shape, few calls
             end = min(done + settings.batch, len(starts))
-            min_l[done:end], max_v[done:end] = _in_batches(rollout, starts[done:end], settings.batch)
+            min_l[done:end], max_v[done:end], ends[done:end] = _in_batches(rollout, starts[done:end], settings.batch)
             done = end
             if progress is not None:
                 progress(done, len(starts))
-        ok = min_l[a:b] > 0  # safe at every step end of the fallback's horizon
+        # a band that passes the first pass: its rollouts on for the rest of the horizon
+        more = a + np.flatnonzero(~extended[a:b])
+        if total > steps and len(more) and np.all(min_l[a:b] > 0):
+            packed = np.column_stack([ends[more], min_l[more], max_v[more]]).astype(np.float32)
+            min_l[more], max_v[more], ends[more] = _in_batches(extend, packed, settings.batch)
+            extended[more] = True
+        ok = (min_l[a:b] > 0) & (max_v[a:b] >= c)  # safe, and back to V >= c, within the horizon
         if c == 0.0:
             failing_at_zero = int(np.sum(~ok))
         if b > a and np.all(ok):
@@ -419,7 +450,7 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
     if level is not None:
         safe = flat > 0
         share = float(np.sum(safe & (flat < level)) / max(1, np.sum(safe)))
-    return SafeLevel(level=level, step=step, horizon=steps * step, band=band, band_below=below,
+    return SafeLevel(level=level, step=step, horizon=total * step, band=band, band_below=below,
                      resolution=float(resolution),
                      max_level=float(max_level), nodes_checked=checked, failing_at_zero=failing_at_zero,
                      min_l=level_min_l, returned_share=returned, domain_share=share,
@@ -515,7 +546,8 @@ def reach_avoid_level(dynamics, value_function, target, obstacle, step: float, s
     held step can end, plus one level step), and ``samples_per_node`` random states in each
     node's cell and time interval, the fallback pi* of `hjgym.filters` is rolled out in held steps
     against the worst held disturbance among d* and the set's extreme points, for
-    ``settings.horizon`` seconds, or until it reaches the target {l <= 0} (the episode's end), or
+    ``settings.horizon`` seconds (`REACH_AVOID_HORIZON` by default), or until it reaches the
+    target {l <= 0} (the episode's end), or
     until the value function's horizon; c is verified when every rollout keeps o > 0 at its start
     and at the end of every step, and -c exceeds the interpolation floor plus one level step
     (``interpolation_floor``): LR and SLR ride states of V near c, and V >= -o holds at the nodes
@@ -573,7 +605,8 @@ def reach_avoid_level(dynamics, value_function, target, obstacle, step: float, s
 
     floor = _interpolation_floor(o_fn, vf)
 
-    steps = max(1, int(math.ceil(settings.horizon / step - 1e-9)))
+    seconds = REACH_AVOID_HORIZON if settings.horizon is None else settings.horizon
+    steps = max(1, int(math.ceil(seconds / step - 1e-9)))
     one_step, rollout = _build_reach_avoid(dynamics, vf, target, o_fn, step, steps, horizon)
     flat = w_all.reshape(len(times), -1)
     probe = np.flatnonzero((flat[0] > -half_cell) & (flat[0] < max_level + half_cell))

@@ -45,8 +45,9 @@ def wall():
 @pytest.mark.slow
 def test_exact_wall_value_function_needs_almost_no_level(wall):
     grid, target, exact, _ = wall
-    found = safe_level(Dubins3D(), exact, target, 0.05, LevelSettings(horizon=2.0, max_level=0.6, resolution=0.01))
+    found = safe_level(Dubins3D(), exact, target, 0.05, LevelSettings(max_level=0.6, resolution=0.01))
     assert found.level is not None and found.level <= 0.05, found.summary()
+    assert found.returned_share == 1.0
     assert found.min_l > 0 and found.nodes_checked > 100
     assert found.failing_at_zero > 0  # at c = 0 the band reaches below V = 0: those rollouts start unsafe
 
@@ -54,12 +55,19 @@ def test_exact_wall_value_function_needs_almost_no_level(wall):
 @pytest.mark.slow
 def test_optimistic_value_function_gets_the_turning_radius_as_level(wall):
     """V = l says a car 0.2 m from the wall heading straight at it is safe; it is not (it needs
-    R = 0.4 m to turn). The level must cover that: about R, from the rollouts' geometry alone."""
+    R = 0.4 m to turn). The level must cover that: about R, from the rollouts' geometry alone.
+
+    A car heading at the wall turns away for up to pi / 0.75 = 4.2 s before V = y rises again: with
+    the default horizon (10 s) every band rollout comes back to V >= c, with one of 2.5 s no level
+    passes (the fallback must hand back within it)."""
     grid, target, _, optimistic = wall
-    found = safe_level(Dubins3D(), optimistic, target, 0.05, LevelSettings(horizon=2.5, max_level=0.6, resolution=0.01))
+    found = safe_level(Dubins3D(), optimistic, target, 0.05, LevelSettings(max_level=0.6, resolution=0.01))
     assert found.level is not None, found.summary()
     assert RADIUS - 0.03 <= found.level <= RADIUS + 0.05, found.summary()
     assert found.certified_one_step is None  # V = l does not rise under pi* for a car heading along the wall
+    assert found.returned_share == 1.0 and found.horizon == pytest.approx(10.0), found.summary()
+    short = safe_level(Dubins3D(), optimistic, target, 0.05, LevelSettings(horizon=2.5, max_level=0.6, resolution=0.01))
+    assert short.level is None, short.summary()
 
 
 @pytest.mark.parametrize("wind,certified", [(0.5, True), pytest.param(1.0, False, marks=pytest.mark.slow)],
@@ -117,6 +125,8 @@ def test_level_is_refused_for_what_it_does_not_cover(wall):
         safe_level(Dubins3D(), exact, target, float("nan"))
     with pytest.raises(ValueError, match="horizon must be a positive"):
         LevelSettings(horizon=0.0)
+    with pytest.raises(ValueError, match="screen must be a positive"):
+        LevelSettings(screen=float("nan"))
 
 
 def test_filters_switch_and_settle_at_level_plus_epsilon(wall):

@@ -99,6 +99,37 @@ def test_a_jitted_batch_of_filtered_greedy_episodes_never_collides(name, dubins_
     assert bare_collided.mean() > 0.5  # the nominal alone does collide
 
 
+@pytest.mark.slow  # 8,192 episodes x 600 steps per filter (~15 s)
+@pytest.mark.parametrize("name", ["least_restrictive", "smooth_least_restrictive"], ids=["lr", "slr"])
+def test_random_episodes_never_collide_on_a_coarse_grid(name, dubins_vf):
+    """The tests' 21 x 51 x 31 grid is coarse (the 6 cm channel between the second disk and the wall
+    is narrower than a cell). A level checked over fixed 3 s fallback rollouts (0.0597 here) let LR
+    and SLR collide in 27 and 50 of 32,768 episodes of this random nominal: pi* ran 7 s along the
+    level into the channel (bench/RESULTS.md, "The safe level's horizon"; about 7 and 12 expected
+    collisions in 8,192). The level whose band rollouts must come back to V >= c within the horizon
+    leaves none."""
+    env = make_filtered(ENV, name, value_function=dubins_vf)
+    lo, hi = env.env.action_low, env.env.action_high
+
+    def policy(obs, key):  # what early PPO proposes: N(0, 1) clipped to the action box
+        return jnp.clip(jax.random.normal(key, lo.shape), lo, hi)
+
+    @jax.jit
+    def episodes(env, key):
+        def one(k):
+            k0, k1 = jax.random.split(k)
+            _, state = env.reset(k0)
+            _, trace = rollout(env, policy, k1, state, 600)
+            first = jnp.cumsum(trace[4]) - trace[4] == 0  # the steps of the first episode
+            info = trace[5]
+            return jnp.any(info["collision"] & first), jnp.min(jnp.where(first, info["signed_distance"], jnp.inf))
+
+        return jax.vmap(one)(jax.random.split(key, 8192))
+
+    collided, clearance = (np.asarray(v) for v in episodes(env, jax.random.key(0)))
+    assert collided.sum() == 0 and clearance.min() > 0.0, (collided.sum(), clearance.min(), env.filter.level)
+
+
 def test_the_step_reports_what_the_filter_did(dubins_vf):
     env = make_filtered(ENV, "least_restrictive", value_function=dubins_vf)
     # heading straight at the first disk's edge, close: the filter must take over
