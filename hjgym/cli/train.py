@@ -46,8 +46,7 @@ def run(args) -> int:
     print(f"training {config.algo} ({config.backend}) on {config.env_id} under filter {config.filter!r} for "
           f"{config.steps:,} steps (seed {config.seed}, {config.n_envs} envs) -> {out}")
     if trained != config.steps:
-        print(f"note: PPO collects rollouts of {rollout:,} steps ({config.n_envs} envs x its steps per env), so it "
-              f"trains {trained:,} steps")
+        print(f"note: PPO collects rollouts of {rollout[0]:,} steps ({rollout[1]}), so it trains {trained:,} steps")
     s = train(config, out, progress=not args.quiet, command=train_command(config, out)).summary
     t = s["training"]
     rate = f" ({t['steps_per_s']:,.0f} steps/s)" if "steps_per_s" in t else ""
@@ -62,20 +61,21 @@ def run(args) -> int:
 
 
 def _backend(config):
-    """The backend's trainer, the rollout its algorithm collects (steps, all envs together), the steps
-    it will train (whole rollouts) and the files it writes."""
+    """The backend's trainer, the rollout its algorithm collects (steps, all envs together, and how they
+    come about), the steps it will train (whole rollouts) and the files it writes."""
     if config.backend == "jax":
         from hjgym.baselines.jax_training import ppo_config, train_jax
 
         ppo = ppo_config(config)
         rollout = ppo.num_envs * ppo.num_steps
-        return train_jax, rollout, ppo.updates * rollout, "policy.npz, config.json, updates.csv"
+        return (train_jax, (rollout, f"{ppo.num_envs} envs x num_steps {ppo.num_steps}"), ppo.updates * rollout,
+                "policy.npz, config.json, updates.csv")
     from hjgym.baselines.training import ALGO_DEFAULTS, train
 
     trained, rollout = config.steps, None
     if config.algo == "ppo":  # PPO collects whole rollouts of n_steps per env
-        rollout = int({**ALGO_DEFAULTS["ppo"], **(config.algo_kwargs or {})}["n_steps"]) * config.n_envs
-        trained = -(-config.steps // rollout) * rollout
+        steps = int({**ALGO_DEFAULTS["ppo"], **(config.algo_kwargs or {})}["n_steps"]) * config.n_envs
+        rollout, trained = (steps, f"{config.n_envs} envs x n_steps"), -(-config.steps // steps) * steps
     return train, rollout, trained, "model.zip, config.json, episodes.csv"
 
 

@@ -17,20 +17,21 @@ rolled out: the sampled-data pi* of `hjgym.filters` (the candidate
 control whose held step ends at the highest V) against the worst held disturbance of each step
 among d* and the disturbance set's extreme points (a greedy one-step adversary, stronger than
 the environments' d*). c is verified when every such rollout keeps l > 0 at the end of every
-step of the ``horizon`` (10 s by default) and comes back to V >= c within it, where the filter may
-hand back to the nominal (``returned_share`` is then 1). The return closes an induction over the
-fallback's phases at the checked points: each phase that starts in the band is safe and hands
-back in bounded time, after which a next phase starts in the band again; the long horizon covers
-the states between the checked ones that a closed loop mixing nominal and fallback steps visits
-while it rides the level. So the statement is: for the checked states (the band's nodes and cell
-samples), against held disturbances, at the step ends; it is not a proof between the checked
-states, and the stress runs of bench/safety_stress.py and bench/jitted_stress.py test it with
-thousands of episodes. (With rollouts of 3 s and no return asked, as this module had before, LR
-and SLR collided in 27 and 50 of 32,768 random-nominal episodes on a coarse 21 x 51 x 31 Dubins
-grid, after fallback phases of 7 s; at this level, none: bench/RESULTS.md, "The safe level's
-horizon". The paper grids' levels did not change.) A first pass of ``screen`` seconds rejects
-levels whose band fails early before the rest of the horizon is rolled out; it changes the time
-taken, not the result.
+step of the ``horizon`` (`SAFETY_HORIZON`, 10 s, by default). ``returned_share`` is the share of
+those rollouts that come back to V >= c within the horizon, handing back to the nominal inside
+{V >= c}. So the statement is: from the checked states (the band's nodes and cell samples), the
+fallback stays safe for at least the horizon against held disturbances, at the step ends; it is
+not a proof between the checked states or beyond the horizon, and the stress runs of
+bench/safety_stress.py and bench/jitted_stress.py test it with thousands of episodes. The horizon
+is long because a closed loop that mixes nominal and fallback steps can ride the level for long:
+with rollouts of 3 s (this module's horizon before), LR and SLR collided in 27 and 50 of 32,768
+random-nominal episodes on a coarse 21 x 51 x 31 Dubins grid, after fallback phases of 7 s; at the
+10 s level, in none (bench/RESULTS.md, "The safe level's horizon"); the paper grids' levels did
+not change. (Asking every rollout to return to {V >= c}, which would close an induction over the
+fallback's phases, fails at every level of a game's converged V: pi* against the worst
+disturbance holds V constant, so a state just below c stays there -- the Air3D example has no
+level then.) A first pass of ``screen`` seconds rejects levels whose band fails early before the
+rest of the horizon is rolled out; it changes the time taken, not the result.
 
 **One-step certificate** (``SafeLevel.certified_one_step``): the sound check of the level's
 invariance. For every node of the band widened by the
@@ -68,7 +69,8 @@ __all__ = ["LevelFileError", "LevelSettings", "SafeLevel", "cached_safe_level", 
 LEVEL_FORMAT = 4
 
 #: seconds of a safety level's fallback rollouts: long enough for the fallback phases that ride the
-#: level (7 s measured on a coarse grid; every band rollout of the paper grids is back within it)
+#: level (7 s measured on a coarse grid; every band rollout of the Dubins and Blimp paper grids is
+#: back to V >= c within it)
 SAFETY_HORIZON = 10.0
 #: seconds of a reach-avoid level's rollouts (they end at the target sooner)
 REACH_AVOID_HORIZON = 3.0
@@ -82,9 +84,9 @@ class LevelFileError(ValueError):
 class LevelSettings:
     """How `safe_level` searches: fallback rollouts from the band's nodes and from
     ``samples_per_node`` random states in each node's cell (drawn with ``seed``), of ``horizon``
-    seconds (None: `SAFETY_HORIZON` for `safe_level`, whose rollouts must also come back to
-    V >= c within it; `REACH_AVOID_HORIZON` for `reach_avoid_level`, whose rollouts also end at the
-    target), after a first pass of ``screen`` seconds (speed only); levels on a grid
+    seconds (None: `SAFETY_HORIZON` for `safe_level`; `REACH_AVOID_HORIZON` for
+    `reach_avoid_level`, whose rollouts also end at the target), after a first pass of ``screen``
+    seconds (speed only); levels on a grid
     of ``resolution`` up to ``max_level`` (None: 1/200 and 1/2 of the largest V); ``batch``
     states per compiled call; ``time_stride`` (`reach_avoid_level` only) the spacing of the
     checked output times of a time-varying V."""
@@ -157,8 +159,8 @@ class SafeLevel:
         else:
             share = "" if self.domain_share is None else f", gives up {100 * self.domain_share:.1f}% of the safe set"
             head = (f"safe level c = {self.level:.4g} at step {self.step:g} s (fallback rollouts of {self.horizon:g} s "
-                    f"from {self.nodes_checked} band states (nodes and cell samples) keep l > 0 and come back to "
-                    f"V >= c, min l {self.min_l:+.4f}{share})")
+                    f"from {self.nodes_checked} band states (nodes and cell samples) keep l > 0, "
+                    f"min l {self.min_l:+.4f}, {100 * self.returned_share:.1f}% back to V >= c{share})")
         one = ("one-step certificate: none (V must rise by "
                f"{self.one_step_cover:.3g} per step between nodes; short by {self.one_step_shortfall:.3g})"
                if self.certified_one_step is None else f"one-step certificate c = {self.certified_one_step:.4g}")
@@ -439,7 +441,7 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
             packed = np.column_stack([ends[more], min_l[more], max_v[more]]).astype(np.float32)
             min_l[more], max_v[more], ends[more] = _in_batches(extend, packed, settings.batch)
             extended[more] = True
-        ok = (min_l[a:b] > 0) & (max_v[a:b] >= c)  # safe, and back to V >= c, within the horizon
+        ok = min_l[a:b] > 0  # safe at every step end of the fallback's horizon
         if c == 0.0:
             failing_at_zero = int(np.sum(~ok))
         if b > a and np.all(ok):

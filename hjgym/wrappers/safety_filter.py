@@ -134,6 +134,15 @@ def _resolve_level(level, spec, source, step, env):
     from hjgym._files import dynamics_fingerprint
     from hjgym.problems import cache_dir
 
+    mismatch = getattr(env.unwrapped, "model_mismatch", None)
+    solved_for = getattr(source.value_function, "metadata", {}).get("dynamics_fingerprint")
+    if not mismatch and solved_for is not None and solved_for != dynamics_fingerprint(source.dynamics):
+        mismatch = ("the value function was solved for other dynamics than the filter's (another disturbance "
+                    "bound or other parameters)")
+    if mismatch:  # before the level's computation, which may fail because of it
+        warnings.warn(f"the safe level is checked for the filter's model, and here {mismatch}: it does not cover "
+                      "that; add a margin with epsilon=... or a disturbance bound that covers it to the dynamics "
+                      "the value function is solved for", RuntimeWarning, stacklevel=4)
     found = cached_safe_level(source.dynamics, source.value_function, source.target, step, cache_dir(),
                               progress=_progress_bar(f"safe level at step {step:g} s (once, then cached)"),
                               obstacle=source.obstacle if reach_avoid else None)
@@ -141,16 +150,8 @@ def _resolve_level(level, spec, source, step, env):
         choose = ("level=<number below 0> (or level=0 with epsilon < 0)" if reach_avoid else
                   "level=<number> to choose one (the paper's filters: step=None, level=0)")
         raise ValueError(f"no safe level for this value function at the control step {step:g} s: "
-                         f"{found.summary()}. Pass {choose}, or solve the value function on a finer grid")
-    mismatch = getattr(env.unwrapped, "model_mismatch", None)
-    solved_for = getattr(source.value_function, "metadata", {}).get("dynamics_fingerprint")
-    if not mismatch and solved_for is not None and solved_for != dynamics_fingerprint(source.dynamics):
-        mismatch = ("the value function was solved for other dynamics than the filter's (another disturbance "
-                    "bound or other parameters)")
-    if mismatch:
-        warnings.warn(f"the safe level {found.level:.4g} is checked for the filter's model, and here {mismatch}: it "
-                      "does not cover that; add a margin with epsilon=... or a disturbance bound that covers it "
-                      "to the dynamics the value function is solved for", RuntimeWarning, stacklevel=4)
+                         f"{found.summary()}. Pass {choose}, or solve the value function on a finer grid"
+                         + (f" (and note: {mismatch})" if mismatch else ""))
     return found.level, found
 
 

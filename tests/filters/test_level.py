@@ -58,8 +58,8 @@ def test_optimistic_value_function_gets_the_turning_radius_as_level(wall):
     R = 0.4 m to turn). The level must cover that: about R, from the rollouts' geometry alone.
 
     A car heading at the wall turns away for up to pi / 0.75 = 4.2 s before V = y rises again: with
-    the default horizon (10 s) every band rollout comes back to V >= c, with one of 2.5 s no level
-    passes (the fallback must hand back within it)."""
+    the default horizon (10 s) every band rollout comes back to V >= c, with one of 2.5 s some do
+    not."""
     grid, target, _, optimistic = wall
     found = safe_level(Dubins3D(), optimistic, target, 0.05, LevelSettings(max_level=0.6, resolution=0.01))
     assert found.level is not None, found.summary()
@@ -67,7 +67,7 @@ def test_optimistic_value_function_gets_the_turning_radius_as_level(wall):
     assert found.certified_one_step is None  # V = l does not rise under pi* for a car heading along the wall
     assert found.returned_share == 1.0 and found.horizon == pytest.approx(10.0), found.summary()
     short = safe_level(Dubins3D(), optimistic, target, 0.05, LevelSettings(horizon=2.5, max_level=0.6, resolution=0.01))
-    assert short.level is None, short.summary()
+    assert short.level is not None and short.returned_share < 1.0, short.summary()
 
 
 @pytest.mark.parametrize("wind,certified", [(0.5, True), pytest.param(1.0, False, marks=pytest.mark.slow)],

@@ -69,14 +69,21 @@ def test_default_filters_keep_the_physics_twin_out(dubins_physics_vf_medium, nam
 
 @pytest.mark.slow
 def test_a_value_function_of_other_dynamics_gets_a_warning(dubins_vf, dubins_physics_vf):
-    """The kinematic car's value function on the physics twin: its safe level is checked for a model
-    without the body's velocity error, and the wrapper says so; the matching one gets no warning."""
+    """The kinematic car's value function on the physics twin: its safe level would be checked for a
+    model without the body's velocity error, and the wrapper says so before it computes the level
+    (on this coarse grid none is found against the filter model's disturbance: refused, the mismatch
+    named); the matching one gets no warning."""
     import warnings
 
     from hjgym.wrappers import VectorSafetyFilterWrapper
 
-    with pytest.warns(RuntimeWarning, match="solved for other dynamics"):
-        VectorSafetyFilterWrapper(DubinsClutterPhysicsVectorEnv(num_envs=2, value_function=dubins_vf), "lr")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            VectorSafetyFilterWrapper(DubinsClutterPhysicsVectorEnv(num_envs=2, value_function=dubins_vf), "lr")
+        except ValueError as exc:
+            assert "no safe level" in str(exc) and "solved for other dynamics" in str(exc), exc
+    assert any("solved for other dynamics" in str(w.message) for w in caught), [str(w.message) for w in caught]
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
         VectorSafetyFilterWrapper(DubinsClutterPhysicsVectorEnv(num_envs=2, value_function=dubins_physics_vf), "lr")
