@@ -143,3 +143,21 @@ def test_filters_switch_and_settle_at_level_plus_epsilon(wall):
     shifted, _ = SmoothBlending(dyn, exact, "safety", gamma=2.0, epsilon=0.05, level=0.15)(xs, u_nom)
     same, _ = SmoothBlending(dyn, exact, "safety", gamma=2.0, epsilon=0.2)(xs, u_nom)
     np.testing.assert_allclose(np.asarray(shifted), np.asarray(same), atol=1e-7)
+
+
+def test_the_screening_pass_changes_the_time_not_the_level():
+    """A first pass of ``screen`` seconds, then the rest of the horizon for the bands that pass it:
+    the same level, smallest l and returns as rolling every state out for the whole horizon."""
+    grid = Grid((-2.0, -2.0), (2.0, 2.0), (41, 41))
+    x, y = np.meshgrid(*grid.coordinate_vectors(), indexing="ij")
+    # V optimistic by 0.15 near the disk: the fallback needs a level above 0 and some band states fail late
+    vf = GridValueFunction(grid, np.hypot(x, y) - 0.35, [0.0])
+    dyn = SimpleMotion(control_set=Ball.centered(2, 1.0), disturbance_set=Ball.centered(2, 0.9))
+    target = Sphere((0.0, 0.0), 0.5, dims=(0, 1))
+    results = [safe_level(dyn, vf, target, 0.2, LevelSettings(horizon=2.0, screen=screen, max_level=0.6,
+                                                              resolution=0.01))
+               for screen in (0.2, 2.0)]
+    a, b = results
+    assert a.level is not None and a.level > 0, a.summary()
+    assert (a.level, a.min_l, a.returned_share, a.nodes_checked, a.failing_at_zero) == \
+        (b.level, b.min_l, b.returned_share, b.nodes_checked, b.failing_at_zero)
