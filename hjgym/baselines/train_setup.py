@@ -143,32 +143,20 @@ def _intervened(info) -> bool:
 
 
 def evaluate_policy(controller, env: gym.Env, episodes: int, seed: int = 10_000) -> dict:
-    """Deterministic episodes of ``controller`` (raw observations of ``env``): mean return,
-    violation rate (episodes with a violation), success rate, mean interventions per episode."""
-    from hjgym.controllers import reset_controller
+    """Deterministic episodes of ``controller`` on ``env`` (a `SafetyFilterWrapper`, raw
+    observations), run and measured by the harness's `hjgym.metrics.episode.run_episode`: mean
+    return (minus its total cost), violation rate (episodes with a violation), success rate (the
+    goal reached, without a violation in a safety problem) and mean interventions per episode."""
+    from hjgym.metrics.episode import run_episode
 
-    returns, violated, success, interventions = [], [], [], []
-    for k in range(episodes):
-        obs, _ = env.reset(seed=seed + k)
-        reset_controller(controller, seed + k)
-        total, cost, hits, done, info = 0.0, 0.0, 0, False, {}
-        while not done:
-            obs, reward, terminated, truncated, info = env.step(controller(obs))
-            total += float(reward)
-            cost += float(info.get("cost", 0.0))
-            hits += _intervened(info)
-            done = terminated or truncated
-        returns.append(total)
-        violated.append(cost > 0)
-        success.append(bool(info.get("is_success", False)))
-        interventions.append(hits)
     if not episodes:
         return {}
+    runs = [run_episode(env, controller, seed=seed + k)[0] for k in range(episodes)]
+    returns = [-m.total_cost for m in runs]
     return {"episodes": episodes, "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns)),
-            "violation_rate": float(np.mean(violated)), "success_rate": float(np.mean(success)),
-            "mean_interventions": float(np.mean(interventions))}
-
-
+            "violation_rate": float(np.mean([m.violations > 0 for m in runs])),
+            "success_rate": float(np.mean([m.success for m in runs])),
+            "mean_interventions": float(np.mean([m.intervention_fraction * m.steps for m in runs]))}
 
 
 def config_record(config: TrainConfig) -> dict:
