@@ -423,8 +423,8 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
     min_l = np.full(len(starts), np.nan)
     max_v = np.full(len(starts), np.nan)
     ends = np.zeros_like(starts)
-    extended = np.zeros(len(starts), bool)  # rolled out for the whole horizon
     done = None  # the sorted nodes [first, done) have their rollouts; the bands move up with c
+    ext = None  # ... and [a, ext) theirs for the whole horizon
     level, failing_at_zero, level_min_l, checked, returned = None, 0, None, 0, None
     for c in levels:
         a, b = np.searchsorted(v_starts, c - below, "left"), np.searchsorted(v_starts, c + band, "right")
@@ -435,12 +435,15 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
             done = end
             if progress is not None:
                 progress(done, len(starts))
-        # a band that passes the first pass: its rollouts on for the rest of the horizon
-        more = a + np.flatnonzero(~extended[a:b])
-        if total > steps and len(more) and np.all(min_l[a:b] > 0):
-            packed = np.column_stack([ends[more], min_l[more], max_v[more]]).astype(np.float32)
-            min_l[more], max_v[more], ends[more] = _in_batches(extend, packed, settings.batch)
-            extended[more] = True
+        # a band that passes the first pass: its rollouts (and those ahead of it, in whole batches)
+        # go on for the rest of the horizon
+        if total > steps and b > a and np.all(min_l[a:b] > 0):
+            ext = a if ext is None else max(ext, a)
+            while ext < b:
+                end = min(ext + settings.batch, done)
+                packed = np.column_stack([ends[ext:end], min_l[ext:end], max_v[ext:end]]).astype(np.float32)
+                min_l[ext:end], max_v[ext:end], ends[ext:end] = _in_batches(extend, packed, settings.batch)
+                ext = end
         ok = min_l[a:b] > 0  # safe at every step end of the fallback's horizon
         if c == 0.0:
             failing_at_zero = int(np.sum(~ok))
