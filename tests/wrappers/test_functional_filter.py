@@ -106,8 +106,7 @@ def test_random_episodes_never_collide_on_a_coarse_grid(name, dubins_vf):
     is narrower than a cell). A level checked over fixed 3 s fallback rollouts (0.0597 here) let LR
     and SLR collide in 27 and 50 of 32,768 episodes of this random nominal: pi* ran 7 s along the
     level into the channel (bench/RESULTS.md, "The safe level's horizon"; about 7 and 12 expected
-    collisions in 8,192). The level whose band rollouts must come back to V >= c within the horizon
-    leaves none."""
+    collisions in 8,192). The level of 10 s rollouts (0.0976) leaves none."""
     env = make_filtered(ENV, name, value_function=dubins_vf)
     lo, hi = env.env.action_low, env.env.action_high
 
