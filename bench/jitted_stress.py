@@ -24,7 +24,7 @@ import numpy as np
 import hjgym
 from hjgym._machine import cpu_model
 from hjgym.envs import env_core_class, resolve_env_id
-from hjgym.envs.functional import rollout
+from hjgym.envs.functional import first_episode, rollout
 from hjgym.filters import BRANCHES
 from hjgym.wrappers.functional import make_filtered
 
@@ -52,20 +52,12 @@ def main():
 
     @jax.jit
     def run(env, keys):
-        def one(k):
-            k0, k1 = jax.random.split(k)
-            _, state = env.reset(k0)
-            _, (obs, action, reward, cost, done, info) = rollout(env, policy, k1, state, args.steps)
-            first_episode = jnp.cumsum(done) - done == 0
-            hit = info["collision"] & first_episode
-            clearance = jnp.min(jnp.where(first_episode, info["signed_distance"], jnp.inf))
-            return state.x, jnp.any(hit), clearance
-
-        return jax.vmap(one)(keys)
+        return jax.vmap(lambda k: first_episode(env, policy, k, args.steps))(keys)
 
     keys = jax.random.split(jax.random.key(args.seed), args.episodes)
     started = time.perf_counter()
-    x0, hit, clearance = (np.asarray(v) for v in run(env, keys))
+    episodes = {k: np.asarray(v) for k, v in run(env, keys).items()}
+    x0, hit, clearance = episodes["start"], episodes["collided"], episodes["clearance"]
     wall = time.perf_counter() - started
     v0 = np.asarray(vf.value(jnp.asarray(x0)))
     print(f"# {env_id}, grid {'x'.join(map(str, vf.grid.shape))}, {args.filter} at level {level:.4g}, "

@@ -45,8 +45,8 @@ import jax.numpy as jnp
 
 from hjgym.envs.compiled import held_step, wrap_angle_dims
 
-__all__ = ["DISTURBANCE_KINDS", "BlimpStart", "EnvState", "FunctionalEnv", "NoisyStart", "RocketStart", "make",
-           "reset", "rollout", "step"]
+__all__ = ["DISTURBANCE_KINDS", "BlimpStart", "EnvState", "FunctionalEnv", "NoisyStart", "RocketStart", "first_episode",
+           "make", "reset", "rollout", "step"]
 
 #: how a functional env draws the disturbance held over a step
 DISTURBANCE_KINDS = ("none", "random", "adversarial")
@@ -256,3 +256,19 @@ def rollout(params: FunctionalEnv, policy, key, state: EnvState, steps: int):
 
     (final, _), trace = jax.lax.scan(body, (state, params.observe(state.x)), jax.random.split(key, steps))
     return final, trace
+
+
+def first_episode(params, policy, key, steps: int) -> dict:
+    """Reset from ``key``, roll ``policy`` out for ``steps`` steps (`rollout`), and summarise the
+    first episode (the steps before its first ``done``; the rollout's later episodes are left out):
+    ``start`` (the reset state), ``collided`` and ``reached`` (any step of it reports a collision,
+    a success), ``clearance`` (its smallest ``info["signed_distance"]``). Jit and vmap it over keys
+    for many episodes; ``params`` is a `FunctionalEnv` or a filtered one."""
+    k0, k1 = jax.random.split(key)
+    _, state = params.reset(k0)
+    _, (_, _, _, _, done, info) = rollout(params, policy, k1, state, steps)
+    first = jnp.cumsum(done) - done == 0
+    return {"start": state.x,
+            "collided": jnp.any(info["collision"] & first),
+            "reached": jnp.any(info["is_success"] & first),
+            "clearance": jnp.min(jnp.where(first, info["signed_distance"], jnp.inf))}

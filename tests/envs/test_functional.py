@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hjgym.envs.functional import EnvState, make, reset, rollout, step
+from hjgym.envs.functional import EnvState, first_episode, make, reset, rollout, step
 
 EVENTS = ("is_success", "collision", "out_of_arena")
 _reset = jax.jit(reset)
@@ -141,6 +141,27 @@ def test_truncates_at_the_horizon():
     _, trace = jax.jit(lambda k, s: rollout(params, lambda o, k: jnp.zeros(1), k, s, 45))(jax.random.key(1), state)
     done, truncated = np.asarray(trace[4]), np.asarray(trace[5]["truncated"])
     assert np.flatnonzero(done).tolist() == [19, 39] and np.array_equal(done, truncated)
+
+
+def test_first_episode_summarises_the_steps_before_the_first_reset():
+    params = make("hjgym/DubinsClutter-v0", horizon=1.0)  # episodes of 20 steps
+    policy = lambda o, k: jnp.full(1, 0.75)  # noqa: E731  (circles: the clearance changes every step)
+    summary = jax.jit(jax.vmap(lambda k: first_episode(params, policy, k, 45)))(jax.random.split(jax.random.key(3), 8))
+    differs = 0
+    for i, key in enumerate(jax.random.split(jax.random.key(3), 8)):
+        k0, k1 = jax.random.split(key)
+        _, state = reset(k0, params)
+        _, trace = rollout(params, policy, k1, state, 45)
+        done, info = np.asarray(trace[4]), trace[5]
+        end = int(np.flatnonzero(done)[0]) + 1  # the first episode's steps, its last included
+        clearance = np.asarray(info["signed_distance"])
+        assert end == 20
+        differs += clearance[:end].min() != clearance.min()
+        np.testing.assert_array_equal(np.asarray(summary["start"][i]), np.asarray(state.x))
+        assert float(summary["clearance"][i]) == pytest.approx(float(clearance[:end].min()), abs=1e-6)
+        assert bool(summary["collided"][i]) == bool(np.asarray(info["collision"])[:end].any())
+        assert bool(summary["reached"][i]) == bool(np.asarray(info["is_success"])[:end].any())
+    assert differs > 0  # the later episodes would change the clearance: the mask matters
 
 
 def test_out_of_bounds_and_nan_actions_are_reported():

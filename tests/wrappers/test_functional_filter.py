@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hjgym.envs.functional import EnvState, rollout, step
+from hjgym.envs.functional import EnvState, first_episode, step
 from hjgym.filters import BRANCHES
 from hjgym.problems import DUBINS_LAYOUT
 from hjgym.wrappers import VectorSafetyFilterWrapper
@@ -78,25 +78,13 @@ def test_a_jitted_batch_of_filtered_greedy_episodes_never_collides(name, dubins_
 
     @functools.partial(jax.jit, static_argnums=1)
     def episodes(key, filtered):
-        keys = jax.random.split(key, 256)
+        one = functools.partial(first_episode, env if filtered else bare, policy, steps=400)
+        return jax.vmap(one)(jax.random.split(key, 256))
 
-        def one(k):
-            k0, k1 = jax.random.split(k)
-            e = env if filtered else bare
-            _, state = e.reset(k0)
-            _, trace = rollout(e, policy, k1, state, 400)
-            done = jnp.cumsum(trace[4]) - trace[4] > 0  # steps after the first episode ended
-            info = trace[5]
-            return (jnp.any(info["collision"] & ~done), jnp.any(info["is_success"] & ~done),
-                    jnp.min(jnp.where(done, jnp.inf, info["signed_distance"])))
-
-        return jax.vmap(one)(keys)
-
-    collided, reached, clearance = (np.asarray(v) for v in episodes(jax.random.key(0), True))
-    assert collided.sum() == 0 and clearance.min() > 0.0, (collided.sum(), clearance.min())
-    assert reached.mean() > 0.5, reached.mean()  # safety is not bought by never arriving
-    bare_collided, *_ = (np.asarray(v) for v in episodes(jax.random.key(0), False))
-    assert bare_collided.mean() > 0.5  # the nominal alone does collide
+    run = {k: np.asarray(v) for k, v in episodes(jax.random.key(0), True).items()}
+    assert run["collided"].sum() == 0 and run["clearance"].min() > 0.0, (run["collided"].sum(), run["clearance"].min())
+    assert run["reached"].mean() > 0.5, run["reached"].mean()  # safety is not bought by never arriving
+    assert np.asarray(episodes(jax.random.key(0), False)["collided"]).mean() > 0.5  # the nominal alone does collide
 
 
 @pytest.mark.slow  # 8,192 episodes x 600 steps per filter (~15 s)
@@ -115,17 +103,10 @@ def test_random_episodes_never_collide_on_a_coarse_grid(name, dubins_vf):
 
     @jax.jit
     def episodes(env, key):
-        def one(k):
-            k0, k1 = jax.random.split(k)
-            _, state = env.reset(k0)
-            _, trace = rollout(env, policy, k1, state, 600)
-            first = jnp.cumsum(trace[4]) - trace[4] == 0  # the steps of the first episode
-            info = trace[5]
-            return jnp.any(info["collision"] & first), jnp.min(jnp.where(first, info["signed_distance"], jnp.inf))
+        return jax.vmap(lambda k: first_episode(env, policy, k, 600))(jax.random.split(key, 8192))
 
-        return jax.vmap(one)(jax.random.split(key, 8192))
-
-    collided, clearance = (np.asarray(v) for v in episodes(env, jax.random.key(0)))
+    run = episodes(env, jax.random.key(0))
+    collided, clearance = np.asarray(run["collided"]), np.asarray(run["clearance"])
     assert collided.sum() == 0 and clearance.min() > 0.0, (collided.sum(), clearance.min(), env.filter.level)
 
 
