@@ -303,6 +303,7 @@ def _rocket_lander(x0, dt: float, steps: int, arrive: float = 0.9) -> np.ndarray
     return np.asarray(plan, np.float32)
 
 
+@pytest.mark.slow  # the fast loop keeps this module's cheaper checks
 def test_zero_thrust_is_the_true_optimum_of_the_paper_rocket_cost():
     """Why the paper's rocket MPC never lands: sum ||u|| + dist is minimised by not thrusting.
 

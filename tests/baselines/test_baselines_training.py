@@ -30,17 +30,17 @@ def test_config_validates():
 
 
 @pytest.mark.slow
-def test_training_env_scales_observations_and_reports_the_filter(dubins_vf_medium):
+def test_training_env_scales_observations_and_reports_the_filter(dubins_vf):
     config = TrainConfig("dubins", filter="least_restrictive", epsilon=0.05)
-    env = make_training_env(config, dubins_vf_medium)
+    env = make_training_env(config, dubins_vf)
     obs, _ = env.reset(seed=0)
     assert env.observation_space.contains(obs) and np.all(np.abs(obs) <= 1.0)
     _, _, _, _, info = env.step(env.action_space.sample())
     assert {"cost", "safety_filter"} <= set(info) and "intervened" in info["safety_filter"]
-    unfiltered = make_training_env(config, dubins_vf_medium, filter="none")  # evaluation: the filter's params dropped
+    unfiltered = make_training_env(config, dubins_vf, filter="none")  # evaluation: the filter's params dropped
     assert unfiltered.env.filter.__class__.__name__ == "NoFilter"
     with pytest.raises(ValueError, match="takes parameters"):
-        make_training_env(TrainConfig("dubins", filter="least_restrictive", gamma=2.0), dubins_vf_medium)
+        make_training_env(TrainConfig("dubins", filter="least_restrictive", gamma=2.0), dubins_vf)
 
 
 def test_recorder_counts_violations_and_interventions():
@@ -64,10 +64,10 @@ def test_recorder_counts_violations_and_interventions():
 
 
 @pytest.mark.slow
-def test_short_ppo_run_under_smooth_blending_has_no_violations(tmp_path, dubins_vf_medium):
+def test_short_ppo_run_under_smooth_blending_has_no_violations(tmp_path, dubins_vf):
     config = TrainConfig("dubins", algo="ppo", filter="smooth_blending", gamma=2.0, epsilon=0.05, steps=1024,
-                         n_envs=2, algo_kwargs=SMALL_PPO, eval_episodes=1, value_grid=(41, 101, 61))
-    result = train(config, tmp_path / "agent", progress=False, value_function=dubins_vf_medium)
+                         n_envs=2, algo_kwargs=SMALL_PPO, eval_episodes=1, value_grid=tuple(dubins_vf.grid.shape))
+    result = train(config, tmp_path / "agent", progress=False, value_function=dubins_vf)
     s = result.summary
     assert s["training"]["timesteps"] >= 1024
     assert s["training"]["violations"] == 0.0
@@ -81,7 +81,7 @@ def test_short_ppo_run_under_smooth_blending_has_no_violations(tmp_path, dubins_
 
     agent = load_agent(tmp_path / "agent")
     assert isinstance(agent, SB3Controller)
-    env = make_training_env(config, dubins_vf_medium).env
+    env = make_training_env(config, dubins_vf).env
     obs, _ = env.reset(seed=0)
     action = agent(obs)  # raw observations in: the controller scales them as in training
     assert env.action_space.contains(action)
@@ -123,6 +123,7 @@ def test_sac_trains_and_the_rocket_filter_uses_the_shipped_value_function(tmp_pa
     assert result.summary["training"]["timesteps"] >= 64
 
 
+@pytest.mark.slow  # the fast loop keeps this module's cheaper checks
 def test_experiment_runs_resumes_and_summarizes(tmp_path, capsys):
     """``hjgym train-board``: trains, keeps finished runs, summarises, ships the ship_seed's agent."""
     from hjgym.boards.training import load_manifest

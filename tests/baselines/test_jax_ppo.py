@@ -68,12 +68,12 @@ def test_config_names_bad_settings():
         PPOConfig(learning_rate=float("nan"))
 
 
-@pytest.mark.slow  # the filtered update's compilation, ~20 s (the CLI test below compiles it in the fast loop)
-def test_training_under_the_filter_never_violates(dubins_vf_medium):
-    """Five updates of 16 Dubins cars under LR at its defaults (the medium grid's safe level): the
+@pytest.mark.slow  # the filtered update's compilation, ~20 s
+def test_training_under_the_filter_never_violates(dubins_vf):
+    """Five updates of 16 Dubins cars under LR at its defaults (the small grid's safe level): the
     filter acts on a share of the steps and no step of training collides. (The shapes are the CLI
     test's below: the compiled update is shared through the compilation cache.)"""
-    env = make_filtered("hjgym/DubinsClutter-v0", "least_restrictive", value_function=dubins_vf_medium)
+    env = make_filtered("hjgym/DubinsClutter-v0", "least_restrictive", value_function=dubins_vf)
     _, history = train_ppo(env, PPOConfig(total_steps=5 * 16 * 64, num_envs=16, num_steps=64))
     assert sum(r["violations"] for r in history) == 0
     assert all(0.05 < r["interventions"] < 0.95 for r in history), [r["interventions"] for r in history]
@@ -95,11 +95,12 @@ def test_saved_policy_loads_bitwise_and_damage_is_refused(tmp_path):
 
 
 @pytest.mark.parametrize("filter_name", [pytest.param("lr", marks=pytest.mark.slow), "none"])
-def test_cli_trains_with_the_jax_backend_and_the_agent_loads(filter_name, tmp_path, capsys, dubins_vf_medium):
+def test_cli_trains_with_the_jax_backend_and_the_agent_loads(filter_name, tmp_path, capsys, dubins_vf):
     """The command trains, writes and loads; with the filter (slow: its compilation) no step violates."""
     out = tmp_path / "dubins-jax"
     rc = main(["train", "dubins", "--backend", "jax", "--filter", filter_name, "--steps", "5000", "--n-envs", "16",
-               "--value-grid", "41,101,61", "--algo-kwargs", "num_steps=64", "--eval-episodes", "1", "--quiet",
+               "--value-grid", ",".join(map(str, dubins_vf.grid.shape)), "--algo-kwargs", "num_steps=64",
+               "--eval-episodes", "1", "--quiet",
                "--out", str(out)])
     assert rc == 0
     text = capsys.readouterr().out

@@ -103,6 +103,7 @@ def test_evaluate_command_with_an_import_path(tmp_path, monkeypatch, capsys):
     assert "got unexpected ['gamma']" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # two board runs (the quick end-to-end demo test is slow too)
 def test_leaderboard_from_a_manifest_resumes(tmp_path, capsys):
     root = tmp_path / "boards"
     (root / "tiny").mkdir(parents=True)

@@ -108,6 +108,7 @@ def test_vector_rows_keep_their_own_clocks(dubins_moving_vf):
         np.testing.assert_allclose(obs[row, 4:], LAY.disk_centers(t[row]).ravel(), atol=1e-5)
 
 
+@pytest.mark.slow  # the fast loop keeps this module's cheaper checks
 def test_the_named_problem_is_cached_under_a_fingerprint_of_its_moving_obstacle(tmp_path):
     problem = get_problem("dubins_moving").with_grid((11, 21, 9))
     vf = hjgym.value_function(problem, progress=False, directory=tmp_path)

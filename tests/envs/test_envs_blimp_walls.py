@@ -24,15 +24,6 @@ V0, WALLS = "hjgym/Blimp-v0", "hjgym/BlimpWalls-v0"
 SMALL_GRID = (21, 21, 11, 9)  # conftest's SMALL_BLIMP_GRID
 
 
-@pytest.fixture(scope="module")
-def walls_vf(blimp_walls_vf):
-    """The walled blimp's safety value function on the small grid (conftest), clamped."""
-    return blimp_walls_vf
-
-
-
-
-
 def wall_distance(p) -> np.ndarray:
     """Signed Euclidean distance from positions (..., 3) to the arena's boundary, > 0 inside."""
     p, size = np.asarray(p, np.float64), np.asarray(BLIMP_LAYOUT.size)
@@ -54,7 +45,7 @@ def towards_nearest_wall(x) -> np.ndarray:
     return np.array([0.0, np.clip(4.0 * error, -math.pi, math.pi)], np.float32)
 
 
-def test_registered_with_a_native_vector_env_and_its_own_problem(walls_vf):
+def test_registered_with_a_native_vector_env_and_its_own_problem(blimp_walls_vf):
     assert gym.spec(WALLS).vector_entry_point is not None
     vec = gym.make_vec(WALLS, num_envs=2, vectorization_mode="vector_entry_point")
     assert type(vec.unwrapped).__name__ == "BlimpWallsVectorEnv" and vec.unwrapped.core.problem_name == "blimp_walls"
@@ -69,7 +60,7 @@ def test_registered_with_a_native_vector_env_and_its_own_problem(walls_vf):
     # the grid covers the arena with room to spare, so l's zero level at the walls lies inside it
     assert np.all(np.asarray(walls.grid.lo[:3]) < 0) and np.all(np.asarray(walls.grid.hi[:3]) > BLIMP_LAYOUT.size)
     assert walls.fingerprint() != spheres.fingerprint()
-    assert walls_vf.grid.shape == SMALL_GRID
+    assert blimp_walls_vf.grid.shape == SMALL_GRID
 
 
 def test_checkers_on_the_bare_environment():
@@ -82,22 +73,22 @@ def test_checkers_on_the_bare_environment():
 
 
 @pytest.mark.slow
-def test_checkers_under_the_filter_wrapper(walls_vf):
+def test_checkers_under_the_filter_wrapper(blimp_walls_vf):
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-    checked(check_env, SafetyFilterWrapper(gym.make(WALLS, value_function=walls_vf), "least_restrictive",
+    checked(check_env, SafetyFilterWrapper(gym.make(WALLS, value_function=blimp_walls_vf), "least_restrictive",
                                            epsilon=0.12, step="env", level=0, report_time=False))
-    checked(sb3_check_env, SafetyFilterWrapper(gym.make(WALLS, value_function=walls_vf), "smooth_blending", gamma=2.0,
-                                               level=0))
+    checked(sb3_check_env, SafetyFilterWrapper(gym.make(WALLS, value_function=blimp_walls_vf), "smooth_blending",
+                                               gamma=2.0, level=0))
 
 
 @pytest.mark.slow
-def test_default_filter_refuses_a_grid_without_a_safe_level(walls_vf):
+def test_default_filter_refuses_a_grid_without_a_safe_level(blimp_walls_vf):
     """On this coarse grid (0.55 m cells) no level up to half the largest V keeps the fallback safe
     from the band's states: the wrapper's default says so, and how to choose, instead of filtering
     with a level that is not one."""
     with pytest.raises(ValueError, match=r"no safe level .* Pass level=<number>"):
-        SafetyFilterWrapper(gym.make(WALLS, value_function=walls_vf), "least_restrictive")
+        SafetyFilterWrapper(gym.make(WALLS, value_function=blimp_walls_vf), "least_restrictive")
 
 
 def test_l_is_v0s_inside_and_negative_outside_the_arena():
@@ -148,27 +139,27 @@ def test_the_vector_env_reports_the_wall_collision():
     vec.close()
 
 
-def test_the_value_function_has_a_band_along_the_walls(walls_vf):
+def test_the_value_function_has_a_band_along_the_walls(blimp_walls_vf):
     """Heading into a wall 0.3 m from it is unsafe, heading away safe; 1.5 m from it, safe."""
     x = jnp.asarray([[9.7, 5.0, 2.5, 0.0], [9.7, 5.0, 2.5, math.pi], [8.5, 5.0, 2.5, 0.0],
                      [5.0, 0.3, 2.5, -math.pi / 2], [5.0, 0.3, 2.5, math.pi / 2]], jnp.float32)
-    v = np.asarray(walls_vf.value(x))
+    v = np.asarray(blimp_walls_vf.value(x))
     assert v[0] < 0 < v[1] and v[2] > 0 and v[3] < 0 < v[4], v
 
 
 @pytest.mark.parametrize("disturbance", ["random", pytest.param("adversarial", marks=pytest.mark.slow)])
-def test_least_restrictive_keeps_a_wall_seeking_policy_inside(walls_vf, disturbance):
+def test_least_restrictive_keeps_a_wall_seeking_policy_inside(blimp_walls_vf, disturbance):
     """Under LR (epsilon = 0.12, sampled-data ``step="env"``) the policy that flies straight at the
     nearest wall stays inside for whole episodes, from the usual starts and from two near the
     walls (V > 0 there); without the filter it leaves."""
     starts = [None] * 4 + [(9.0, 5.0, 2.5, 0.0), (5.0, 5.0, 4.5, 0.0)]
-    env = SafetyFilterWrapper(gym.make(WALLS, value_function=walls_vf, disturbance=disturbance),
+    env = SafetyFilterWrapper(gym.make(WALLS, value_function=blimp_walls_vf, disturbance=disturbance),
                               "least_restrictive", epsilon=0.12, step="env", level=0)  # the margin tuned here
     bare = gym.make(WALLS, disturbance="random")
     for i, start in enumerate(starts):
         options = None if start is None else {"state": start}
         env.reset(seed=i, options=options)
-        assert float(walls_vf.value(jnp.asarray(env.unwrapped.state))) > 0
+        assert float(blimp_walls_vf.value(jnp.asarray(env.unwrapped.state))) > 0
         interventions, clearance = 0, np.inf
         while True:
             _, _, terminated, truncated, info = env.step(towards_nearest_wall(env.unwrapped.state))
@@ -186,8 +177,8 @@ def test_least_restrictive_keeps_a_wall_seeking_policy_inside(walls_vf, disturba
         assert terminated and info["out_of_arena"] and info["cost"] == 1.0
 
 
-def test_rgb_array_draws_the_brt_and_names_blimp_walls(walls_vf):
-    env = gym.make(WALLS, render_mode="rgb_array", value_function=walls_vf)
+def test_rgb_array_draws_the_brt_and_names_blimp_walls(blimp_walls_vf):
+    env = gym.make(WALLS, render_mode="rgb_array", value_function=blimp_walls_vf)
     env.reset(seed=0)
     env.step(np.zeros(2, np.float32))
     frame = env.render()

@@ -177,6 +177,7 @@ def test_rocket_landing_crash_and_horizon():
     assert env.unwrapped.time == pytest.approx(1.0)
 
 
+@pytest.mark.slow  # the fast loop keeps this module's cheaper checks
 def test_rocket_value_function_is_the_shipped_network():
     from hjgym.problems.shipped import shipped_value_function
 

@@ -76,6 +76,7 @@ def test_functional_step_moves_states_as_the_gymnasium_env(env_id, kwargs, event
     assert all(v == 0 for v in differ.values()), differ
 
 
+@pytest.mark.slow  # the fast loop keeps this module's cheaper checks
 def test_adversarial_wind_is_d_star_of_the_value_function_as_in_the_gymnasium_env(blimp_vf):
     params = make("hjgym/Blimp-v0", disturbance="adversarial", value_function=blimp_vf)
     worst, differ, compared, seen = _compare_with_gymnasium("hjgym/Blimp-v0", params, 16, 40, 5,
@@ -147,17 +148,22 @@ def test_first_episode_summarises_the_steps_before_the_first_reset():
     params = make("hjgym/DubinsClutter-v0", horizon=1.0)  # episodes of 20 steps
     policy = lambda o, k: jnp.full(1, 0.75)  # noqa: E731  (circles: the clearance changes every step)
     summary = jax.jit(jax.vmap(lambda k: first_episode(params, policy, k, 45)))(jax.random.split(jax.random.key(3), 8))
-    differs = 0
-    for i, key in enumerate(jax.random.split(jax.random.key(3), 8)):
+
+    @jax.jit
+    def by_hand(key):  # the same reset and rollout, kept whole
         k0, k1 = jax.random.split(key)
         _, state = reset(k0, params)
-        _, trace = rollout(params, policy, k1, state, 45)
+        return state.x, rollout(params, policy, k1, state, 45)[1]
+
+    differs = 0
+    for i, key in enumerate(jax.random.split(jax.random.key(3), 8)):
+        start, trace = by_hand(key)
         done, info = np.asarray(trace[4]), trace[5]
         end = int(np.flatnonzero(done)[0]) + 1  # the first episode's steps, its last included
         clearance = np.asarray(info["signed_distance"])
         assert end == 20
         differs += clearance[:end].min() != clearance.min()
-        np.testing.assert_array_equal(np.asarray(summary["start"][i]), np.asarray(state.x))
+        np.testing.assert_array_equal(np.asarray(summary["start"][i]), np.asarray(start))
         assert float(summary["clearance"][i]) == pytest.approx(float(clearance[:end].min()), abs=1e-6)
         assert bool(summary["collided"][i]) == bool(np.asarray(info["collision"])[:end].any())
         assert bool(summary["reached"][i]) == bool(np.asarray(info["is_success"])[:end].any())

@@ -36,10 +36,10 @@ def dubins():
 
 
 @pytest.fixture(scope="module")
-def dubins_medium(dubins_vf_medium):
-    """The problem on the 41 x 101 x 61 grid and the session's value function of it (conftest.py):
-    enough for the invariants, which hold for any value function."""
-    return get_problem("dubins").with_grid((41, 101, 61)), dubins_vf_medium
+def dubins_small(dubins_vf):
+    """The problem on the tests' 21 x 51 x 31 grid and the session's value function of it
+    (conftest.py): enough for the invariants, which hold for any value function."""
+    return get_problem("dubins").with_grid(tuple(dubins_vf.grid.shape)), dubins_vf
 
 
 def _safe_starts(problem, vf, n, rng, margin=0.15):
@@ -118,8 +118,8 @@ def _obstacle_seeking(turn):
 
 
 # ---- invariants ------------------------------------------------------------------------------
-def test_least_restrictive_returns_nominal_exactly_above_epsilon(dubins_medium):
-    problem, vf = dubins_medium
+def test_least_restrictive_returns_nominal_exactly_above_epsilon(dubins_small):
+    problem, vf = dubins_small
     rng = np.random.default_rng(0)
     flt = LeastRestrictive(problem.dynamics, vf, "safety", epsilon=EPS)
     lay = DUBINS_LAYOUT
@@ -145,8 +145,8 @@ def test_least_restrictive_returns_nominal_exactly_above_epsilon(dubins_medium):
     ("smooth_blending", {"gamma": 2.0}),
     ("reach", {}),
 ])
-def test_filtered_actions_within_bounds_and_finite(dubins_medium, name, params):
-    problem, vf = dubins_medium
+def test_filtered_actions_within_bounds_and_finite(dubins_small, name, params):
+    problem, vf = dubins_small
     rng = np.random.default_rng(1)
     flt = make_filter(name, problem.dynamics, vf, **params)
     x = np.column_stack([rng.uniform(-0.5, 2.5, 3000), rng.uniform(-0.5, 6.0, 3000),
@@ -310,8 +310,8 @@ def test_sampled_data_reachability_controller_is_the_best_held_step(dubins):
     assert np.sum(end_value["sampled"] > end_value["gradient"] + 1e-4) >= 3  # at kinks they differ (0.4% here)
 
 
-def test_step_is_validated(dubins_medium):
-    problem, vf = dubins_medium
+def test_step_is_validated(dubins_small):
+    problem, vf = dubins_small
     for bad in (0.0, -0.1, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="control step must be a positive"):
             SmoothBlending(problem.dynamics, vf, "safety", gamma=1.0, step=bad)
@@ -331,11 +331,11 @@ def test_step_is_validated(dubins_medium):
     ("sb", {"gamma": float("nan")}, "gamma must be a finite number; got nan"),
 ], ids=["lr-eps-nan", "slr-eps-nan", "sb-eps-nan", "lr-eps-negative", "slr-eps-negative", "sb-eps-negative",
         "sb-gamma-inf", "sb-gamma-nan"])
-def test_filter_parameters_are_validated_by_the_filter(dubins_medium, name, params, message):
+def test_filter_parameters_are_validated_by_the_filter(dubins_small, name, params, message):
     """NaN margins silently turned LR and SLR off (every comparison with NaN is False), a negative
     safety margin waits until V < 0, gamma = inf accepts anything: each is refused where the filter
     is built, so make_filter, the wrapper, the harness and the CLI all get the same error."""
-    problem, vf = dubins_medium
+    problem, vf = dubins_small
     with pytest.raises(ValueError, match=message.replace("(", r"\(")):
         make_filter(name, problem.dynamics, vf, **params)
     cls = {"lr": LeastRestrictive, "slr": SmoothLeastRestrictive, "sb": SmoothBlending}[name]
@@ -343,8 +343,8 @@ def test_filter_parameters_are_validated_by_the_filter(dubins_medium, name, para
         cls(problem.dynamics, vf, "safety", **params)
 
 
-def test_negative_margin_is_legal_for_liveness(dubins_medium):
-    problem, vf = dubins_medium
+def test_negative_margin_is_legal_for_liveness(dubins_small):
+    problem, vf = dubins_small
     flt = LeastRestrictive(problem.dynamics, vf, "liveness", epsilon=-0.1)
     assert float(flt.epsilon) == pytest.approx(-0.1)
     with pytest.raises(ValueError, match="CBF: gain must be a finite number; got inf"):
@@ -459,8 +459,8 @@ def test_closed_loop_liveness_reaches_target(dubins_reach, sampled):
         assert np.all(l_min <= 0), f"{name}: {np.sum(l_min > 0)} of 200 trajectories missed the target"
 
 
-def test_make_filter_rejects_unknown_names_and_parameters(dubins_medium):
-    problem, vf = dubins_medium
+def test_make_filter_rejects_unknown_names_and_parameters(dubins_small):
+    problem, vf = dubins_small
     with pytest.raises(ValueError, match="unknown filter 'smooth'.*smooth_blending"):
         make_filter("smooth", problem.dynamics, vf)
     with pytest.raises(ValueError, match="takes parameters"):
@@ -471,12 +471,12 @@ def test_make_filter_rejects_unknown_names_and_parameters(dubins_medium):
         make_filter("smooth_blending", problem.dynamics, vf, mode="avoid", gamma=1.0)
 
 
-def test_one_table_of_filter_names_for_make_filter_the_wrapper_and_the_harness(dubins_medium):
+def test_one_table_of_filter_names_for_make_filter_the_wrapper_and_the_harness(dubins_small):
     """The paper's names ("LR", "SB", "pi*") in any case mean the same filter everywhere."""
     from hjgym.filters import ALIASES, FILTER_PARAMS, FILTERS, ReachabilityController, SmoothBlending, filter_key
     from hjgym.harness.specs import FILTER_ALIASES, FilterSpec
 
-    problem, vf = dubins_medium
+    problem, vf = dubins_small
     assert FILTER_PARAMS == {name: params for name, (_, params) in FILTERS.items()}
     assert all(isinstance(make_filter(name, problem.dynamics, vf, target=problem.target), FILTERS[name][0])
                for name in FILTER_PARAMS)

@@ -70,8 +70,9 @@ def test_optimistic_value_function_gets_the_turning_radius_as_level(wall):
     assert short.level is not None and short.returned_share < 1.0, short.summary()
 
 
-@pytest.mark.parametrize("wind,certified", [(0.5, True), pytest.param(1.0, False, marks=pytest.mark.slow)],
+@pytest.mark.parametrize("wind,certified", [(0.5, True), (1.0, False)],
                          ids=["wind-half-of-control", "wind-equal"])
+@pytest.mark.slow  # the fast loop keeps this module's cheaper checks
 def test_one_step_certificate_needs_v_to_rise(wind, certified):
     grid = Grid((-2.0, -2.0), (2.0, 2.0), (101, 101))
     x, y = np.meshgrid(*grid.coordinate_vectors(), indexing="ij")
@@ -145,6 +146,7 @@ def test_filters_switch_and_settle_at_level_plus_epsilon(wall):
     np.testing.assert_allclose(np.asarray(shifted), np.asarray(same), atol=1e-7)
 
 
+@pytest.mark.slow
 def test_the_screening_pass_changes_the_time_not_the_level():
     """A first pass of ``screen`` seconds, then the rest of the horizon for the bands that pass it:
     the same level, smallest l and returns as rolling every state out for the whole horizon."""

@@ -273,6 +273,7 @@ def test_box_matches_float64_references(problem):
         assert_box_close(u, (u0, a, c, lo, hi, equality, None), 1e-6 * scale, delta)
 
 
+@pytest.mark.slow  # the fast loop keeps this module's cheaper checks
 @settings(max_examples=25, deadline=None)
 @given(box_problems(dims=(1, 2)))
 def test_box_eager_matches_jit(problem):

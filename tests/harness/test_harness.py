@@ -116,6 +116,7 @@ def test_rows_are_typed_and_measure_the_episode(cache):
     assert json.loads(json.dumps(flat)) == flat and set(TIMING_FIELDS) <= set(flat)
 
 
+@pytest.mark.slow  # the fast loop keeps this module's cheaper checks
 def test_filters_intervene_and_traces_agree_with_rows(cache):
     towards_a_disk = [(0.65, 1.0, 0.0), (1.0, 0.6, 0.0)]
     config = EvalConfig.make(ENV, "zero", "sb", filter_params={"gamma": 2.0}, start_states=towards_a_disk,

@@ -16,12 +16,12 @@ from hjgym.harness.stress import stress_cell
 EPISODES = 100
 
 
-@pytest.mark.slow  # the safe level of the 41 x 101 x 61 grid takes about 25 s; the wrapper's tests check it too
+@pytest.mark.slow
 @pytest.mark.parametrize("nominal", ["greedy", "seek"])
 @pytest.mark.parametrize("name,params", [("least_restrictive", {}), ("smooth_least_restrictive", {}),
                                          ("smooth_blending", {"gamma": 4.0})], ids=["lr", "slr", "sb4"])
-def test_default_filters_keep_the_dubins_car_out(dubins_vf_medium, name, params, nominal):
-    venv = DubinsClutterVectorEnv(num_envs=EPISODES, value_function=dubins_vf_medium, horizon=10.0)
+def test_default_filters_keep_the_dubins_car_out(dubins_vf, name, params, nominal):
+    venv = DubinsClutterVectorEnv(num_envs=EPISODES, value_function=dubins_vf, horizon=10.0)
     r = stress_cell(venv, name, nominal, EPISODES, **params)
     assert r.step == pytest.approx(0.05) and r.level is not None and r.level > 0
     assert type(r.step) is float and type(r.level) is float  # plain numbers: the rows are written as JSON
@@ -29,8 +29,8 @@ def test_default_filters_keep_the_dubins_car_out(dubins_vf_medium, name, params,
     assert r.intervention_rate > 0.05  # the nominal did push: the filter had work to do
 
 
-def test_the_stress_run_catches_the_continuous_filter(dubins_vf_medium):
-    venv = DubinsClutterVectorEnv(num_envs=EPISODES, value_function=dubins_vf_medium, horizon=10.0)
+def test_the_stress_run_catches_the_continuous_filter(dubins_vf):
+    venv = DubinsClutterVectorEnv(num_envs=EPISODES, value_function=dubins_vf, horizon=10.0)
     r = stress_cell(venv, "smooth_blending", "greedy", EPISODES, gamma=4.0, step=None, level=0)
     assert r.step is None and r.level == 0.0
     assert r.violating > 0 and r.min_signed_distance < 0, r
@@ -57,10 +57,10 @@ def test_the_blimp_stress_run_catches_the_continuous_filter(blimp_vf):
 @pytest.mark.slow
 @pytest.mark.parametrize("name,params,nominal", [("least_restrictive", {}, "greedy"),
                                                   ("smooth_blending", {"gamma": 4.0}, "seek")], ids=["lr", "sb4"])
-def test_default_filters_keep_the_physics_twin_out(dubins_physics_vf_medium, name, params, nominal):
+def test_default_filters_keep_the_physics_twin_out(dubins_physics_vf, name, params, nominal):
     """The pymunk body with actuator lag: filtered at its effective heading with the value function
     solved for its measured velocity error, the defaults keep every episode clear."""
-    venv = DubinsClutterPhysicsVectorEnv(num_envs=EPISODES, value_function=dubins_physics_vf_medium, horizon=10.0)
+    venv = DubinsClutterPhysicsVectorEnv(num_envs=EPISODES, value_function=dubins_physics_vf, horizon=10.0)
     r = stress_cell(venv, name, nominal, EPISODES, **params)
     assert r.level is not None and r.level > 0
     assert r.violating == 0 and r.min_signed_distance > 0, r

@@ -428,9 +428,11 @@ def test_processes_filling_one_cache_file_at_once_compute_it_once(tmp_path):
 def test_solve_command_says_whether_it_solved_or_loaded(tmp_path, capsys):
     from hjgym.cli import main
 
-    args = ["solve", "dubins", "--grid", "11,21,11", "--cache-dir", str(tmp_path), "--quiet"]
+    # --step 0: no safe level (tests/envs/test_dubins_moving.py checks the one it prints)
+    args = ["solve", "dubins", "--grid", "11,21,11", "--cache-dir", str(tmp_path), "--quiet", "--step", "0"]
     assert main(args) == 0
-    assert "solved and cached in" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "solved and cached in" in out and "level" not in out
     assert main(args) == 0
     assert "loaded from" in capsys.readouterr().out
     assert main(["solve", "dubins", "--grid", "11,21", "--cache-dir", str(tmp_path), "--quiet"]) == 2

@@ -28,10 +28,11 @@ def _towards_goal(obs):
     return jnp.clip(3.0 * err, -0.75, 0.75)[..., None]
 
 
+@pytest.mark.slow  # a compiled filter per case; the fast loop checks the step's report below
 @pytest.mark.parametrize("name, params", [
     ("least_restrictive", {}),
-    pytest.param("smooth_least_restrictive", {}, marks=pytest.mark.slow),  # one more compilation each
-    pytest.param("smooth_blending", {"gamma": 4.0}, marks=pytest.mark.slow),
+    ("smooth_least_restrictive", {}),
+    ("smooth_blending", {"gamma": 4.0}),
 ], ids=["lr", "slr", "sb4"])
 def test_decisions_are_the_vector_wrapper_s(name, params, dubins_vf):
     """At the defaults of both (sampled-data at dt, the safe level), on the states of a filtered run

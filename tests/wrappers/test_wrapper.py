@@ -17,9 +17,10 @@ from hjgym.wrappers import SafetyFilterWrapper, VectorSafetyFilterWrapper
 
 
 @pytest.fixture(scope="module")
-def problem_vf(dubins_vf_medium):
-    """The Dubins problem on the 41 x 101 x 61 grid and its value function (the session's, conftest.py)."""
-    return get_problem("dubins").with_grid((41, 101, 61)), dubins_vf_medium
+def problem_vf(dubins_vf):
+    """The Dubins problem on the tests' 21 x 51 x 31 grid and its value function (the session's,
+    conftest.py)."""
+    return get_problem("dubins").with_grid(tuple(dubins_vf.grid.shape)), dubins_vf
 
 
 class DubinsTestEnv(gym.Env):

@@ -377,6 +377,7 @@ def test_verification_of_a_safe_set_raises_the_level(neural_dubins_vf):
         verify(vf, problem.dynamics, 10, epsilon=1e-3, beta=1e-9)
 
 
+@pytest.mark.slow  # the fast loop keeps this module's cheaper checks
 def test_rocket_problem_and_scale():
     p = rocket()
     assert p.state_dim == 6 and p.angle_dims == (2,) and p.mode == "liveness"
