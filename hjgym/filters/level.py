@@ -244,8 +244,8 @@ def _candidates(input_set, dim: int) -> np.ndarray:
 
 
 def _build(dynamics, vf, target, step: float, steps: int, more_steps: int):
-    """The compiled per-state checks: the one-step margins, the fallback's rollout over ``steps``
-    steps and its continuation over ``more_steps`` more."""
+    """The compiled per-state checks: the one-step margins, and the fallback's rollout over ``steps``
+    steps and its continuation over ``more_steps`` more (both of packed rows, `_fresh` for a start)."""
     from hjgym.filters.filters import ReachabilityController
 
     flt = ReachabilityController(dynamics, vf, "safety", step=step)
@@ -281,19 +281,22 @@ def _build(dynamics, vf, target, step: float, steps: int, more_steps: int):
         worst = ends[jnp.argmin(vf.value(ends))]
         return (worst, jnp.minimum(min_l, target(worst)), jnp.maximum(max_v, vf.value(worst))), None
 
-    def rollout(x0):
-        """min l at the step ends, max V after the first step and the last state, along the fallback."""
-        init = (x0, jnp.asarray(jnp.inf, jnp.float32), jnp.asarray(-jnp.inf, jnp.float32))
-        (x, min_l, max_v), _ = jax.lax.scan(body, init, None, length=steps)
-        return min_l, max_v, x
-
-    def extend(z):
-        """`rollout` continued from its last state, min l and max V (packed as one row)."""
+    def run(z, length):
+        """The fallback from a packed row (state, min l and max V so far) for ``length`` steps: min l
+        at the step ends, max V after the first step, and the last state. The step count is an
+        argument, so one compiled program serves the first pass and the continuation."""
         n = dynamics.state_dim
-        (x, min_l, max_v), _ = jax.lax.scan(body, (z[:n], z[n], z[n + 1]), None, length=max(1, more_steps))
+        x, min_l, max_v = jax.lax.fori_loop(0, length, lambda _, carry: body(carry, None)[0], (z[:n], z[n], z[n + 1]))
         return min_l, max_v, x
 
-    return jax.jit(jax.vmap(one_step)), jax.jit(jax.vmap(rollout)), jax.jit(jax.vmap(extend))
+    run = jax.jit(jax.vmap(run, in_axes=(0, None)))
+    return (jax.jit(jax.vmap(one_step)), lambda z: run(z, steps), lambda z: run(z, max(1, more_steps)))
+
+
+def _fresh(xs: np.ndarray) -> np.ndarray:
+    """Start rows for `_build`'s rollouts: each state, min l = inf and max V = -inf so far."""
+    n = len(xs)
+    return np.column_stack([xs, np.full(n, np.inf), np.full(n, -np.inf)]).astype(np.float32)
 
 
 def _in_batches(fn, xs: np.ndarray, batch: int, progress=None):
@@ -372,7 +375,7 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
     one_step, rollout, extend = _build(dynamics, vf, target, step, steps, total - steps)
     sample = np.flatnonzero((flat > -half_cell) & (flat < max_level + half_cell))
     xs_sample = _node_states(grid, sample)
-    speed = np.asarray(jax.vmap(dynamics.dissipation_bound)(jnp.asarray(xs_sample)))
+    speed = np.asarray(jax.jit(jax.vmap(dynamics.dissipation_bound))(jnp.asarray(xs_sample)))
     w0 = step * float(np.max(speed @ lips)) * 1.05 + half_cell
     lo_v, hi_v = -w0 - half_cell, max_level + w0 + half_cell
     nodes = np.flatnonzero((flat >= lo_v) & (flat <= hi_v))
@@ -431,7 +434,8 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
         done = a if done is None else max(done, a)
         while done < b:  # whole batches ahead of the band: one compiled shape, few calls
             end = min(done + settings.batch, len(starts))
-            min_l[done:end], max_v[done:end], ends[done:end] = _in_batches(rollout, starts[done:end], settings.batch)
+            min_l[done:end], max_v[done:end], ends[done:end] = _in_batches(rollout, _fresh(starts[done:end]),
+                                                                           settings.batch)
             done = end
             if progress is not None:
                 progress(done, len(starts))
