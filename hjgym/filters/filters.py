@@ -98,6 +98,18 @@ def _changed(u, u_nom):
     return jnp.any(jnp.abs(u - u_nom) > 1e-6 * scale)
 
 
+@eqx.filter_jit
+def _decide_batch(flt, x, u_nom, t):
+    """`Filter.__call__` past its checks: one compiled decision per (filter structure, batch shape),
+    where the eager path is op by op and slow; inside a caller's jit this is inlined."""
+    if x.ndim == 1:
+        return flt._decide_admissible(x, u_nom, t)
+    n, m, lead = x.shape[-1], u_nom.shape[-1], x.shape[:-1]
+    t = jnp.broadcast_to(t, lead).reshape(-1)
+    u, info = jax.vmap(flt._decide_admissible)(x.reshape(-1, n), u_nom.reshape(-1, m), t)
+    return u.reshape(*lead, m), jax.tree_util.tree_map(lambda a: a.reshape(*lead, *a.shape[1:]), info)
+
+
 class Filter(eqx.Module):
     """Abstract filter: ``filter(x, u_nom, t=None) -> (u, FilterInfo)``."""
 
@@ -114,12 +126,7 @@ class Filter(eqx.Module):
         if x.shape[-1:] != (n,) or u_nom.shape[-1:] != (m,) or x.shape[:-1] != u_nom.shape[:-1]:
             raise ValueError(f"filter expects states (..., {n}) and actions (..., {m}) with the same batch shape; "
                              f"got {x.shape} and {u_nom.shape}")
-        if x.ndim == 1:
-            return self._decide_admissible(x, u_nom, t)
-        lead = x.shape[:-1]
-        t = jnp.broadcast_to(t, lead).reshape(-1)
-        u, info = jax.vmap(self._decide_admissible)(x.reshape(-1, n), u_nom.reshape(-1, m), t)
-        return u.reshape(*lead, m), jax.tree_util.tree_map(lambda a: a.reshape(*lead, *a.shape[1:]), info)
+        return _decide_batch(self, x, u_nom, t)
 
 
     def _decide_admissible(self, x, u_nom, t):

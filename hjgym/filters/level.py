@@ -619,7 +619,7 @@ def reach_avoid_level(dynamics, value_function, target, obstacle, step: float, s
     one_step, rollout = _build_reach_avoid(dynamics, vf, target, o_fn, step, steps, horizon)
     flat = w_all.reshape(len(times), -1)
     probe = np.flatnonzero((flat[0] > -half_cell) & (flat[0] < max_level + half_cell))
-    speed = np.asarray(jax.vmap(dynamics.dissipation_bound)(jnp.asarray(_node_states(grid, probe))))
+    speed = np.asarray(jax.jit(jax.vmap(dynamics.dissipation_bound))(jnp.asarray(_node_states(grid, probe))))
     w0 = step * (float(np.max(speed @ lips, initial=0.0)) + rate) * 1.05 + half_cell
     lo_w, hi_w = -w0 - half_cell, max_level + w0 + half_cell
     k_idx, n_idx = np.nonzero((flat >= lo_w) & (flat <= hi_w))
