@@ -37,8 +37,8 @@ _JAX_CACHE: list[str] = []
 
 
 def pytest_configure(config):
-    """A JAX compilation cache for the session (unless ``JAX_COMPILATION_CACHE_DIR`` names one, or
-    ``HJGYM_TESTS_JAX_CACHE=0`` switches it off).
+    """A JAX compilation cache for the session (unless ``JAX_COMPILATION_CACHE_DIR`` names one, kept
+    across runs, or ``HJGYM_TESTS_JAX_CACHE=0`` switches it off).
 
     Environments of one kind share their compilation within a process (hjgym/envs/compiled.py),
     but the tests also build many filters, solvers and networks of the same shapes in different
@@ -48,9 +48,16 @@ def pytest_configure(config):
     """
     if os.environ.get("HJGYM_TESTS_JAX_CACHE") == "0":
         return
-    if os.environ.get("JAX_COMPILATION_CACHE_DIR") and not os.environ.get("HJGYM_TESTS_SHARED_JAX_CACHE"):
-        return  # the user's own cache
     import jax
+
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR") and not os.environ.get("HJGYM_TESTS_SHARED_JAX_CACHE"):
+        # the user's own cache, kept across runs (the README's second fast-loop command): small
+        # programs are cached too unless the user set the thresholds; the workers inherit them
+        for name, kind, default in (("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", float, "0.05"),
+                                    ("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", int, "0")):
+            os.environ.setdefault(name, default)
+            jax.config.update(name.lower(), kind(os.environ[name]))
+        return
 
     # under pytest-xdist the workers start after the controller's configure and inherit its
     # environment: they share its folder, and only the controller removes it
