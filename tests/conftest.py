@@ -147,14 +147,6 @@ def dubins_physics_vf(envs_cache):
 
 
 @pytest.fixture(scope="session")
-def dubins_physics_vf_medium(envs_cache):
-    """The physics twin's value function (``"dubins_physics"``: the model's velocity error as a
-    disturbance) on the 41 x 101 x 61 grid, clamped."""
-    return hjgym.value_function("dubins_physics", grid_shape=(41, 101, 61), progress=False, directory=envs_cache,
-                                out_of_domain="clamp")
-
-
-@pytest.fixture(scope="session")
 def dubins_moving_vf(envs_cache):
     """The reach-avoid V(x, t) of hjgym/DubinsMovingObstacles-v0 on a 21 x 41 x 17 grid, clamped."""
     return hjgym.value_function("dubins_moving", grid_shape=SMALL_MOVING_GRID, progress=False, directory=envs_cache,
