@@ -163,8 +163,10 @@ def test_first_episode_summarises_the_steps_before_the_first_reset():
         clearance = np.asarray(info["signed_distance"])
         assert end == 20
         differs += clearance[:end].min() != clearance.min()
-        np.testing.assert_array_equal(np.asarray(summary["start"][i]), np.asarray(start))
-        assert float(summary["clearance"][i]) == pytest.approx(float(clearance[:end].min()), abs=1e-6)
+        # two compiled programs (vmapped and not): float32 rounding of metre-scale values over 20 steps
+        # (~100 eps), far below what a wrong mask changes (the clearance moves centimetres per step)
+        np.testing.assert_allclose(np.asarray(summary["start"][i]), np.asarray(start), rtol=0, atol=1e-5)
+        assert float(summary["clearance"][i]) == pytest.approx(float(clearance[:end].min()), abs=1e-5)
         assert bool(summary["collided"][i]) == bool(np.asarray(info["collision"])[:end].any())
         assert bool(summary["reached"][i]) == bool(np.asarray(info["is_success"])[:end].any())
     assert differs > 0  # the later episodes would change the clearance: the mask matters
