@@ -322,7 +322,10 @@ def run_board(board: Board | str | os.PathLike, *, quick: bool = False, root: st
             "%Y-%m-%d %H:%M UTC"), "hjgym": software_version(), "commit": _git_commit(),
         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.system()}", "quick": board.quick,
         "elapsed_s": round(elapsed, 1), "computed": result.computed, "reused": result.reused,
-        "total_compute_s": round(elapsed + (_previous_compute(folder) if result.reused else 0.0), 1),
+        # the time spent running episodes, over the runs that made the stored rows (a run that only
+        # reuses rows adds nothing)
+        "total_compute_s": round((elapsed if result.computed else 0.0)
+                                 + (_previous_compute(folder) if result.reused else 0.0), 1),
         "entries": len(entries), "blocked": {entries[i].label + f" [{_group_of(board, i)}]": r
                                               for i, r in blocked.items()},
         "settings": board.settings,
@@ -428,6 +431,8 @@ def _board_readme(board, entries, rows_by_entry, blocked, result, summary, figur
         notes = [f"- {entries[i].label}: {entries[i].note}" for i in group_entries if entries[i].note]
         if notes:
             lines += notes + [""]
+        lines += _commands([entries[i] for i in group_entries], blocked={entries[i].label: blocked[i]
+                                                                          for i in group_entries if i in blocked})
         if not figures or not done:
             continue
         traces = {}
@@ -471,6 +476,18 @@ def _board_readme(board, entries, rows_by_entry, blocked, result, summary, figur
               f"{'row' if summary['results'].endswith('.parquet') else 'line'}, with its configuration and "
               "fingerprint).", ""]
     return "\n".join(lines)
+
+
+def _commands(entries, blocked: dict) -> list[str]:
+    """A folded block with each entry's ``hjgym evaluate`` command (`EvalConfig.command`: it runs
+    the same episodes, the same row keys, as the board)."""
+    body = []
+    for e in entries:
+        reason = blocked.get(e.label)
+        body += [f"# {e.label}" + (f" (blocked: {reason.splitlines()[0]})" if reason else ""), e.config.command()]
+    return ['<details markdown="1"><summary>Each entry as one command</summary>', "",
+            "`hjgym evaluate` runs the entry's episodes with the board's settings (the same rows):", "",
+            "```sh", *body, "```", "", "</details>", ""]
 
 
 def _gamma_figure(group, entries, done, summaries, path, plot):

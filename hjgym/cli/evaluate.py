@@ -7,7 +7,7 @@ import json
 from hjgym.cli._common import executor_args, fail, grid_shape
 from hjgym.cli._options import MergeOptions
 
-__all__ = ["add_parser", "run"]
+__all__ = ["add_parser", "config_from_args", "run"]
 
 
 def add_parser(sub) -> None:
@@ -57,12 +57,12 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
-    from hjgym.boards.tables import summarize, text_table
+def config_from_args(args):
+    """The `EvalConfig` that ``args`` (this command's parsed arguments) name; raises the spec's
+    errors. `EvalConfig.command` writes the inverse: a command line that parses back to an equal
+    config."""
     from hjgym.envs import resolve_env_id
-    from hjgym.harness.rows import EvalConfig, ResultStore
-    from hjgym.harness.specs import SpecError
-    from hjgym.harness.sweep import Blocked, sweep
+    from hjgym.harness.rows import EvalConfig
 
     params = dict(args.param)
     for name in ("gamma", "epsilon", "gain", "order"):
@@ -72,15 +72,24 @@ def run(args) -> int:
     if args.value_grid is not None:
         env_kwargs["value_grid"] = list(args.value_grid)
     starts = None
+    if args.start_states:
+        with open(args.start_states) as fh:
+            starts = json.load(fh)
+    return EvalConfig.make(resolve_env_id(args.env), args.nominal, args.filter,
+                           filter_params=params, nominal_kwargs=dict(args.nominal_arg),
+                           episodes=None if starts is not None and args.episodes is None else args.episodes,
+                           start_states=starts, seed=args.seed, env_kwargs=env_kwargs,
+                           max_steps=args.max_steps, label=args.label or "")
+
+
+def run(args) -> int:
+    from hjgym.boards.tables import summarize, text_table
+    from hjgym.harness.rows import ResultStore
+    from hjgym.harness.specs import SpecError
+    from hjgym.harness.sweep import Blocked, sweep
+
     try:
-        if args.start_states:
-            with open(args.start_states) as fh:
-                starts = json.load(fh)
-        config = EvalConfig.make(resolve_env_id(args.env), args.nominal, args.filter,
-                                 filter_params=params, nominal_kwargs=dict(args.nominal_arg),
-                                 episodes=None if starts is not None and args.episodes is None else args.episodes,
-                                 start_states=starts, seed=args.seed, env_kwargs=env_kwargs,
-                                 max_steps=args.max_steps, label=args.label or "")
+        config = config_from_args(args)
         if args.format is not None and args.out is None:
             raise ValueError(f"--format {args.format} needs --out FILE (where the rows go)")
         store = None if args.out is None else ResultStore(args.out, format=args.format)

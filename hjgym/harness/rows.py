@@ -108,6 +108,38 @@ class EvalConfig:
     def keys(self) -> list[str]:
         return [self.key(i) for i in range(self.episodes)]
 
+    def command(self, start_states_file: str | None = None) -> str:
+        """The ``hjgym evaluate`` command line that runs exactly this entry (the same row keys),
+        shell-quoted. Every setting is spelled out, defaults included, so the line still means the
+        same after a default changes. Start states go in a file: pass its name as
+        ``start_states_file`` (a `ValueError` if the entry has start states and no file)."""
+        import shlex
+
+        def obj(value: dict) -> str:
+            return json.dumps(value, sort_keys=True, separators=(", ", ": "), allow_nan=False)
+
+        argv = ["hjgym", "evaluate", self.env_id, "--nominal", self.nominal.name]
+        if self.nominal.kwargs:
+            argv += ["--nominal-arg", obj(dict(self.nominal.kwargs))]
+        argv += ["--filter", self.filter.name]
+        if self.filter.params:
+            argv += ["--param", obj(dict(self.filter.params))]
+        if self.start_states is not None:
+            if start_states_file is None:
+                raise ValueError(f"entry {self.display_label!r} has {len(self.start_states)} start states; "
+                                 f"its command needs them in a file: pass start_states_file")
+            argv += ["--start-states", str(start_states_file)]
+        else:
+            argv += ["--episodes", str(self.episodes)]
+        argv += ["--seed", str(self.seed)]
+        if self.env_kwargs:
+            argv += ["--env-arg", obj(self.env_kwargs)]
+        if self.max_steps is not None:
+            argv += ["--max-steps", str(self.max_steps)]
+        if self.label:
+            argv += ["--label", self.label]
+        return shlex.join(argv)
+
 
 _CONFIG_FIELDS = ("schema", "version", "env_id", "env_kwargs", "nominal", "filter", "seed", "episode", "start_state",
                   "max_steps")
