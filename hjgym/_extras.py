@@ -16,6 +16,7 @@ EXTRAS = {
     "plot": (("matplotlib",), "figures and rendering"),
     "ray": (("ray",), "the ray backend of sweeps"),
     "parquet": (("pyarrow",), "parquet results files"),
+    "site": (("markdown",), "the boards' web pages (hjgym leaderboard --html)"),
 }
 
 # torch from PyPI is a CUDA build of several GB; the CPU wheel comes from PyTorch's own index

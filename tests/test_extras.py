@@ -45,6 +45,15 @@ def test_train_and_solve_plot_stop_at_once_with_the_line(monkeypatch, capsys):
     assert "hjgym train-board needs the 'rl' extra" in capsys.readouterr().err
 
 
+def test_leaderboard_html_stops_before_any_board_runs(monkeypatch, capsys, tmp_path):
+    from hjgym.cli import main
+
+    _hide(monkeypatch, "markdown")
+    assert main(["leaderboard", "no-such-board", "--html", str(tmp_path / "site")]) == 2
+    assert "--html (the boards' web pages) needs the 'site' extra" in capsys.readouterr().err
+    assert not (tmp_path / "site").exists()
+
+
 def test_an_agent_entry_fails_before_any_episode(monkeypatch):
     from hjgym.harness.rows import EvalConfig
     from hjgym.harness.sweep import sweep

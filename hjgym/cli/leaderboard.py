@@ -25,6 +25,9 @@ def add_parser(sub) -> None:
     p.add_argument("--allow-code", action="append", default=[], metavar="MODULE",
                    help="let the manifest's import paths into MODULE run (repeatable): a manifest's "
                         "'module:attribute' nominals and filters are code, refused unless allowed")
+    p.add_argument("--html", default=None, metavar="DIR",
+                   help="then write the boards as a static web site into DIR (DIR/index.html; opens from the file "
+                        "system; needs hjgym[site]); with BOARD 'index', only the site, from the stored pages")
     executor_args(p)
     p.set_defaults(func=run)
 
@@ -35,17 +38,28 @@ def run(args) -> int:
     from hjgym.harness.sweep import Blocked
 
     try:
+        if args.html is not None:  # before any board runs: a missing extra stops the command at once
+            from hjgym._extras import require
+
+            require("site", "--html (the boards' web pages)")
         if args.board == "index":
             print(f"wrote {write_index(args.root)}")
-            return 0
-        boards = args.board.split(",")
-        if boards == ["all"]:
-            boards = board_names(args.root)
-        for board in boards:
-            run_board(manifest_path(board, args.root), quick=args.quick, root=args.root, workers=args.workers,
-                      backend=args.backend, address=args.address, figures=not args.no_figures,
-                      progress=not args.quiet, format=args.format, recompute=args.recompute,
-                      allow_code=args.allow_code)
+        else:
+            boards = args.board.split(",")
+            if boards == ["all"]:
+                boards = board_names(args.root)
+            for board in boards:
+                run_board(manifest_path(board, args.root), quick=args.quick, root=args.root, workers=args.workers,
+                          backend=args.backend, address=args.address, figures=not args.no_figures,
+                          progress=not args.quiet, format=args.format, recompute=args.recompute,
+                          allow_code=args.allow_code)
+        if args.html is not None:
+            from hjgym.boards.site import write_site
+
+            site = write_site(args.root, args.html)
+            for page, target, why in site.unresolved:
+                print(f"warning: {page} links {target!r}: {why} (not in the site)")
+            print(f"wrote {site.index} ({len(site.pages)} pages, {len(site.files)} files)")
     except (SpecError, Blocked, OSError, ValueError, ImportError) as exc:
         return fail("leaderboard", exc)
     return 0

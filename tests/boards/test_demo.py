@@ -137,6 +137,8 @@ def test_leaderboard_from_a_manifest_resumes(tmp_path, capsys):
     assert (f"| V-E | SB keeps a positive distance | SB gamma=2 (main): success {success}; later (main): success "
             "not run | holds | w |") in readme
     assert "blocked: no trained agent 'no-such-agent'" in readme and "Reduced settings" in readme
+    free = load_manifest(root / "tiny" / "manifest.json", quick=True).groups[0].entries[0]
+    assert "Each entry as one command" in readme and free.config.command() in readme
     for name in ("tiny-main-trajectories.png", "tiny-main-controls.png", "tiny-main-metrics.png",
                  "tiny-gamma-gamma.png"):
         assert (board / "figures" / name).is_file(), name
