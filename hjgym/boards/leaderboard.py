@@ -2,7 +2,7 @@
 
 A manifest (``leaderboards/<board>/manifest.json``) holds::
 
-    {"board": "dubins", "title": "...", "description": "...",
+    {"kind": "evaluate", "board": "dubins", "title": "...", "description": "...", "notes": "...",
      "defaults": {"env_id": "hjgym/DubinsClutter-v0", "nominal": "mpc", "episodes": 10, "seed": 0,
                   "env_kwargs": {...}},
      "quick": {"episodes": 2, "env_kwargs": {"value_grid": [41, 101, 61]}},
@@ -12,7 +12,8 @@ A manifest (``leaderboards/<board>/manifest.json``) holds::
                               "nominal": "mpc", "nominal_kwargs": {}, "env_kwargs": {}, "episodes": 10,
                               "blocked": "reason (optional: the entry is listed, not run)"}, ...]}]}
 
-Settings merge from ``defaults`` to the group to the entry; ``quick`` (``hjgym leaderboard --quick``)
+The header (``kind`` to ``notes``) is every board's (`hjgym.boards.manifest`). Settings merge from
+``defaults`` to the group to the entry; ``quick`` (``hjgym leaderboard --quick``)
 overrides the episode count and environment arguments last, for a reduced run. Figures per group:
 ``trajectories``, ``controls``, ``metrics``, ``gamma_sweep`` (``"baseline": "pi*"`` normalises the
 total cost) and ``timestep``. `run_board` writes ``results.jsonl`` (exactly the rows of the board,
@@ -35,14 +36,15 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from hjgym.boards.index import write_index
+from hjgym.boards.manifest import HEADER_KEYS, manifest_path, read_manifest
 from hjgym.boards.tables import COLUMNS, markdown_table, summarize
 from hjgym.envs import resolve_env_id
 from hjgym.harness.rows import FORMATS, EvalConfig, ResultStore, software_version
 from hjgym.harness.specs import SpecError, is_import_path
 from hjgym.harness.sweep import sweep
 
-__all__ = ["FIGURES", "Board", "Entry", "Group", "board_names", "is_board_manifest", "load_manifest",
-           "manifest_path", "run_board", "write_index"]
+__all__ = ["FIGURES", "Board", "Entry", "Group", "load_manifest", "run_board"]
 
 FIGURES = ("trajectories", "controls", "metrics", "gamma_sweep", "timestep")
 _ENTRY_KEYS = {"label", "filter", "params", "nominal", "nominal_kwargs", "env_kwargs", "episodes", "seed", "blocked",
@@ -98,39 +100,6 @@ def _check_keys(data: dict, allowed: set, where: str) -> None:
         raise SpecError(f"{where}: unknown keys {unknown}; allowed {sorted(allowed)}")
 
 
-def is_board_manifest(data: dict) -> bool:
-    """Whether a parsed manifest.json is a leaderboard of this module (it has ``groups``)."""
-    return isinstance(data, dict) and isinstance(data.get("groups"), list)
-
-
-def board_names(root: str | os.PathLike = "leaderboards") -> list[str]:
-    """The leaderboards under ``root`` (folders whose manifest.json is a board manifest)."""
-    names = []
-    for p in sorted(Path(root).iterdir()) if Path(root).is_dir() else []:
-        try:
-            if is_board_manifest(json.loads((p / "manifest.json").read_text())):
-                names.append(p.name)
-        except (OSError, json.JSONDecodeError):
-            continue
-    return names
-
-
-def manifest_path(board: str, root: str | os.PathLike = "leaderboards") -> Path:
-    """``board`` as a manifest path: a JSON file, a folder holding manifest.json, or a board name
-    under ``root``."""
-    p = Path(board)
-    if p.suffix == ".json" and p.is_file():
-        return p
-    if p.is_dir() and (p / "manifest.json").is_file():
-        return p / "manifest.json"
-    q = Path(root) / board / "manifest.json"
-    if q.is_file():
-        return q
-    boards = board_names(root)
-    raise SpecError(f"no leaderboard manifest {board!r} (looked for {q}); boards under {root}: {boards} "
-                    "(run from the repository root or pass --root)")
-
-
 def load_manifest(path: str | os.PathLike, *, quick: bool = False, allow_code: Iterable[str] = ()) -> Board:
     """Parse and validate a manifest into a `Board` (every entry's specs are checked here).
 
@@ -139,14 +108,10 @@ def load_manifest(path: str | os.PathLike, *, quick: bool = False, allow_code: I
     is in ``allow_code`` (``hjgym leaderboard --allow-code MODULE``). Nothing is imported here."""
     allowed = {str(m).split(".")[0] for m in allow_code}
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise SpecError(f"{path}: not valid JSON: {exc}") from exc
-    if not is_board_manifest(data):
-        raise SpecError(f"{path} is not a leaderboard manifest (it has no 'groups'); it may belong to another "
-                        "experiment")
-    _check_keys(data, {"board", "title", "description", "defaults", "quick", "groups", "notes", "paper"}, str(path))
+    data = read_manifest(path, kind="evaluate")
+    _check_keys(data, {*HEADER_KEYS, "defaults", "quick", "groups", "paper"}, str(path))
+    if not isinstance(data.get("groups"), list) or not data["groups"]:
+        raise SpecError(f"{path}: an evaluate board needs 'groups', a list of groups of entries")
     defaults = dict(data.get("defaults") or {})
     quick_over = dict(data.get("quick") or {}) if quick else {}
     groups = []
@@ -404,8 +369,9 @@ def _board_readme(board, entries, rows_by_entry, blocked, result, summary, figur
     if board.quick:
         lines += ["**Reduced settings (`--quick`)**: " + json.dumps(board.settings["quick"])
                   + " -- not the paper's; run `hjgym leaderboard " + board.name + "` for the full board.", ""]
-    if board.settings.get("notes"):
-        lines += [board.settings["notes"], ""]
+    notes = board.settings.get("notes") or []
+    for note in [notes] if isinstance(notes, str) else notes:
+        lines += [note, ""]
     summary_of = {i: summarize(entries[i].label, rows) for i, rows in rows_by_entry.items()}
     if board.settings.get("paper"):
         by_cell, start = {}, 0
@@ -505,42 +471,3 @@ def _gamma_figure(group, entries, done, summaries, path, plot):
     if not points:
         return None
     return plot(points, path, references=refs, title=f"{group.title}: total cost / {group.baseline}'s")
-
-
-def write_index(root: str | os.PathLike = "leaderboards") -> Path:
-    """``root/README.md``: every board under ``root`` with its state (from its summary.json)."""
-    root = Path(root)
-    lines = ["# Leaderboards", "",
-             "<!-- generated by `hjgym leaderboard`: edit the manifests, not this file -->", "",
-             "Every filter x nominal-controller pair scored on one metric harness (`hjgym.harness`). Each board is "
-             "generated from its `manifest.json` by `hjgym leaderboard BOARD` (add `--quick` for reduced "
-             "settings); finished episodes are kept in `results.jsonl` (or `results.parquet`, with `--format parquet`) "
-             "and reused, so an interrupted run resumes; `--recompute` runs every episode again (rows are keyed by "
-             "configuration and hjgym version, so do that after a value function or controller changes).",
-             "", "To put your own controller or filter on a board, name it by import path, in a manifest entry "
-             "(`\"nominal\": \"mypkg.policies:MyPolicy\"`, `\"filter\": \"mypkg.filters:make_filter\"`) or on the "
-             "command line: `hjgym evaluate dubins --nominal mypkg.policies:MyPolicy --filter smooth_blending "
-             "--gamma 2`.", "", "| board | environment | state | entries | blocked |", "|---|---|---|---:|---:|"]
-    for folder in sorted(p for p in root.iterdir() if (p / "manifest.json").is_file()):
-        manifest = json.loads((folder / "manifest.json").read_text())
-        if not is_board_manifest(manifest):  # another experiment's manifest (e.g. training under a filter)
-            title = manifest.get("title") or manifest.get("name") or folder.name
-            has_readme = (folder / "README.md").is_file()
-            link = f"[{title}]({folder.name}/README.md)" if has_readme else f"{title} (`{folder.name}/`)"
-            lines.append(f"| {link} | | a separate experiment with its own manifest | | |")
-            continue
-        env = manifest.get("defaults", {}).get("env_id", "")
-        readme = f"{folder.name}/README.md"
-        for summary_path in (folder / "summary.json", folder / "quick" / "summary.json"):
-            if summary_path.is_file():
-                s = json.loads(summary_path.read_text())
-                state = f"{s['generated']}{' (quick settings, local preview)' if s.get('quick') else ''}"
-                n, b = s["entries"], len(s["blocked"])
-                readme = summary_path.parent.relative_to(root).as_posix() + "/README.md"
-                break
-        else:
-            state, n, b = "not generated yet", sum(len(g.get("entries", [])) for g in manifest.get("groups", [])), ""
-        lines.append(f"| [{manifest.get('title', folder.name)}]({readme}) | `{env}` | {state} | {n} | {b} |")
-    path = root / "README.md"
-    path.write_text("\n".join(lines) + "\n")
-    return path

@@ -1,6 +1,7 @@
 """The training-under-a-filter experiment: agents trained with no filter, with LR and with smooth blending.
 
-A manifest (JSON, the only place a configuration is untyped) names, per environment, the
+A ``"train-then-evaluate"`` manifest (`hjgym.boards.manifest`: the boards' shared header, then the
+kind's keys; JSON, the only place a configuration is untyped) names, per environment, the
 algorithm, the steps, the environment's arguments and the arms (filter and parameters), and the
 seeds. `run` trains every (environment, arm, seed) with `hjgym.baselines.train` into
 ``<out>/runs/<env>-<arm>-s<seed>/`` (a finished run is kept, so an interrupted sweep resumes),
@@ -9,8 +10,8 @@ in the package) as nominal controllers; `summarize` writes ``results.json``, ``R
 table) and ``training.png`` (cumulative violations and episode return against training steps, mean
 and range over seeds).
 
-    hjgym train-board leaderboards/training_under_filter/manifest.json [--only dubins]
-    hjgym train-board leaderboards/training_under_filter/manifest.json --summarize
+    hjgym train-board training_under_filter [--only dubins]     # or hjgym leaderboard training_under_filter
+    hjgym train-board training_under_filter --summarize
 """
 
 from __future__ import annotations
@@ -25,15 +26,20 @@ from pathlib import Path
 import numpy as np
 
 from hjgym._files import atomic_write_bytes
+from hjgym.boards.index import write_index
+from hjgym.boards.manifest import read_manifest
 
 __all__ = ["Manifest", "load_manifest", "run", "run_training_board", "summarize"]
 
 
 @dataclass
 class Manifest:
-    name: str
+    board: str
     seeds: list[int]
     envs: dict[str, dict]
+    kind: str = "train-then-evaluate"
+    title: str = ""
+    description: str = ""
     n_envs: int = 4
     eval_episodes: int = 10
     ship_seed: int | None = 0
@@ -43,15 +49,23 @@ class Manifest:
 
     @property
     def out(self) -> Path:
-        return self.path.parent if self.path is not None else Path(self.name)
+        return self.path.parent if self.path is not None else Path(self.board)
 
 
 def load_manifest(path) -> Manifest:
+    """A ``"train-then-evaluate"`` manifest (`hjgym.boards.manifest`: the boards' shared header,
+    then ``seeds``, ``envs`` and the training settings)."""
     path = Path(path)
-    data = json.loads(path.read_text())
-    unknown = set(data) - set(Manifest.__dataclass_fields__)
+    data = read_manifest(path, kind="train-then-evaluate")
+    unknown = set(data) - (set(Manifest.__dataclass_fields__) - {"path"})
     if unknown:
         raise ValueError(f"{path}: unknown manifest keys {sorted(unknown)}")
+    data.setdefault("board", path.parent.name)
+    missing = {"seeds", "envs"} - set(data)
+    if missing:
+        raise ValueError(f"{path}: a train-then-evaluate board needs {sorted(missing)}")
+    if isinstance(data.get("notes"), str):
+        data["notes"] = [data["notes"]] if data["notes"] else []
     manifest = Manifest(**data, path=path)
     for env, spec in manifest.envs.items():
         missing = {"algo", "steps", "arms"} - set(spec)
@@ -137,7 +151,7 @@ def _mean_std(values) -> dict:
 
 def summarize(manifest: Manifest) -> dict:
     """Aggregate the runs into results.json, README.md and training.png (next to the manifest)."""
-    results: dict = {"name": manifest.name, "seeds": manifest.seeds, "envs": {}}
+    results: dict = {"name": manifest.board, "seeds": manifest.seeds, "envs": {}}
     curves: dict = {}
     for env, spec in manifest.envs.items():
         results["envs"][env] = {}
@@ -174,6 +188,7 @@ def summarize(manifest: Manifest) -> dict:
     atomic_write_bytes(out / "results.json", (json.dumps(results, indent=2) + "\n").encode())
     _figure(manifest, curves, out / "training.png")
     atomic_write_bytes(out / "README.md", _table(manifest, results).encode())
+    write_index(out.parent)
     return results
 
 
@@ -213,7 +228,7 @@ def _figure(manifest: Manifest, curves: dict, path: Path) -> None:
             ax.grid(alpha=0.3)
         if axes[row, 0].get_legend_handles_labels()[0]:
             axes[row, 0].legend()
-    fig.suptitle(f"{manifest.name}: mean and range over seeds {manifest.seeds}")
+    fig.suptitle(f"{manifest.board}: mean and range over seeds {manifest.seeds}")
     fig.tight_layout()
     save_figure(fig, path)
 
@@ -225,12 +240,12 @@ def _fmt(d: dict | None, digits: int = 2) -> str:
 
 
 def _table(manifest: Manifest, results: dict) -> str:
-    lines = [f"# {manifest.name}", "",
-             "Agents trained with no filter, under the least-restrictive filter (LR) and under smooth blending "
-             "(SB); the agent learns from the action it proposed (the filter is part of its environment). "
-             "Violations: steps with `info['cost'] = 1` during training (a collision ends the episode). Final: "
-             f"{manifest.eval_episodes} deterministic episodes of the final policy, under the filter it was "
-             "trained with and without any filter. Mean ± std over the seeds.", ""]
+    lines = [f"# {manifest.title or manifest.board}", ""] + ([manifest.description, ""] if manifest.description else [])
+    lines += ["Agents trained with no filter, under the least-restrictive filter (LR) and under smooth blending "
+              "(SB); the agent learns from the action it proposed (the filter is part of its environment). "
+              "Violations: steps with `info['cost'] = 1` during training (a collision ends the episode). Final: "
+              f"{manifest.eval_episodes} deterministic episodes of the final policy, under the filter it was "
+              "trained with and without any filter. Mean ± std over the seeds.", ""]
     lines += [f"- {n}" for n in manifest.notes]
     lines += ["", "![training curves](training.png)", ""]
     lines += ["| env | algo | arm | steps | violations in training | interventions in training | "

@@ -12,8 +12,8 @@ def add_parser(sub) -> None:
                        description="Run a board's manifest (leaderboards/BOARD/manifest.json) through the harness, "
                                    "resuming from its results.jsonl, and write its README.md, figures and the index "
                                    "leaderboards/README.md.")
-    p.add_argument("board", help="dubins, blimp, rocket, several joined by commas, all, index (only the index), or "
-                                 "a manifest path")
+    p.add_argument("board", help="dubins, blimp, rocket, dubins_moving, training_under_filter, several joined by "
+                                 "commas, all, index (only the index), or a manifest path")
     p.add_argument("--quick", action="store_true", help="the manifest's reduced settings (coarse grid, few episodes)")
     p.add_argument("--root", default="leaderboards", help="the leaderboards folder (default ./leaderboards)")
     p.add_argument("--no-figures", action="store_true", help="write no figures (no matplotlib needed)")
@@ -33,7 +33,10 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from hjgym.boards.leaderboard import board_names, manifest_path, run_board, write_index
+    from hjgym.boards.index import write_index
+    from hjgym.boards.leaderboard import run_board
+    from hjgym.boards.manifest import board_names, manifest_kind, manifest_path, read_manifest
+    from hjgym.boards.training import run_training_board
     from hjgym.harness.specs import SpecError
     from hjgym.harness.sweep import Blocked
 
@@ -45,14 +48,22 @@ def run(args) -> int:
         if args.board == "index":
             print(f"wrote {write_index(args.root)}")
         else:
-            boards = args.board.split(",")
-            if boards == ["all"]:
-                boards = board_names(args.root)
-            for board in boards:
-                run_board(manifest_path(board, args.root), quick=args.quick, root=args.root, workers=args.workers,
-                          backend=args.backend, address=args.address, figures=not args.no_figures,
-                          progress=not args.quiet, format=args.format, recompute=args.recompute,
-                          allow_code=args.allow_code)
+            everything = args.board == "all"
+            for board in board_names(args.root) if everything else args.board.split(","):
+                path = manifest_path(board, args.root)
+                kind = manifest_kind(read_manifest(path))
+                if kind == "evaluate":
+                    run_board(path, quick=args.quick, root=args.root, workers=args.workers, backend=args.backend,
+                              address=args.address, figures=not args.no_figures, progress=not args.quiet,
+                              format=args.format, recompute=args.recompute, allow_code=args.allow_code)
+                elif args.quick or args.recompute or args.no_figures:  # train-then-evaluate (hours of training)
+                    flag = "--quick" if args.quick else "--recompute" if args.recompute else "--no-figures"
+                    if not everything:
+                        raise ValueError(f"board {board!r} ({kind}) has no {flag}: its finished runs are kept; "
+                                         f"`hjgym train-board {board}` has the training board's options")
+                    print(f"leaderboard {board}: {kind}, skipped under {flag}")
+                else:
+                    print(f"wrote {run_training_board(path, progress=not args.quiet)}")
         if args.html is not None:
             from hjgym.boards.site import write_site
 

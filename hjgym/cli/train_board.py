@@ -11,7 +11,9 @@ def add_parser(sub) -> None:
                                    "(an interrupted board resumes), then write its results.json, README.md and "
                                    "training.png, and index the shipped agents. Hours on 2 cores for the shipped "
                                    "board (leaderboards/training_under_filter/manifest.json).")
-    p.add_argument("manifest", help="a training manifest (JSON), e.g. leaderboards/training_under_filter/manifest.json")
+    p.add_argument("manifest", help="a train-then-evaluate board: its name under leaderboards/ "
+                                    "(training_under_filter) or its manifest (JSON)")
+    p.add_argument("--root", default="leaderboards", help="the leaderboards folder (default ./leaderboards)")
     p.add_argument("--only", nargs="+", default=None, metavar="ENV", help="train only these environments")
     p.add_argument("--seeds", nargs="+", type=int, default=None, help="train only these seeds")
     p.add_argument("--summarize", action="store_true", help="train nothing: only summarise the finished runs")
@@ -21,11 +23,13 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     from hjgym._extras import MissingExtra
+    from hjgym.boards.manifest import manifest_path
     from hjgym.boards.training import run_training_board
     from hjgym.cli._common import fail
 
     try:
-        readme = run_training_board(args.manifest, only=args.only, seeds=args.seeds, summarize_only=args.summarize,
+        path = args.manifest if args.manifest.endswith(".json") else manifest_path(args.manifest, args.root)
+        readme = run_training_board(path, only=args.only, seeds=args.seeds, summarize_only=args.summarize,
                                     progress=not args.quiet)
     except (MissingExtra, OSError, ValueError) as exc:
         return fail("train-board", exc)

@@ -131,7 +131,8 @@ def test_experiment_runs_resumes_and_summarizes(tmp_path, capsys):
     manifest_path = tmp_path / "exp" / "manifest.json"
     manifest_path.parent.mkdir()
     manifest_path.write_text(json.dumps({
-        "name": "tiny", "seeds": [0], "n_envs": 1, "eval_episodes": 1, "ship_seed": 0,
+        "kind": "train-then-evaluate", "board": "tiny", "title": "Tiny training board",
+        "seeds": [0], "n_envs": 1, "eval_episodes": 1, "ship_seed": 0,
         "agents_dir": str(tmp_path / "agents"),
         "envs": {"blimp": {"algo": "ppo", "steps": 128, "algo_kwargs": SMALL_PPO,
                            "arms": {"none": {"filter": "none", "label": "no filter"}}}}}))
@@ -147,15 +148,23 @@ def test_experiment_runs_resumes_and_summarizes(tmp_path, capsys):
     assert entry["seeds"] == [0] and entry["commands"][0].startswith("hjgym train blimp")
     for name in ("results.json", "README.md", "training.png"):
         assert (tmp_path / "exp" / name).is_file()
-    assert "Reproduce: `hjgym train-board " in (tmp_path / "exp" / "README.md").read_text()
+    readme = (tmp_path / "exp" / "README.md").read_text()
+    assert readme.startswith("# Tiny training board") and "Reproduce: `hjgym train-board " in readme
+    # the one index lists the board with its kind and how many of its runs are finished
+    assert ("| [Tiny training board](exp/README.md) | train-then-evaluate | `hjgym/Blimp-v0` | 1 of 1 training runs "
+            "finished | 1 |") in (tmp_path / "README.md").read_text()
     assert (tmp_path / "agents" / "blimp-ppo-none" / "model.zip").is_file()
     assert not (tmp_path / "exp" / "runs" / "blimp-none-s0" / "model.zip").exists()
-    manifest_path.write_text(json.dumps({"name": "x", "seeds": [0], "envs": {}, "sedes": 1}))
+    manifest_path.write_text(json.dumps({"kind": "train-then-evaluate", "seeds": [0], "envs": {}, "sedes": 1}))
     with pytest.raises(ValueError, match="unknown manifest keys"):
         load_manifest(manifest_path)
     assert main(["train-board", str(manifest_path)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("hjgym train-board:") and "sedes" in err
+    # a manifest of another kind (no kind: an evaluate board) is named as such
+    manifest_path.write_text(json.dumps({"board": "x", "seeds": [0], "envs": {}}))
+    assert main(["train-board", str(manifest_path)]) == 2
+    assert "is a 'evaluate' board, not 'train-then-evaluate'" in capsys.readouterr().err
 
 
 def test_shipped_agents_load_and_act():

@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 
 from hjgym.boards.demo import DEMO_FILTERS
-from hjgym.boards.leaderboard import board_names, load_manifest
+from hjgym.boards.leaderboard import load_manifest
+from hjgym.boards.manifest import board_names
 from hjgym.boards.tables import TERMINAL_COLUMNS
 from hjgym.cli import main
 from hjgym.harness import ResultStore
@@ -170,7 +171,7 @@ def test_leaderboard_from_a_manifest_resumes(tmp_path, capsys):
 
 @pytest.mark.parametrize("quick", [False, True])
 def test_shipped_manifests_are_valid(quick):
-    names = board_names(LEADERBOARDS)
+    names = board_names(LEADERBOARDS, kind="evaluate")
     assert {"dubins", "blimp", "rocket"} <= set(names)
     for name in names:
         board = load_manifest(LEADERBOARDS / name / "manifest.json", quick=quick)
@@ -243,8 +244,6 @@ def test_a_bad_paper_finding_names_what_is_wrong(tmp_path, finding, message):
 
 def test_the_shipped_boards_paper_findings_name_their_cells():
     """Every shipped board's findings name cells of that board (load_manifest checks them)."""
-    from hjgym.boards.leaderboard import is_board_manifest
-
-    counts = {p.parent.name: len(load_manifest(p).settings["paper"]) for p in LEADERBOARDS.glob("*/manifest.json")
-              if is_board_manifest(json.loads(p.read_text()))}
+    counts = {name: len(load_manifest(LEADERBOARDS / name / "manifest.json").settings["paper"])
+              for name in board_names(LEADERBOARDS, kind="evaluate")}
     assert counts["blimp"] >= 8, counts

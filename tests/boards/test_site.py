@@ -13,7 +13,8 @@ from urllib.parse import urlsplit
 
 import pytest
 
-from hjgym.boards.leaderboard import board_names, load_manifest
+from hjgym.boards.leaderboard import load_manifest
+from hjgym.boards.manifest import board_names
 from hjgym.boards.site import write_site
 from hjgym.cli import main
 from hjgym.cli.evaluate import config_from_args
@@ -26,7 +27,7 @@ CHROMEDRIVER = shutil.which("chromedriver")
 
 
 def _entries(quick: bool):
-    for name in board_names(LEADERBOARDS):
+    for name in board_names(LEADERBOARDS, kind="evaluate"):
         board = load_manifest(LEADERBOARDS / name / "manifest.json", quick=quick)
         for group in board.groups:
             yield from ((name, group, e) for e in group.entries)
@@ -70,7 +71,7 @@ def test_command_spells_out_parameters_that_are_none_and_start_states(tmp_path):
 
 def test_shipped_board_pages_list_every_entry_command():
     """The committed READMEs are current with their manifests: each entry's command is on its page."""
-    for name in board_names(LEADERBOARDS):
+    for name in board_names(LEADERBOARDS, kind="evaluate"):
         readme = (LEADERBOARDS / name / "README.md").read_text()
         board = load_manifest(LEADERBOARDS / name / "manifest.json")
         missing = [e.label for g in board.groups for e in g.entries if e.config.command() not in readme]
@@ -124,7 +125,7 @@ def test_site_of_the_shipped_boards_is_complete(site):
             assert not path.endswith(".md"), f"{page} links the Markdown {target}, not its page"
             assert (page.parent / path).is_file(), f"{page} links {target}, which is not in the site"
         assert all(_local(src) for src in parsed.images), f"{page} shows an image from outside the site"
-    for name in board_names(LEADERBOARDS):
+    for name in board_names(LEADERBOARDS, kind="evaluate"):
         text = (out / name / "index.html").read_text()
         board = load_manifest(LEADERBOARDS / name / "manifest.json")
         assert text.count("hjgym evaluate hjgym/") == sum(len(g.entries) for g in board.groups)
@@ -153,7 +154,7 @@ def test_site_reports_what_it_cannot_resolve(tmp_path):
 
 def test_leaderboard_index_html_command(tmp_path, capsys):
     root = tmp_path / "boards"
-    shutil.copytree(LEADERBOARDS, root, ignore=shutil.ignore_patterns("*.traces", "runs"))
+    shutil.copytree(LEADERBOARDS, root, ignore=shutil.ignore_patterns("*.traces"))
     assert main(["leaderboard", "index", "--root", str(root), "--html", str(tmp_path / "site")]) == 0
     out = capsys.readouterr().out
     assert "warning" not in out and f"wrote {tmp_path / 'site' / 'index.html'}" in out

@@ -1,0 +1,75 @@
+"""The boards' one manifest format (`hjgym.boards.manifest`): its header, its kinds, the index."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from hjgym.boards import index, leaderboard, training
+from hjgym.boards.manifest import KINDS, board_names, manifest_kind, read_manifest
+from hjgym.cli import main
+from hjgym.harness.specs import SpecError
+
+LEADERBOARDS = Path(__file__).resolve().parents[2] / "leaderboards"
+
+
+def test_every_shipped_manifest_declares_its_kind_and_its_loader_reads_it():
+    loaders = {"evaluate": leaderboard.load_manifest, "train-then-evaluate": training.load_manifest}
+    assert set(loaders) == set(KINDS) == set(index.ROWS)  # every kind has its loader and its row in the index
+    seen = set()
+    for name in board_names(LEADERBOARDS):
+        data = read_manifest(LEADERBOARDS / name / "manifest.json")
+        assert "kind" in data and data["board"] == name and data["title"], name
+        kind = manifest_kind(data)
+        seen.add(kind)
+        loaders[kind](LEADERBOARDS / name / "manifest.json")
+        other = next(k for k in KINDS if k != kind)
+        with pytest.raises(SpecError, match=f"is a '{kind}' board, not '{other}'"):
+            loaders[other](LEADERBOARDS / name / "manifest.json")
+    assert seen == set(KINDS)
+    by_kind = [set(board_names(LEADERBOARDS, kind=k)) for k in KINDS]
+    every = board_names(LEADERBOARDS)
+    assert set().union(*by_kind) == set(every) and sum(map(len, by_kind)) == len(every)  # each board has one kind
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("{", "not valid JSON"),
+    ("[1, 2]", "a manifest is a JSON object; got list"),
+    ('{"kind": "race"}', "unknown board kind 'race'; expected one of"),
+    ('{"kind": "evaluate", "title": 3}', "'title' is a string; got 3"),
+    ('{"kind": "evaluate", "notes": [1]}', "'notes' is a string or a list of strings"),
+])
+def test_the_header_is_checked_with_the_bad_value_named(tmp_path, text, message):
+    path = tmp_path / "manifest.json"
+    path.write_text(text)
+    with pytest.raises(SpecError, match=message):
+        read_manifest(path)
+
+
+def test_the_index_lists_every_kind_and_names_an_unreadable_manifest(tmp_path):
+    import shutil
+
+    root = tmp_path / "boards"
+    shutil.copytree(LEADERBOARDS, root, ignore=shutil.ignore_patterns("*.traces", "*.jsonl"))
+    (root / "broken").mkdir()
+    (root / "broken" / "manifest.json").write_text('{"kind": "race"}')
+    text = index.write_index(root).read_text()
+    rows = [line for line in text.splitlines() if line.startswith("| [")]
+    assert len(rows) == len(board_names(LEADERBOARDS))
+    assert sum("| evaluate |" in r for r in rows) == len(board_names(LEADERBOARDS, kind="evaluate"))
+    assert "| train-then-evaluate | `hjgym/DubinsClutter-v0`, `hjgym/Blimp-v0` | 21 of 21 training runs finished |" \
+        in text
+    assert "| `broken/` | | | manifest not readable:" in text and "unknown board kind 'race'" in text
+    assert "broken" not in board_names(root)
+    # the committed index is what write_index writes from the committed boards
+    assert [r for r in rows] == [r for r in (LEADERBOARDS / "README.md").read_text().splitlines()
+                                 if r.startswith("| [")]
+
+
+def test_leaderboard_runs_a_training_board_and_refuses_its_missing_options(capsys):
+    assert main(["leaderboard", "training_under_filter", "--quick", "--root", str(LEADERBOARDS)]) == 2
+    assert "has no --quick" in capsys.readouterr().err
+    manifest = json.loads((LEADERBOARDS / "dubins" / "manifest.json").read_text())
+    assert manifest["kind"] == "evaluate"
