@@ -156,7 +156,8 @@ def evaluate_policy(controller, env: gym.Env, episodes: int, seed: int = 10_000)
     return {"episodes": episodes, "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns)),
             "violation_rate": float(np.mean([m.violations > 0 for m in runs])),
             "success_rate": float(np.mean([m.success for m in runs])),
-            "mean_interventions": float(np.mean([m.intervention_fraction * m.steps for m in runs]))}
+            # the fraction of the episode's steps, back to a count (exact: round off the float product)
+            "mean_interventions": float(np.mean([round(m.intervention_fraction * m.steps) for m in runs]))}
 
 
 def config_record(config: TrainConfig) -> dict:
