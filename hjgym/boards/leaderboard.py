@@ -36,6 +36,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from hjgym._files import atomic_write_bytes
 from hjgym.boards.index import write_index
 from hjgym.boards.manifest import HEADER_KEYS, manifest_path, read_manifest
 from hjgym.boards.tables import COLUMNS, markdown_table, summarize
@@ -297,8 +298,8 @@ def run_board(board: Board | str | os.PathLike, *, quick: bool = False, root: st
     }
     summary["results"] = store.path.name
     readme = _board_readme(board, entries, rows_by_entry, blocked, result, summary, figures, echo)
-    (folder / "README.md").write_text(readme)
-    (folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    atomic_write_bytes(folder / "README.md", readme.encode())
+    atomic_write_bytes(folder / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
     write_index(board.folder.parent)
     echo(f"wrote {folder / 'README.md'}, {store.path} ({len(keep)} rows; {result.computed} computed, "
          f"{result.reused} reused) in {elapsed:.1f} s")
@@ -397,8 +398,7 @@ def _board_readme(board, entries, rows_by_entry, blocked, result, summary, figur
         notes = [f"- {entries[i].label}: {entries[i].note}" for i in group_entries if entries[i].note]
         if notes:
             lines += notes + [""]
-        lines += _commands([entries[i] for i in group_entries], blocked={entries[i].label: blocked[i]
-                                                                          for i in group_entries if i in blocked})
+        lines += _commands([(entries[i], blocked.get(i, "")) for i in group_entries])
         if not figures or not done:
             continue
         traces = {}
@@ -444,12 +444,11 @@ def _board_readme(board, entries, rows_by_entry, blocked, result, summary, figur
     return "\n".join(lines)
 
 
-def _commands(entries, blocked: dict) -> list[str]:
+def _commands(entries) -> list[str]:
     """A folded block with each entry's ``hjgym evaluate`` command (`EvalConfig.command`: it runs
-    the same episodes, the same row keys, as the board)."""
+    the same episodes, the same row keys, as the board); ``entries`` are (entry, blocked reason)."""
     body = []
-    for e in entries:
-        reason = blocked.get(e.label)
+    for e, reason in entries:
         body += [f"# {e.label}" + (f" (blocked: {reason.splitlines()[0]})" if reason else ""), e.config.command()]
     return ['<details markdown="1"><summary>Each entry as one command</summary>', "",
             "`hjgym evaluate` runs the entry's episodes with the board's settings (the same rows):", "",
