@@ -40,7 +40,7 @@ th { background: #f6f8fa; cursor: pointer; user-select: none; white-space: nowra
 th[aria-sort="ascending"]::after { content: " \\25B2"; }
 th[aria-sort="descending"]::after { content: " \\25BC"; }
 tbody tr:nth-child(even) { background: #fafafa; }
-td:first-child { white-space: nowrap; }
+td:first-child { min-width: 11em; }
 img { max-width: 100%; border: 1px solid #eee; }
 pre { background: #f6f8fa; padding: 0.8em; overflow-x: auto; font-size: 0.85em; }
 code { background: #f6f8fa; padding: 0 0.2em; }
