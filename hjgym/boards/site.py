@@ -20,7 +20,7 @@ import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
-from urllib.parse import urlsplit
+from urllib.parse import unquote, urlsplit
 
 from hjgym._files import atomic_write_bytes
 
@@ -116,7 +116,8 @@ def _sources(root: Path) -> list[PurePosixPath]:
 
 def _link_rewriter(page: PurePosixPath, root: Path, wanted: set, unresolved: list):
     """A Python-Markdown tree processor: ``*.md`` links -> the HTML pages; other local links and
-    images -> recorded in ``wanted`` (paths relative to ``root``) to be copied."""
+    images -> recorded in ``wanted`` (path relative to ``root`` -> the first page linking it) to be
+    copied."""
     from markdown.treeprocessors import Treeprocessor
 
     class Links(Treeprocessor):
@@ -129,7 +130,7 @@ def _link_rewriter(page: PurePosixPath, root: Path, wanted: set, unresolved: lis
                 parts = urlsplit(target)
                 if parts.scheme or parts.netloc or not parts.path:  # external, or an anchor on this page
                     continue
-                resolved = Path(os.path.normpath(root / page.parent / parts.path))
+                resolved = Path(os.path.normpath(root / page.parent / unquote(parts.path)))
                 try:
                     relative = PurePosixPath(resolved.relative_to(root.resolve()).as_posix())
                 except ValueError:
@@ -142,7 +143,7 @@ def _link_rewriter(page: PurePosixPath, root: Path, wanted: set, unresolved: lis
                     new = PurePosixPath(parts.path)
                     element.set(attribute, str(_html_name(new)) + (f"#{parts.fragment}" if parts.fragment else ""))
                 else:
-                    wanted.add(relative)
+                    wanted.setdefault(relative, str(page))
             return None
 
     return Links
@@ -174,7 +175,7 @@ def write_site(root: str | os.PathLike = "leaderboards", out: str | os.PathLike 
     if not sources:
         raise FileNotFoundError(f"{str(root)!r} holds no board pages (README.md); run `hjgym leaderboard BOARD` first")
     site = Site(index=out / "index.html")
-    wanted: set[PurePosixPath] = set()
+    wanted: dict[PurePosixPath, str] = {}
     for source in sources:
         converter = markdown.Markdown(extensions=["tables", "fenced_code", "md_in_html", "sane_lists", "toc"])
         converter.treeprocessors.register(_link_rewriter(source, root, wanted, site.unresolved)(converter),
@@ -186,16 +187,17 @@ def write_site(root: str | os.PathLike = "leaderboards", out: str | os.PathLike 
         foot = [f"Generated from <code>{html.escape(str(source))}</code> by <code>hjgym leaderboard --html</code>."]
         if source.name == "README.md" and depth:
             board_files = [name for name in _BOARD_FILES if (root / source.parent / name).is_file()]
-            wanted.update(source.parent / name for name in board_files)
+            for name in board_files:
+                wanted.setdefault(source.parent / name, str(source))
             if board_files:
                 foot.append("This board's files: " + ", ".join(f'<a href="{n}">{n}</a>' for n in board_files) + ".")
         target = out / _html_name(source)
         atomic_write_bytes(target, _page(title, body, "../" * depth, " ".join(foot)).encode())
         site.pages.append(target)
-    for relative in sorted(wanted):
+    for relative, page in sorted(wanted.items()):
         source_path, target = root / relative, out / relative
         if source_path.is_dir():
-            site.unresolved.append((str(relative.parent), str(relative), "a folder, not a file"))
+            site.unresolved.append((page, str(relative), "a folder, not a file"))
             continue
         target.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(source_path, target)

@@ -138,12 +138,16 @@ def test_site_reports_what_it_cannot_resolve(tmp_path):
     root = tmp_path / "boards"
     (root / "b").mkdir(parents=True)
     (root / "b" / "manifest.json").write_text("{}")
-    (root / "b" / "README.md").write_text("# B\n\n![gone](figures/gone.png) [up](../../elsewhere.md)\n\n"
-                                          "| a | b |\n|---|---:|\n| x | 1 |\n")
+    (root / "b" / "runs").mkdir()
+    (root / "b" / "a figure.png").write_bytes(b"not really a png")
+    (root / "b" / "README.md").write_text("# B\n\n![gone](figures/gone.png) [up](../../elsewhere.md) [runs](runs)\n\n"
+                                          "![spaced](a%20figure.png)\n\n| a | b |\n|---|---:|\n| x | 1 |\n")
     (root / "README.md").write_text("# Boards\n\n[B](b/README.md) [anchor](#boards)\n")
     site = write_site(root, tmp_path / "out")
     assert sorted(site.unresolved) == [("b/README.md", "../../elsewhere.md", "outside the leaderboards folder"),
+                                       ("b/README.md", "b/runs", "a folder, not a file"),
                                        ("b/README.md", "figures/gone.png", "no such file")]
+    assert (tmp_path / "out" / "b" / "a figure.png").read_bytes() == b"not really a png"  # a quoted name, unquoted
     assert 'href="b/index.html"' in (tmp_path / "out" / "index.html").read_text()
     assert 'href="#boards"' in (tmp_path / "out" / "index.html").read_text()
     with pytest.raises(ValueError, match="beside the boards"):
