@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+from pathlib import Path
 
 import pytest
 
@@ -52,6 +53,22 @@ def test_leaderboard_html_stops_before_any_board_runs(monkeypatch, capsys, tmp_p
     assert main(["leaderboard", "no-such-board", "--html", str(tmp_path / "site")]) == 2
     assert "--html (the boards' web pages) needs the 'site' extra" in capsys.readouterr().err
     assert not (tmp_path / "site").exists()
+
+
+def test_leaderboard_all_skips_the_training_board_without_the_rl_extra(monkeypatch, capsys, tmp_path):
+    import shutil
+
+    from hjgym.cli import main
+
+    root = tmp_path / "boards"
+    leaderboards = Path(__file__).resolve().parents[1] / "leaderboards"
+    shutil.copytree(leaderboards / "training_under_filter", root / "training_under_filter")
+    _hide(monkeypatch, "stable_baselines3")
+    assert main(["leaderboard", "all", "--root", str(root), "--quiet"]) == 0
+    assert "training_under_filter: train-then-evaluate, skipped: hjgym train-board needs the 'rl' extra" in \
+        capsys.readouterr().out
+    assert main(["leaderboard", "training_under_filter", "--root", str(root), "--quiet"]) == 2  # named: an error
+    assert "needs the 'rl' extra" in capsys.readouterr().err
 
 
 def test_an_agent_entry_fails_before_any_episode(monkeypatch):

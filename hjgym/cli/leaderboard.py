@@ -33,6 +33,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
+    from hjgym._extras import MissingExtra
     from hjgym.boards.index import write_index
     from hjgym.boards.leaderboard import run_board
     from hjgym.boards.manifest import board_names, manifest_kind, manifest_path, read_manifest
@@ -63,7 +64,12 @@ def run(args) -> int:
                                          f"`hjgym train-board {board}` has the training board's options")
                     print(f"leaderboard {board}: {kind}, skipped under {flag}")
                 else:
-                    print(f"wrote {run_training_board(path, progress=not args.quiet)}")
+                    try:
+                        print(f"wrote {run_training_board(path, progress=not args.quiet)}")
+                    except MissingExtra as exc:  # `all` still runs the evaluate boards without the rl extra
+                        if not everything:
+                            raise
+                        print(f"leaderboard {board}: {kind}, skipped: {exc}")
         if args.html is not None:
             from hjgym.boards.site import write_site
 
