@@ -245,7 +245,7 @@ def _candidates(input_set, dim: int) -> np.ndarray:
 
 def _build(dynamics, vf, target, step: float, steps: int, more_steps: int):
     """The compiled per-state checks: the one-step margins, and the fallback's rollout over ``steps``
-    steps and its continuation over ``more_steps`` more (both of packed rows, `_fresh` for a start)."""
+    steps and its continuation over ``more_steps`` more (both of packed rows, `_rows`)."""
     from hjgym.filters.filters import ReachabilityController
 
     flt = ReachabilityController(dynamics, vf, "safety", step=step)
@@ -293,10 +293,11 @@ def _build(dynamics, vf, target, step: float, steps: int, more_steps: int):
     return (jax.jit(jax.vmap(one_step)), lambda z: run(z, steps), lambda z: run(z, max(1, more_steps)))
 
 
-def _fresh(xs: np.ndarray) -> np.ndarray:
-    """Start rows for `_build`'s rollouts: each state, min l = inf and max V = -inf so far."""
+def _rows(xs: np.ndarray, min_l=np.inf, max_v=-np.inf) -> np.ndarray:
+    """Packed rows for `_build`'s rollouts: each state, min l and max V so far (by default a start:
+    inf and -inf; arrays, or scalars for every row)."""
     n = len(xs)
-    return np.column_stack([xs, np.full(n, np.inf), np.full(n, -np.inf)]).astype(np.float32)
+    return np.column_stack([xs, np.broadcast_to(min_l, (n,)), np.broadcast_to(max_v, (n,))]).astype(np.float32)
 
 
 def _in_batches(fn, xs: np.ndarray, batch: int, progress=None):
@@ -434,7 +435,7 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
         done = a if done is None else max(done, a)
         while done < b:  # whole batches ahead of the band: one compiled shape, few calls
             end = min(done + settings.batch, len(starts))
-            min_l[done:end], max_v[done:end], ends[done:end] = _in_batches(rollout, _fresh(starts[done:end]),
+            min_l[done:end], max_v[done:end], ends[done:end] = _in_batches(rollout, _rows(starts[done:end]),
                                                                            settings.batch)
             done = end
             if progress is not None:
@@ -445,7 +446,7 @@ def safe_level(dynamics, value_function, target, step: float, settings: LevelSet
             ext = a if ext is None else max(ext, a)
             while ext < b:
                 end = min(ext + settings.batch, done)
-                packed = np.column_stack([ends[ext:end], min_l[ext:end], max_v[ext:end]]).astype(np.float32)
+                packed = _rows(ends[ext:end], min_l[ext:end], max_v[ext:end])
                 min_l[ext:end], max_v[ext:end], ends[ext:end] = _in_batches(extend, packed, settings.batch)
                 ext = end
         ok = min_l[a:b] > 0  # safe at every step end of the fallback's horizon
