@@ -109,8 +109,8 @@ def site(tmp_path_factory):
 def test_site_of_the_shipped_boards_is_complete(site):
     site, out = site
     assert not site.unresolved, site.unresolved
-    sources = [p.relative_to(LEADERBOARDS) for p in LEADERBOARDS.glob("*.md")] + [
-        p.relative_to(LEADERBOARDS) for p in LEADERBOARDS.glob("*/*.md")]
+    sources = [p.relative_to(LEADERBOARDS) for pattern in ("*.md", "*/*.md", "*/quick/*.md")
+               for p in LEADERBOARDS.glob(pattern)]  # quick/: a local preview, where one was made
     assert len(site.pages) == len(sources) >= 6
     for source in sources:
         page = out / (source.with_name("index.html") if source.name == "README.md" else source.with_suffix(".html"))
