@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import html
 import os
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from urllib.parse import unquote, urlsplit
@@ -114,7 +113,7 @@ def _sources(root: Path) -> list[PurePosixPath]:
     return pages
 
 
-def _link_rewriter(page: PurePosixPath, root: Path, wanted: set, unresolved: list):
+def _link_rewriter(page: PurePosixPath, root: Path, wanted: dict, unresolved: list):
     """A Python-Markdown tree processor: ``*.md`` links -> the HTML pages; other local links and
     images -> recorded in ``wanted`` (path relative to ``root`` -> the first page linking it) to be
     copied."""
@@ -199,7 +198,6 @@ def write_site(root: str | os.PathLike = "leaderboards", out: str | os.PathLike 
         if source_path.is_dir():
             site.unresolved.append((page, str(relative), "a folder, not a file"))
             continue
-        target.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(source_path, target)
+        atomic_write_bytes(target, source_path.read_bytes())
         site.files.append(target)
     return site
