@@ -82,8 +82,8 @@ def board_names(root: str | os.PathLike = "leaderboards", kind: str | None = Non
         if not (p / "manifest.json").is_file():
             continue
         try:
-            found = manifest_kind(json.loads((p / "manifest.json").read_text()))
-        except (OSError, ValueError, AttributeError):  # unreadable, not JSON or not an object, unknown kind
+            found = manifest_kind(read_manifest(p / "manifest.json"))
+        except (OSError, SpecError):  # unreadable, or not a manifest of a known kind: the index names why
             continue
         if kind is None or found == kind:
             names.append(p.name)

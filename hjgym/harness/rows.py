@@ -13,6 +13,7 @@ import hashlib
 import json
 import numbers
 import os
+import shlex
 import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -113,8 +114,6 @@ class EvalConfig:
         shell-quoted. Every setting is spelled out, defaults included, so the line still means the
         same after a default changes. Start states go in a file: pass its name as
         ``start_states_file`` (a `ValueError` if the entry has start states and no file)."""
-        import shlex
-
         def obj(value: dict) -> str:
             return json.dumps(value, sort_keys=True, separators=(", ", ": "), allow_nan=False)
 
