@@ -20,7 +20,15 @@ Rows, all in one process (the machine's noise hits both sides alike):
 The ratio of ``JAX PPO train`` against ``SB3 PPO learn`` is the issue's target (>= 100x end to
 end); the jitted loop's rows have no update, so they bound the collection side.
 
+With ``--sac``, the off-policy pair instead: ``SB3 SAC learn`` (stable-baselines3's SAC, its
+defaults: one environment, one gradient step per step, 2 x 256 ReLU, batch 256) against ``JAX SAC
+train`` (`hjgym.baselines.jax_sac`: ``--sac-envs`` environments and as many gradient steps per
+iteration, the same ratio, networks and batch), steps per second after the warm-up and the first
+compiled chunk. SAC's cost is its gradient steps, which neither side can batch away at one step
+per environment step: this ratio measures the learner, not the environment.
+
     python bench/training.py [--env dubins] [--grid 41x101x61] [--filters least_restrictive,smooth_blending]
+    python bench/training.py --sac [--sac-steps 2000] [--sac-envs 8]
 """
 
 from __future__ import annotations
@@ -132,6 +140,57 @@ def _jax_ppo(env, n, steps, epochs=None):
     return rate, first["wall_s"], sum(r["violations"] for r in history), np.mean([r["interventions"] for r in history])
 
 
+def _sb3_sac_learn(env_id, name, vf, steps):
+    """stable-baselines3's SAC at its defaults on one filtered env: steps/s of ``learn`` after a
+    warm-up that fills ``learning_starts`` and takes a first gradient step (the filter's compilation)."""
+    import torch
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from hjgym.baselines.sb3 import algorithm_class
+    from hjgym.baselines.training import ALGO_DEFAULTS, TrainConfig, make_training_env
+
+    torch.set_num_threads(2)
+    config = TrainConfig(env_id, algo="sac", filter=name, gamma=PARAMS.get(name, {}).get("gamma"), n_envs=1,
+                         steps=steps)
+    vec = make_vec_env(lambda: make_training_env(config, vf), n_envs=1, seed=0)
+    settings = ALGO_DEFAULTS["sac"]
+    model = algorithm_class("sac")("MlpPolicy", vec, seed=0, device="cpu", verbose=0, **settings)
+    model.learn(total_timesteps=settings["learning_starts"] + 50)
+    started = time.perf_counter()
+    model.learn(total_timesteps=steps, reset_num_timesteps=False)
+    wall = time.perf_counter() - started
+    vec.close()
+    return steps / wall
+
+
+def _jax_sac(env, n, steps):
+    """End-to-end SAC training throughput (`hjgym.baselines.jax_sac` at its defaults but ``n``
+    envs, ``n`` gradient steps per iteration): steps/s of the learning chunks after the first one
+    (its compilation)."""
+    from hjgym.baselines.jax_sac import SACConfig, train_sac
+
+    config = SACConfig(total_steps=steps, num_envs=n)
+    _, history = train_sac(env, config)
+    first = history[config.warmup_chunks]
+    rate = (history[-1]["steps"] - first["steps"]) / (history[-1]["wall_s"] - first["wall_s"])
+    return rate, sum(r["violations"] for r in history), np.mean([r["interventions"] for r in history])
+
+
+def _sac_rows(env_id, filters, vf, args):
+    print("| filter | path | envs | gradient steps per env step | steps/s | vs SB3 SAC learn | notes |")
+    print("|---|---|---|---|---|---|---|")
+    for name in filters:
+        sb3 = _sb3_sac_learn(env_id, name, vf, args.sac_steps)
+        print(f"| {name} | SB3 SAC learn (torch, 2 threads) | 1 | 1 | {sb3:,.0f} | 1 | {args.sac_steps} steps |",
+              flush=True)
+        env = make_filtered(env_id, name, value_function=vf, **PARAMS.get(name, {}))
+        for n in (int(b) for b in args.sac_envs.split(",")):
+            steps = max(4 * 64 * n, 1000 + 3 * 64 * n)
+            rate, violations, intervened = _jax_sac(env, n, steps)
+            print(f"| {name} | JAX SAC train (hjgym.baselines.jax_sac) | {n} | 1 | {rate:,.0f} | {rate / sb3:.1f}x | "
+                  f"{steps} steps; violations {violations:g}; intervened {intervened:.1%} |", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--env", default="dubins")
@@ -148,6 +207,9 @@ def main():
     ap.add_argument("--ppo-epochs", type=int, default=None,
                     help="PPO epochs per update (default: PPOConfig's 4; SB3's default is 10)")
     ap.add_argument("--skip-loop", action="store_true", help="leave out the jitted-loop rows")
+    ap.add_argument("--sac", action="store_true", help="the SAC rows (SB3 against JAX) instead of the PPO ones")
+    ap.add_argument("--sac-steps", type=int, default=2000, help="steps of the SB3 SAC row")
+    ap.add_argument("--sac-envs", default="8", help="numbers of environments of the JAX SAC rows")
     args = ap.parse_args()
     from hjgym.envs import resolve_env_id
 
@@ -157,6 +219,9 @@ def main():
     vf = hjgym.value_function(core.problem_name, grid_shape=grid, out_of_domain="clamp")
     print(f"# {env_id}, value function {'x'.join(map(str, vf.grid.shape))}, {cpu_model()}, "
           f"jax {jax.__version__}, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
+    if args.sac:
+        _sac_rows(env_id, args.filters.split(","), vf, args)
+        return
     print("| filter | path | envs | steps/s | vs SB3 PPO learn | notes |")
     print("|---|---|---|---|---|---|")
     for name in args.filters.split(","):

@@ -1,11 +1,16 @@
-"""Small systems defined the way a user would, shared by the solver tests."""
+"""Small systems defined the way a user would, shared by the solver and the learners' tests."""
 
 from __future__ import annotations
 
+import math
+
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from hjgym.dynamics import ControlAffineDynamics, param
+from hjgym.dynamics import ControlAffineDynamics, Dubins3D, param
+from hjgym.envs.base import summary_vector
+from hjgym.envs.functional import FunctionalEnv, NoisyStart
 from hjgym.sets import Ball, Box, InputSet
 
 
@@ -66,3 +71,21 @@ class Air3D(ControlAffineDynamics):
 def iou(a: np.ndarray, b: np.ndarray) -> float:
     union = np.logical_or(a, b).sum()
     return 1.0 if union == 0 else float(np.logical_and(a, b).sum() / union)
+
+
+class _Goal(eqx.Module):
+    """A goal disk of radius 0.4 m at (0, 2) in an open 8 x 8 m square; the reward rate is minus the distance."""
+
+    def __call__(self, x, u):
+        d = jnp.hypot(x[0], x[1] - 2.0)
+        return summary_vector(1.0, d <= 0.4, False, (jnp.abs(x[0]) > 4) | (jnp.abs(x[1]) > 4), -d)
+
+
+def goal_env():
+    """A fast car (1 m/s, 1.5 rad/s) starting at the origin with any heading, 4 s to reach the goal:
+    a random policy reaches it in about one episode in ten."""
+    box = jnp.array([4.0, 4.0, math.pi], jnp.float32)
+    return FunctionalEnv(dynamics=Dubins3D.with_turn_rate(1.5, speed=1.0), summary=_Goal(),
+                         start=NoisyStart((0.0, 0.0, 0.0), (0.0, 0.0, math.pi)), obs_low=-box, obs_high=box,
+                         violation_penalty=jnp.float32(0.0), wind=jnp.float32(0.0), dt=0.1, substeps=2,
+                         horizon_steps=40)

@@ -1,6 +1,6 @@
 """Nominal controllers behind one protocol: sampling MPC (MPPI) and shooting MPC in JAX, and RL
-agents trained under a safety filter with ``hjgym train``: stable-baselines3 (`train`) or PPO in
-JAX with the filter inside the compiled loop (`train_jax`, `train_ppo`; no torch).
+agents trained under a safety filter with ``hjgym train``: stable-baselines3 (`train`) or PPO and
+SAC in JAX with the filter inside the compiled loop (`train_jax`, `train_ppo`, `train_sac`; no torch).
 
 Anything with ``__call__(obs) -> action`` (and optionally ``reset(seed)``) is a `Controller`;
 `SB3Controller` adapts any model with ``predict``. ``make_controller(name, env)`` builds one by
@@ -28,6 +28,8 @@ __all__ = [
     "PPOConfig",
     "RandomController",
     "RocketLandingCost",
+    "SACConfig",
+    "SACPolicyController",
     "SB3Controller",
     "SHOOTING_PRESETS",
     "SafetyRecorder",
@@ -49,6 +51,7 @@ __all__ = [
     "train",
     "train_jax",
     "train_ppo",
+    "train_sac",
 ]
 
 #: where each name lives: the baselines' own modules, and the controller protocol below them
@@ -64,6 +67,7 @@ _MODULES = {
     "hjgym.baselines.train_setup": ("TrainConfig", "evaluate_policy", "make_training_env"),
     "hjgym.baselines.training": ("SafetyRecorder", "train"),
     "hjgym.baselines.jax_ppo": ("JaxPolicyController", "PPOConfig", "train_ppo"),
+    "hjgym.baselines.jax_sac": ("SACConfig", "SACPolicyController", "train_sac"),
     "hjgym.baselines.jax_training": ("train_jax",),
 }
 _WHERE = {name: module for module, names in _MODULES.items() for name in names}

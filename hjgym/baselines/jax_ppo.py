@@ -33,11 +33,15 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-__all__ = ["POLICY_KIND", "ActorCritic", "JaxPolicyController", "PPOConfig", "load_jax_policy", "save_jax_policy",
-           "train_ppo"]
+__all__ = ["POLICY_KIND", "UPDATE_FIELDS", "ActorCritic", "Config", "JaxPolicyController", "PPOConfig", "controller",
+           "load_jax_policy", "load_policy", "save_jax_policy", "save_policy", "train", "train_ppo"]
 
 #: the ``kind`` of a saved JAX policy archive
 POLICY_KIND = "jax-ppo-policy"
+
+#: the columns of ``hjgym train --backend jax``'s updates.csv: one row per update
+UPDATE_FIELDS = ("update", "steps", "violations", "episodes", "successes", "interventions", "mean_return",
+                 "policy_loss", "value_loss", "std", "wall_s")
 
 
 @dataclass
@@ -87,6 +91,21 @@ class PPOConfig:
         """How many updates ``total_steps`` takes (rounded up to whole rollouts)."""
         return -(-self.total_steps // (self.num_envs * self.num_steps))
 
+    @property
+    def round_steps(self) -> int:
+        """The environment steps of one update's rollout (one row of the history)."""
+        return self.num_envs * self.num_steps
+
+    @property
+    def round_text(self) -> str:
+        """How the steps come about, in words (the CLI's note)."""
+        return f"collects rollouts of {self.round_steps:,} steps ({self.num_envs} envs x num_steps {self.num_steps})"
+
+    @property
+    def planned_steps(self) -> int:
+        """The environment steps `train_ppo` takes: ``total_steps`` rounded up to whole rollouts."""
+        return self.updates * self.round_steps
+
 
 def _mlp(key, sizes, last_scale):
     """Linear layers with orthogonal initialisation (gain sqrt 2, the last ``last_scale``), zero biases."""
@@ -99,9 +118,9 @@ def _mlp(key, sizes, last_scale):
     return tuple(layers)
 
 
-def _forward(layers, h):
+def _forward(layers, h, activation=jnp.tanh):
     for w, b in layers[:-1]:
-        h = jnp.tanh(h @ w + b)
+        h = activation(h @ w + b)
     w, b = layers[-1]
     return h @ w + b
 
@@ -322,3 +341,12 @@ def load_jax_policy(path) -> tuple[ActorCritic, dict]:
 
 def config_dict(config: PPOConfig) -> dict:
     return {**asdict(config), "hidden": list(config.hidden)}
+
+
+def controller(model: ActorCritic, meta: dict, name: str = "jax-ppo") -> JaxPolicyController:
+    """The controller of a trained model, with the action bounds of its file's ``meta``."""
+    return JaxPolicyController(model, meta["action_low"], meta["action_high"], name=name)
+
+
+# the face hjgym.baselines.jax_training uses, the same for every algorithm of the jax backend
+Config, train, save_policy, load_policy = PPOConfig, train_ppo, save_jax_policy, load_jax_policy

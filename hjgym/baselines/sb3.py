@@ -34,6 +34,8 @@ __all__ = ["AGENTS_DIR", "ALGORITHMS", "SB3_SERIALIZED_ENTRIES", "ObservationSca
 AGENTS_DIR = Path(__file__).resolve().parent / "agents"
 
 ALGORITHMS = ("ppo", "sac")
+#: the jax backend's algorithms (`hjgym.baselines.jax_training`) and the module of each
+JAX_LEARNERS = {"ppo": "hjgym.baselines.jax_ppo", "sac": "hjgym.baselines.jax_sac"}
 #: an agent folder's network: stable-baselines3's archive, or the JAX backend's (`hjgym.baselines.jax_ppo`)
 AGENT_FILES = ("model.zip", "policy.npz")
 
@@ -190,11 +192,15 @@ def load_agent(path, *, deterministic: bool = True, action_space=None) -> SB3Con
     folder = _folder(path)
     config = json.loads((folder / "config.json").read_text())
     if (folder / "policy.npz").is_file():  # trained by the jax backend
-        from hjgym.baselines.jax_ppo import JaxPolicyController, load_jax_policy
+        import importlib
 
-        model, header = load_jax_policy(folder / "policy.npz")
-        meta = header["meta"]
-        controller = JaxPolicyController(model, meta["action_low"], meta["action_high"], name=folder.name)
+        algo = config["train"]["algo"]
+        if algo not in JAX_LEARNERS:
+            raise ValueError(f"{folder}: its config names algorithm {algo!r}; the jax backend has "
+                             f"{sorted(JAX_LEARNERS)}")
+        module = importlib.import_module(JAX_LEARNERS[algo])
+        model, header = module.load_policy(folder / "policy.npz")
+        controller = module.controller(model, header["meta"], name=folder.name)
         controller.config = config
         return controller
     policy = load_policy(folder / "model.zip", config["train"]["algo"])

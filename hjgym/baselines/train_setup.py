@@ -1,7 +1,7 @@
 """What training under a filter needs whichever learner runs it: the configuration, the value
 function, the environment as the agent sees it, the evaluation of a trained policy and the command
 that reproduces a run. Nothing here imports stable-baselines3 or torch: `hjgym.baselines.training`
-(stable-baselines3) and `hjgym.baselines.jax_training` (PPO in JAX) both build on it."""
+(stable-baselines3) and `hjgym.baselines.jax_training` (PPO and SAC in JAX) both build on it."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ __all__ = ["ALGO_DEFAULTS", "BACKENDS", "TrainConfig", "TrainResult", "config_re
            "evaluate_policy", "make_training_env", "resolve_env_id", "train_command", "training_value_function",
            "write_summary"]
 
-#: who runs the learning: stable-baselines3 (torch, the `rl` extra) or PPO in JAX over the pure JAX envs
+#: who runs the learning: stable-baselines3 (torch, the `rl` extra) or PPO / SAC in JAX over the pure JAX envs
 BACKENDS = ("sb3", "jax")
 
 #: per algorithm, the hyperparameters `train` uses unless ``algo_kwargs`` overrides them
@@ -44,7 +44,8 @@ class TrainConfig:
     """What `train` does. ``filter`` is a SafetyFilterWrapper name (``"none"`` trains without one),
     with ``gamma`` / ``epsilon``; ``value_grid`` the grid shape of the filter's value function
     (None: the problem's default grid); ``env_kwargs`` go to ``gym.make``; ``algo_kwargs`` override
-    `ALGO_DEFAULTS` (for the jax backend: `hjgym.baselines.jax_ppo.PPOConfig`'s fields); ``eval_episodes``
+    `ALGO_DEFAULTS` (for the jax backend: the fields of `hjgym.baselines.jax_ppo.PPOConfig` or
+    `hjgym.baselines.jax_sac.SACConfig`); ``eval_episodes``
     deterministic episodes of the final policy; ``threads`` for torch; ``backend`` one of `BACKENDS`."""
 
     env_id: str
@@ -70,8 +71,6 @@ class TrainConfig:
             raise ValueError(f"unknown algorithm {self.algo!r}; expected one of {ALGORITHMS}")
         if self.backend not in BACKENDS:
             raise ValueError(f"unknown backend {self.backend!r}; expected one of {BACKENDS}")
-        if self.backend == "jax" and self.algo != "ppo":
-            raise ValueError(f"the jax backend trains ppo only (not yet {self.algo!r}); use --backend sb3 for it")
         key = filter_key(self.filter)
         if key is None:
             raise ValueError(f"unknown filter {self.filter!r}; expected one of {sorted(FILTER_PARAMS)} "

@@ -1,5 +1,5 @@
 """``hjgym train``: an agent trained under a safety filter: stable-baselines3 (`hjgym.baselines.training`) or
-PPO in JAX with the filter in the compiled loop (``--backend jax``, `hjgym.baselines.jax_training`).
+PPO or SAC in JAX with the filter in the compiled loop (``--backend jax``, `hjgym.baselines.jax_training`).
 
 Parsing the command line loads neither torch nor stable-baselines3; they load when it runs.
 """
@@ -14,8 +14,9 @@ from hjgym.cli._options import MergeOptions
 __all__ = ["add_parser", "run"]
 
 
-#: environments per backend when --n-envs is not given (a compiled loop makes many cheap)
-DEFAULT_ENVS = {"sb3": 4, "jax": 64}
+#: environments per backend and algorithm when --n-envs is not given (a compiled loop makes many cheap;
+#: SAC in JAX takes one gradient step per environment step, so more envs buy little there)
+DEFAULT_ENVS = {("sb3", "ppo"): 4, ("sb3", "sac"): 4, ("jax", "ppo"): 64, ("jax", "sac"): 8}
 
 
 def run(args) -> int:
@@ -30,7 +31,7 @@ def run(args) -> int:
             return 2
     from hjgym.baselines.train_setup import TrainConfig, resolve_env_id, train_command
 
-    n_envs = DEFAULT_ENVS[args.backend] if args.n_envs is None else args.n_envs
+    n_envs = DEFAULT_ENVS[args.backend, args.algo] if args.n_envs is None else args.n_envs
     try:
         config = TrainConfig(env_id=args.env, algo=args.algo, filter=args.filter, gamma=args.gamma,
                              epsilon=args.epsilon, steps=args.steps, seed=args.seed, n_envs=n_envs,
@@ -46,7 +47,7 @@ def run(args) -> int:
     print(f"training {config.algo} ({config.backend}) on {config.env_id} under filter {config.filter!r} for "
           f"{config.steps:,} steps (seed {config.seed}, {config.n_envs} envs) -> {out}")
     if trained != config.steps:
-        print(f"note: PPO collects rollouts of {rollout[0]:,} steps ({rollout[1]}), so it trains {trained:,} steps")
+        print(f"note: {config.algo.upper()} {rollout}, so it trains {trained:,} steps")
     s = train(config, out, progress=not args.quiet, command=train_command(config, out)).summary
     t = s["training"]
     rate = f" ({t['steps_per_s']:,.0f} steps/s)" if "steps_per_s" in t else ""
@@ -61,39 +62,39 @@ def run(args) -> int:
 
 
 def _backend(config):
-    """The backend's trainer, the rollout its algorithm collects (steps, all envs together, and how they
-    come about), the steps it will train (whole rollouts) and the files it writes."""
+    """The backend's trainer, how its algorithm's steps come about (in words: PPO's rollouts of all
+    envs together, SAC-in-JAX's compiled chunks), the steps it will train (whole rounds) and the files it writes."""
     if config.backend == "jax":
-        from hjgym.baselines.jax_training import ppo_config, train_jax
+        from hjgym.baselines.jax_training import learner_config, train_jax
 
-        ppo = ppo_config(config)
-        rollout = ppo.num_envs * ppo.num_steps
-        return (train_jax, (rollout, f"{ppo.num_envs} envs x num_steps {ppo.num_steps}"), ppo.updates * rollout,
-                "policy.npz, config.json, updates.csv")
+        settings = learner_config(config)
+        return train_jax, settings.round_text, settings.planned_steps, "policy.npz, config.json, updates.csv"
     from hjgym.baselines.training import ALGO_DEFAULTS, train
 
     trained, rollout = config.steps, None
     if config.algo == "ppo":  # PPO collects whole rollouts of n_steps per env
         steps = int({**ALGO_DEFAULTS["ppo"], **(config.algo_kwargs or {})}["n_steps"]) * config.n_envs
-        rollout, trained = (steps, f"{config.n_envs} envs x n_steps"), -(-config.steps // steps) * steps
+        rollout = f"collects rollouts of {steps:,} steps ({config.n_envs} envs x n_steps)"
+        trained = -(-config.steps // steps) * steps
     return train, rollout, trained, "model.zip, config.json, episodes.csv"
 
 
 def add_parser(sub) -> None:
     """Add the ``train`` subcommand to ``hjgym``'s subparsers."""
-    p = sub.add_parser("train", help="train an RL agent (stable-baselines3 PPO or SAC, or PPO in JAX), optionally "
+    p = sub.add_parser("train", help="train an RL agent (PPO or SAC, in stable-baselines3 or in JAX), optionally "
                                      "under a safety filter",
                        description="Train an agent under a safety filter: stable-baselines3 inside "
-                                   "SafetyFilterWrapper (--backend sb3), or PPO in JAX with the filter inside the "
+                                   "SafetyFilterWrapper (--backend sb3), or PPO / SAC in JAX with the filter inside "
+                                   "the "
                                    "compiled loop over vmapped pure JAX environments (--backend jax; not for "
                                    "dubins_physics or dubins_moving). The agent learns from the action it proposed; "
                                    "the filter is part of its environment. Violations (info['cost']) and "
                                    "interventions are recorded (per episode for sb3, per update for jax).")
     p.add_argument("env", help="an hjgym id (hjgym/DubinsClutter-v0) or dubins, dubins_physics, blimp, rocket")
-    p.add_argument("--algo", choices=["ppo", "sac"], default="ppo", help="the algorithm (the jax backend: ppo)")
+    p.add_argument("--algo", choices=["ppo", "sac"], default="ppo", help="the algorithm")
     p.add_argument("--backend", choices=["sb3", "jax"], default="sb3",
-                   help="sb3: stable-baselines3 over SafetyFilterWrapper (the rl extra); jax: PPO in JAX with the "
-                        "filter inside the compiled loop (hjgym.baselines.jax_ppo; no torch)")
+                   help="sb3: stable-baselines3 over SafetyFilterWrapper (the rl extra); jax: PPO or SAC in JAX with "
+                        "the filter inside the compiled loop (hjgym.baselines.jax_ppo, jax_sac; no torch)")
     p.add_argument("--filter", default="none",
                    help="none, least_restrictive (lr), smooth_least_restrictive (slr), smooth_blending (sb), "
                         "cbf or reach")
@@ -102,14 +103,16 @@ def add_parser(sub) -> None:
     p.add_argument("--steps", type=int, default=50_000, help="environment steps (all envs together)")
     p.add_argument("--seed", type=int, default=0, help="the training seed")
     p.add_argument("--n-envs", type=int, default=None,
-                   help="environments: SB3's DummyVecEnv (default 4) or the jax backend's vmap (default 64)")
+                   help="environments: SB3's DummyVecEnv (default 4) or the jax backend's vmap (default 64 for PPO, "
+                        "8 for SAC)")
     p.add_argument("--value-grid", type=grid_shape, default=None,
                    help="grid of the filter's value function, e.g. 41,101,61")
     p.add_argument("--env-kwargs", action=MergeOptions, metavar="JSON|KEY=VALUE",
                    help="keyword arguments for gym.make: a JSON object or KEY=VALUE (repeatable, merged)")
     p.add_argument("--algo-kwargs", action=MergeOptions, metavar="JSON|KEY=VALUE",
                    help="hyperparameters: the SB3 algorithm's, or the jax backend's PPOConfig fields (num_steps, "
-                        "epochs, minibatches, learning_rate, ...): a JSON object or KEY=VALUE (repeatable, merged)")
+                        "epochs, minibatches, learning_rate, ...) or SACConfig fields (gradient_steps, chunk, "
+                        "learning_starts, buffer_size, ...): a JSON object or KEY=VALUE (repeatable, merged)")
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes to evaluate the final policy on")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--out", default=None, help="output folder (default runs/<env>-<algo>-<filter>-s<seed>)")

@@ -3,39 +3,17 @@
 from __future__ import annotations
 
 import json
-import math
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _systems import goal_env
 
 from hjgym.baselines import load_agent
 from hjgym.baselines.jax_ppo import ActorCritic, PPOConfig, load_jax_policy, save_jax_policy, train_ppo
 from hjgym.cli import main
-from hjgym.dynamics import Dubins3D
-from hjgym.envs.base import summary_vector
-from hjgym.envs.functional import FunctionalEnv, NoisyStart
 from hjgym.wrappers.functional import make_filtered
-
-
-class _Goal(eqx.Module):
-    """A goal disk of radius 0.4 m at (0, 2) in an open 8 x 8 m square; the reward rate is minus the distance."""
-
-    def __call__(self, x, u):
-        d = jnp.hypot(x[0], x[1] - 2.0)
-        return summary_vector(1.0, d <= 0.4, False, (jnp.abs(x[0]) > 4) | (jnp.abs(x[1]) > 4), -d)
-
-
-def _goal_env():
-    """A fast car (1 m/s, 1.5 rad/s) starting at the origin with any heading, 4 s to reach the goal:
-    a random policy reaches it in about one episode in ten."""
-    box = jnp.array([4.0, 4.0, math.pi], jnp.float32)
-    return FunctionalEnv(dynamics=Dubins3D.with_turn_rate(1.5, speed=1.0), summary=_Goal(),
-                         start=NoisyStart((0.0, 0.0, 0.0), (0.0, 0.0, math.pi)), obs_low=-box, obs_high=box,
-                         violation_penalty=jnp.float32(0.0), wind=jnp.float32(0.0), dt=0.1, substeps=2,
-                         horizon_steps=40)
 
 
 @pytest.mark.slow  # 90k steps, ~15 s
@@ -44,7 +22,7 @@ def test_ppo_learns_to_drive_to_a_goal():
     the start (a broken gradient, advantage or update would leave both where they began)."""
     # 10 epochs (SB3's) on this small batch: the machinery's check, not the default's sample efficiency
     config = PPOConfig(total_steps=90_000, num_envs=32, num_steps=64, minibatches=4, epochs=10, seed=1)
-    model, history = train_ppo(_goal_env(), config)
+    model, history = train_ppo(goal_env(), config)
     assert len(history) == config.updates and history[-1]["steps"] == config.updates * 32 * 64
     first, last = history[:3], history[-3:]
 
@@ -117,8 +95,5 @@ def test_cli_trains_with_the_jax_backend_and_the_agent_loads(filter_name, tmp_pa
     model, _ = load_jax_policy(out / "policy.npz")
     x = np.array([1.0, 0.6, 0.1], np.float32)
     assert np.array_equal(controller(x), np.clip(np.asarray(model.mean(jnp.asarray(x))), -0.75, 0.75))
-    # the jax backend trains PPO only, and says so before any work
-    assert main(["train", "dubins", "--backend", "jax", "--algo", "sac", "--quiet"]) == 2
-    assert "trains ppo only" in capsys.readouterr().err
     assert main(["train", "dubins", "--backend", "jax", "--algo-kwargs", "n_steps=64", "--quiet"]) == 2
     assert "unknown PPO settings ['n_steps']" in capsys.readouterr().err
