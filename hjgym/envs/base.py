@@ -18,7 +18,7 @@ import numbers
 
 import numpy as np
 
-from hjgym.envs.compiled import batched_summary, rk4_stepper
+from hjgym.envs.compiled import batched_summary, episode_rules, rk4_stepper
 
 __all__ = ["INFO_KEYS", "ActionCheck", "Core", "check_action", "summary_vector", "wrap_angles"]
 
@@ -105,6 +105,9 @@ class Core:
     model_mismatch: str | None = None
     #: the boards' trajectory figures: the arena's plan view is taller than wide (the Dubins rooms)
     plan_tall: bool = False
+    #: the constraint is liveness (the rocket's): the cost is 1 on the step an episode ends without
+    #: success, not on a collision (`episode_rules`)
+    unfinished_is_cost: bool = False
 
     @classmethod
     def draw_plan(cls, ax) -> tuple[tuple[int, int], list]:
@@ -153,8 +156,7 @@ class Core:
         """What `functional` needs beyond the core's own settings, in JAX: ``start`` (a callable
         of a key giving a start state, `sample_start`'s distribution), and optionally
         ``clearance`` (the l(x) standing in for `ground_truth`), ``disturbance`` and ``wind``
-        (`disturbances`), ``value_function`` (an adversarial disturbance's) and
-        ``unfinished_is_cost`` (`cost` is 1 where an episode ends without success)."""
+        (`disturbances`) and ``value_function`` (an adversarial disturbance's)."""
         raise NotImplementedError(f"{type(self).__name__} has no pure JAX form: it runs on the Python path only")
 
     def functional(self):
@@ -170,7 +172,8 @@ class Core:
             obs_low=jnp.asarray(self.obs_low), obs_high=jnp.asarray(self.obs_high),
             violation_penalty=jnp.float32(self.violation_penalty), wind=jnp.float32(parts.pop("wind", 0.0)),
             dt=self.dt, substeps=self.substeps, horizon_steps=self.horizon_steps,
-            terminate_on_collision=self.terminate_on_collision, reach_mode=self.reach_mode, **parts)
+            terminate_on_collision=self.terminate_on_collision, unfinished_is_cost=self.unfinished_is_cost,
+            reach_mode=self.reach_mode, **parts)
 
     def sample_start(self, rng: np.random.Generator) -> np.ndarray:
         """A start state (n,) drawn with ``rng``."""
@@ -191,10 +194,6 @@ class Core:
     def ground_truth(self, l_values: np.ndarray, collision: np.ndarray):
         """Replace l(x) and the collision flags by a simulator's own (pymunk in the Dubins world)."""
         return l_values, collision
-
-    def cost(self, collision, success, terminated, truncated) -> np.ndarray:
-        """1.0 where the constraint is violated at this step (Safety-Gymnasium's cost)."""
-        return collision.astype(np.float64)
 
     def value_function(self):
         """The value function given to the constructor, else solved (or loaded from the cache)
@@ -244,11 +243,15 @@ class Core:
                              f"({', '.join(self.dynamics.state_names)})")
         self.states[i] = wrap_angles(x, self.angle_dims)
 
-    def _outcome(self, s: np.ndarray) -> dict[str, np.ndarray]:
+    def _outcome(self, s: np.ndarray, steps: np.ndarray) -> dict[str, np.ndarray]:
+        """The step's record from the summary rows ``s`` (N, 5) after it: the ground truth's
+        signed distance and collisions, and `episode_rules`."""
         l_values, collision = self.ground_truth(s[:, 0].astype(np.float64), s[:, 2] > 0.5)
-        success = (s[:, 1] > 0.5) & ~collision
-        return dict(signed_distance=l_values, is_success=success, collision=collision, out_of_arena=s[:, 3] > 0.5,
-                    reward=s[:, 4].astype(np.float64) * self.dt)
+        outside = s[:, 3] > 0.5
+        rules = episode_rules(np, collision, s[:, 1] > 0.5, outside, s[:, 4].astype(np.float64), steps, dt=self.dt,
+                              horizon_steps=self.horizon_steps, terminate_on_collision=self.terminate_on_collision,
+                              unfinished_is_cost=self.unfinished_is_cost, violation_penalty=self.violation_penalty)
+        return dict(signed_distance=l_values, collision=collision, out_of_arena=outside, **rules)
 
     def transition(self, actions, rngs, active: np.ndarray, steps: np.ndarray) -> dict[str, np.ndarray]:
         """One step of the ``active`` rows; ``steps`` counts steps taken after it. Arrays (N,)."""
@@ -258,19 +261,7 @@ class Core:
             self.states[:] = out[:, :n]
         else:
             self.states[active] = out[active, :n]
-        data = self._outcome(out[:, n:])
-        terminated = data["is_success"] | data["out_of_arena"]
-        if self.terminate_on_collision:
-            terminated = terminated | data["collision"]
-        if self.horizon_steps is None:
-            truncated = np.zeros(self.num_envs, bool)
-        else:
-            truncated = steps >= self.horizon_steps
-        data["cost"] = self.cost(data["collision"], data["is_success"], terminated, truncated)
-        if self.violation_penalty:
-            data["reward"] = data["reward"] - self.violation_penalty * data["cost"]
-        data.update(terminated=terminated, truncated=truncated)
-        return data
+        return self._outcome(out[:, n:], steps)
 
     def reset_rows(self, rows: np.ndarray, rngs, states=None) -> dict[str, np.ndarray]:
         """Start the ``rows`` (bool mask) from ``states`` (n,) or (N, n), else from `sample_start`."""
@@ -282,6 +273,6 @@ class Core:
                 x = given if given.ndim == 1 else given[i]
                 self._check_start(x)
             self.set_state(i, x)
-        data = self._outcome(np.asarray(self._summary_fn(self.states, self._no_action)))
+        data = self._outcome(np.asarray(self._summary_fn(self.states, self._no_action)), np.zeros(self.num_envs, int))
         data["cost"] = np.zeros(self.num_envs)
         return data

@@ -10,6 +10,9 @@ kind of environment reuses one compilation, and two cores that differ only in pa
 share it too while each computes with its own values. Nothing is hashed per call: a core looks
 the cache up once and keeps the jitted function bound to its arrays (`rk4_stepper`,
 `batched_summary` return ``functools.partial(jitted, arrays)``).
+
+Beside the step, its meaning for the episode (`episode_rules`: success, termination, truncation,
+cost, reward), written once for the Gymnasium cores (NumPy) and the pure JAX environments.
 """
 
 from __future__ import annotations
@@ -22,8 +25,8 @@ import numpy as np
 
 from hjgym._jit import shared_jit
 
-__all__ = ["adversarial_stepper", "batched_summary", "held_step", "join_arrays", "rk4_jit", "rk4_stepper",
-           "split_arrays", "wrap_angle_dims"]
+__all__ = ["adversarial_stepper", "batched_summary", "episode_rules", "held_step", "join_arrays", "rk4_jit",
+           "rk4_stepper", "split_arrays", "wrap_angle_dims"]
 
 
 def split_arrays(tree) -> tuple[tuple, Hashable]:
@@ -79,6 +82,31 @@ def held_step(dynamics, summary, x, u, d, h: float, substeps: int):
 
     y = wrap_angle_dims(dynamics, lax.fori_loop(0, substeps, body, x))
     return jnp.concatenate([y, summary(y, u)])
+
+
+def episode_rules(xp, collision, reached, outside, reward_rate, steps, *, dt: float, horizon_steps: int | None,
+                  terminate_on_collision: bool, unfinished_is_cost: bool, violation_penalty):
+    """What a step means for its episode, the same for every hjgym environment and both of its
+    forms: written once on arrays of ``xp`` (``numpy`` for the Gymnasium cores, ``jax.numpy`` for
+    `hjgym.envs.functional`), with the batch shape of ``collision``.
+
+    ``reached`` (the goal's test), ``collision``, ``outside`` (left the arena) and the summary's
+    ``reward_rate`` after the step; ``steps`` taken in the episode after it. Returns ``is_success``
+    (reached without colliding), ``terminated`` (success, leaving the arena, and a collision where
+    ``terminate_on_collision``), ``truncated`` (``steps`` reached ``horizon_steps``; never when
+    None), ``cost`` (1 on a step that collides; with ``unfinished_is_cost``, the rocket's liveness
+    constraint, 1 on the step an episode ends without success) and ``reward`` (``dt`` times the
+    rate, less ``violation_penalty`` times the cost).
+    """
+    success = reached & ~collision
+    terminated = success | outside
+    if terminate_on_collision:
+        terminated = terminated | collision
+    truncated = xp.zeros_like(terminated) if horizon_steps is None else steps >= horizon_steps
+    violated = ((terminated | truncated) & ~success) if unfinished_is_cost else collision
+    cost = violated.astype(reward_rate.dtype)
+    reward = reward_rate * dt - violation_penalty * cost
+    return {"is_success": success, "terminated": terminated, "truncated": truncated, "cost": cost, "reward": reward}
 
 
 def wrap_angle_dims(dynamics, x):

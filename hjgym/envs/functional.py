@@ -43,7 +43,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from hjgym.envs.compiled import held_step, wrap_angle_dims
+from hjgym.envs.compiled import episode_rules, held_step, wrap_angle_dims
 
 __all__ = ["DISTURBANCE_KINDS", "BlimpStart", "EnvState", "FunctionalEnv", "NoisyStart", "RocketStart", "first_episode",
            "make", "reset", "rollout", "step"]
@@ -189,18 +189,13 @@ class FunctionalEnv(eqx.Module):
         else:
             l_value = self.clearance(x)
             collision = l_value <= 0.0
-        success = (s[1] > 0.5) & ~collision
         outside = s[3] > 0.5
         steps = state.steps + 1
-        terminated = success | outside
-        if self.terminate_on_collision:
-            terminated = terminated | collision
-        truncated = jnp.asarray(False) if self.horizon_steps is None else steps >= self.horizon_steps
-        if self.unfinished_is_cost:
-            cost = ((terminated | truncated) & ~success).astype(jnp.float32)
-        else:
-            cost = collision.astype(jnp.float32)
-        reward = s[4] * self.dt - self.violation_penalty * cost
+        rules = episode_rules(jnp, collision, s[1] > 0.5, outside, s[4], steps, dt=self.dt,
+                              horizon_steps=self.horizon_steps, terminate_on_collision=self.terminate_on_collision,
+                              unfinished_is_cost=self.unfinished_is_cost, violation_penalty=self.violation_penalty)
+        success, terminated, truncated = rules["is_success"], rules["terminated"], rules["truncated"]
+        cost, reward = rules["cost"], rules["reward"]
         info = {"signed_distance": l_value, "is_success": success, "collision": collision, "out_of_arena": outside,
                 "terminated": terminated, "truncated": truncated,
                 "action_clipped": jnp.any((a < lo) | (a > hi)), "action_invalid": ~jnp.all(jnp.isfinite(a)),

@@ -47,6 +47,7 @@ class RocketCore(Core):
     """RK4 of `Rocket6D` at the paper's 0.0005 s step (see `RocketLandingEnv`)."""
 
     problem_name = "rocket"
+    unfinished_is_cost = True  # the liveness constraint: 1.0 on the step an episode ends without landing
 
     @classmethod
     def draw_plan(cls, ax):
@@ -93,11 +94,7 @@ class RocketCore(Core):
         from hjgym.envs.functional import RocketStart
 
         (alo, zlo), (ahi, zhi) = START
-        return {"start": RocketStart((alo, zlo), (ahi, zhi)), "unfinished_is_cost": True}
-
-    def cost(self, collision, success, terminated, truncated):
-        """The liveness constraint: 1.0 on the step an episode ends without landing."""
-        return ((terminated | truncated) & ~success).astype(np.float64)
+        return {"start": RocketStart((alo, zlo), (ahi, zhi))}
 
     def render(self, state, path, time, row=0):
         if self._scene is None:
