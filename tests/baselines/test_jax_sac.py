@@ -50,22 +50,26 @@ def test_config_names_bad_settings_and_counts_steps():
 
 
 def test_actor_actions_lie_in_the_box_and_its_log_probability_is_a_density():
-    """Sampled actions lie in [low, high]; exp(logp) of the squashed sample integrates to 1 over
-    (-1, 1) (checked on a fine grid of the Gaussian's variable, through the change of variables)."""
+    """Sampled actions lie in [low, high]; the log-probability ``sample`` gives is that of the
+    squashed value's density, which integrates to 1 over (-1, 1): checked against its definition
+    from the network's mean and standard deviation, then integrated on a fine grid (float64)."""
     actor = SACActor.init(jax.random.key(0), -np.ones(3), np.ones(3), np.array([-0.75]), np.array([0.25]), (16, 16))
-    obs = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (512, 3)), jnp.float32)
-    a, squashed, logp = jax.vmap(actor.sample)(obs, jax.random.split(jax.random.key(1), 512))
-    assert np.all(np.asarray(a) >= -0.75) and np.all(np.asarray(a) <= 0.25) and np.all(np.isfinite(np.asarray(logp)))
-    assert np.allclose(np.asarray(a), -0.75 + 0.5 * (np.asarray(squashed) + 1.0), atol=1e-6)
-    # the density of y = tanh(z), z ~ N(mu, s^2): integrate exp(logp(y)) dy over a grid of z
-    mean, log_std = actor._head(obs[0])
-    z = jnp.linspace(float(mean[0]) - 8 * float(jnp.exp(log_std[0])), float(mean[0]) + 8 * float(jnp.exp(log_std[0])),
-                     20001)
-    y = jnp.tanh(z)
-    gauss = -0.5 * ((z - mean[0]) * jnp.exp(-log_std[0])) ** 2 - log_std[0] - 0.5 * np.log(2 * np.pi)
-    logp_y = gauss - jnp.log(1.0 - y ** 2 + 1e-6)  # what sample() returns for this z
-    dy = jnp.diff(y)
-    assert abs(float(jnp.sum(jnp.exp(logp_y[:-1]) * dy)) - 1.0) < 1e-2
+    obs = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (64, 3)), jnp.float32)
+    a, squashed, logp = jax.jit(jax.vmap(actor.sample))(obs, jax.random.split(jax.random.key(1), 64))
+    a, squashed, logp = np.asarray(a), np.asarray(squashed, np.float64), np.asarray(logp, np.float64)
+    assert np.all(a >= -0.75) and np.all(a <= 0.25) and np.all(np.isfinite(logp))
+    np.testing.assert_allclose(a, -0.75 + 0.5 * (squashed + 1.0), atol=1e-6)
+    mean, log_std = (np.asarray(v, np.float64)[:, 0] for v in actor._head(obs))
+
+    def log_density(y, mu, log_sigma):  # of y = tanh(z), z ~ N(mu, sigma^2), as SB3 writes it (1e-6 floor)
+        z = np.arctanh(np.clip(y, -1 + 1e-15, 1 - 1e-15))
+        gauss = -0.5 * ((z - mu) / np.exp(log_sigma)) ** 2 - log_sigma - 0.5 * np.log(2 * np.pi)
+        return gauss - np.log(1 - y ** 2 + 1e-6)
+
+    np.testing.assert_allclose(logp, log_density(squashed[:, 0], mean, log_std), rtol=0, atol=1e-4)
+    z = np.linspace(mean[0] - 8 * np.exp(log_std[0]), mean[0] + 8 * np.exp(log_std[0]), 200_001)
+    y = np.tanh(z)
+    assert abs(np.sum(np.exp(log_density(y[:-1], mean[0], log_std[0])) * np.diff(y)) - 1.0) < 1e-3
 
 
 def test_saved_policy_loads_bitwise_and_damage_is_refused(tmp_path):
