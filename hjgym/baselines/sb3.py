@@ -36,7 +36,7 @@ AGENTS_DIR = Path(__file__).resolve().parent / "agents"
 ALGORITHMS = ("ppo", "sac")
 #: the jax backend's algorithms (`hjgym.baselines.jax_training`) and the module of each
 JAX_LEARNERS = {"ppo": "hjgym.baselines.jax_ppo", "sac": "hjgym.baselines.jax_sac"}
-#: an agent folder's network: stable-baselines3's archive, or the JAX backend's (`hjgym.baselines.jax_ppo`)
+#: an agent folder's network: stable-baselines3's archive, or the JAX backend's (`JAX_LEARNERS`)
 AGENT_FILES = ("model.zip", "policy.npz")
 
 

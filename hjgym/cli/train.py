@@ -85,11 +85,11 @@ def add_parser(sub) -> None:
                                      "under a safety filter",
                        description="Train an agent under a safety filter: stable-baselines3 inside "
                                    "SafetyFilterWrapper (--backend sb3), or PPO / SAC in JAX with the filter inside "
-                                   "the "
-                                   "compiled loop over vmapped pure JAX environments (--backend jax; not for "
+                                   "the compiled loop over vmapped pure JAX environments (--backend jax; not for "
                                    "dubins_physics or dubins_moving). The agent learns from the action it proposed; "
                                    "the filter is part of its environment. Violations (info['cost']) and "
-                                   "interventions are recorded (per episode for sb3, per update for jax).")
+                                   "interventions are recorded (per episode for sb3; per PPO update or SAC chunk for "
+                                   "jax).")
     p.add_argument("env", help="an hjgym id (hjgym/DubinsClutter-v0) or dubins, dubins_physics, blimp, rocket")
     p.add_argument("--algo", choices=["ppo", "sac"], default="ppo", help="the algorithm")
     p.add_argument("--backend", choices=["sb3", "jax"], default="sb3",
