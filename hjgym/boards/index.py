@@ -54,8 +54,20 @@ def _training_row(folder: Path, root: Path, manifest: dict) -> tuple:
     return f"{folder.name}/README.md", env, state, arms, ""
 
 
+def _verification_row(folder: Path, root: Path, manifest: dict) -> tuple:
+    env = f"`{resolve_env_id(manifest.get('problem', 'rocket'))}`"
+    record = folder / "verification.json"
+    if not record.is_file():
+        return f"{folder.name}/README.md", env, "not generated yet", "", ""
+    r = json.loads(record.read_text())
+    first = r["verification"][0]
+    state = (f"{r['training']['network']} (`{r['fingerprint'][:12]}`): {100 * first['verified_fraction']:.2f}% of "
+             f"the box verified at epsilon {first['epsilon']:g}")
+    return f"{folder.name}/README.md", env, state, len(r["verification"]), ""
+
+
 #: kind -> its row in the index: (README link, environments, state, entries, blocked); one per `KINDS`
-ROWS = {"evaluate": _evaluate_row, "train-then-evaluate": _training_row}
+ROWS = {"evaluate": _evaluate_row, "train-then-evaluate": _training_row, "verification": _verification_row}
 
 
 def write_index(root: str | os.PathLike = "leaderboards") -> Path:

@@ -10,10 +10,11 @@ and the rest is the kind's (`KINDS`, the only table of them):
   harness; the default when a manifest has no ``kind`` (the boards' format before kinds).
 * ``"train-then-evaluate"`` (`hjgym.boards.training`): RL agents trained with no filter and under
   each filter, then evaluated with and without it.
+* ``"verification"`` (`hjgym.boards.rocket`): a learned value function's verification report
+  (scenario certificates, rollouts of its policy, the error analysis of its learned set), from the
+  network file and its training's provenance.
 
-``hjgym leaderboard BOARD`` runs a board of either kind; the index (`leaderboard.write_index`)
-lists them all. The rocket network's verification report is not a board: its inputs are a network
-file and its provenance (``hjgym verify-rocket``).
+``hjgym leaderboard BOARD`` runs a board of any kind; the index (`hjgym.boards.index`) lists them all.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ __all__ = ["HEADER_KEYS", "KINDS", "board_names", "get_kind", "manifest_kind", "
 KINDS = {
     "evaluate": "groups of filter x nominal entries scored on the metric harness (hjgym.boards.leaderboard)",
     "train-then-evaluate": "RL agents trained under each filter, then evaluated (hjgym.boards.training)",
+    "verification": "a learned value function's scenario verification and error analysis (hjgym.boards.rocket)",
 }
 #: the keys every manifest may have, whatever its kind
 HEADER_KEYS = ("kind", "board", "title", "description", "notes")

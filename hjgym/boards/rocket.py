@@ -1,11 +1,19 @@
 """The rocket's verification report: scenario verification of a trained rocket value function
 at several violation rates, the error analysis of its learned set, the paper's (y, z) slice, and
-``leaderboards/rocket/verification.{md,json}``; optionally the weights shipped with the package.
+the verification board's page and record (``leaderboards/rocket_verification/README.md`` and
+``verification.json``); optionally the weights shipped with the package.
 
+    hjgym leaderboard rocket_verification                # the board: the shipped network, its manifest
     hjgym verify-rocket VF.npz --samples 100000 \\
         --command "hjgym train-value rocket ..." --machine "2-core Intel Xeon ..." \\
-        --previous old_verification.json --ship          # writes the leaderboard files too
+        --previous old_verification.json --ship          # a new network: report, and ship it
     hjgym verify-rocket VF.npz --record /tmp/verification.json ... --ship  # reuse a run
+
+The board is a manifest of kind ``"verification"`` (`hjgym.boards.manifest`): beside the header,
+``value_function`` (``"shipped"`` or a path), the training's ``command`` and ``machine`` (for the
+record), and optionally ``samples`` and ``conditional_rounds`` (`run_verification_board`). Like an
+evaluate board it reuses what is stored: the record of the same network is read back, not rolled
+out again, unless ``--recompute``.
 
 ``VF.npz`` is a file saved by ``hjgym train-value rocket`` (`hjgym.reach.neural.io.save`). The
 scenarios are N states uniform in the domain at t = 0 (seed 0) rolled out with RK4 at dt = 0.002
@@ -25,7 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["rocket_report", "verify_and_report"]
+__all__ = ["VERIFICATION_KEYS", "load_manifest", "rocket_report", "run_verification_board", "verify_and_report"]
+
+#: the keys of a verification manifest beyond the header (`hjgym.boards.manifest.HEADER_KEYS`)
+VERIFICATION_KEYS = ("problem", "value_function", "command", "machine", "samples", "conditional_rounds")
 
 EPSILONS = (1e-3, 1e-2, 5e-2)
 BETA = 1e-10
@@ -221,8 +232,9 @@ def markdown(record: dict, previous: dict | None = None) -> str:
         "V(x, t) with its own DeepReach implementation (`hjgym.reach.neural`) and verifies it by scenario\n"
         "optimisation. The shipped network is `hjgym/problems/weights/rocket.npz`\n"
         "(`hjgym.problems.shipped.shipped_value_function(\"rocket\")`); the raw numbers are in\n"
-        "[verification.json](verification.json). This file is written by\n"
-        "`hjgym verify-rocket` (`hjgym/boards/rocket.py`).",
+        "[verification.json](verification.json). This page is written by\n"
+        "`hjgym leaderboard rocket_verification` (from [its manifest](manifest.json)) or `hjgym verify-rocket`\n"
+        "(`hjgym/boards/rocket.py`).",
         "",
         f"**Status.** Its policy lands from {100 * first['rollout_success_fraction']:.1f}% of uniformly drawn "
         f"states; its learned\nreach set covers {100 * first['learned_fraction']:.1f}% of the verification box, "
@@ -306,21 +318,30 @@ def markdown(record: dict, previous: dict | None = None) -> str:
 
 
 def verify_and_report(value_function, *, command: str, machine: str, samples: int = COMPARE_N,
-                      previous=None, out_dir="leaderboards/rocket", ship: bool = False, record=None,
+                      previous=None, out_dir="leaderboards/rocket_verification", ship: bool = False, record=None,
                       conditional_rounds: int = CONDITIONAL_ROUNDS, echo=print) -> dict:
     """Verify a rocket value function saved by ``hjgym train-value rocket`` (a ``.npz`` path) and write
-    ``verification.{md,json}`` into ``out_dir`` (``hjgym verify-rocket``).
+    the page ``README.md`` and the record ``verification.json`` into ``out_dir`` (``hjgym verify-rocket``).
 
     ``command`` and ``machine`` are the training's, for the record; ``previous`` an earlier
-    verification.json to compare with; ``record`` a verification.json this function wrote for the
-    same file, whose scenario results are reused instead of rolled out again (to ship a report
-    already looked at); ``ship`` also writes the weights to ``hjgym/problems/weights/rocket.npz``.
-    Returns the record."""
+    verification.json (a path, or its ``previous`` entry as a dict) to compare with; ``record`` a
+    verification.json this function wrote for the same file, whose scenario results are reused
+    instead of rolled out again (to ship a report already looked at); ``ship`` also writes the
+    weights to ``hjgym/problems/weights/rocket.npz``. Returns the record."""
     from hjgym._files import atomic_write_bytes
     from hjgym.problems.neural import rocket
     from hjgym.problems.shipped import WEIGHTS_DIR
     from hjgym.reach.neural import io as nio
 
+    out = Path(out_dir)
+    board = out / "manifest.json"
+    if board.is_file():  # the page is README.md: never another board's
+        from hjgym.boards.manifest import manifest_kind, read_manifest
+
+        kind = manifest_kind(read_manifest(board))
+        if kind != "verification":
+            raise ValueError(f"{out} holds a {kind!r} board, whose README.md is its own page: write the verification "
+                             "report into another folder (default leaderboards/rocket_verification)")
     vf = nio.load(value_function, rocket()).with_level(0.0)
     meta = vf.metadata
     if not meta.get("training", {}).get("finished"):
@@ -334,21 +355,67 @@ def verify_and_report(value_function, *, command: str, machine: str, samples: in
         report.update({k: v for k, v in done.items() if k not in report and k != "previous"})
     else:
         report.update(rocket_report(vf, samples, conditional_rounds=conditional_rounds))
-    earlier = json.loads(Path(previous).read_text()) if previous else None
+    earlier = previous if isinstance(previous, dict) else json.loads(Path(previous).read_text()) if previous else None
     if earlier is not None:
         report["previous"] = {k: earlier.get(k) for k in ("fingerprint", "training", "command", "verification")}
     for r in report["verification"]:
         echo(f"epsilon {r['epsilon']:g}: delta {r['delta']:.3f}, verified {100 * r['verified_fraction']:.3f}%, "
              f"learned {100 * r['learned_fraction']:.2f}%, success {100 * r['rollout_success_fraction']:.2f}%, "
              f"violations at 0: {r['violations_at_zero']}")
-    out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(out / "verification.json", (json.dumps(report, indent=1) + "\n").encode())
-    atomic_write_bytes(out / "verification.md", markdown(report, earlier).encode())
-    echo(f"wrote {out / 'verification.md'} and {out / 'verification.json'}")
+    atomic_write_bytes(out / "README.md", markdown(report, earlier).encode())
+    echo(f"wrote {out / 'README.md'} and {out / 'verification.json'}")
     if ship:
         shipped = vf.with_metadata(verification=report["verification"][0],
                                    verification_other=report["verification"][1:])
         nio.save(shipped, WEIGHTS_DIR / "rocket.npz", meta["fingerprint"])
         echo(f"wrote {WEIGHTS_DIR / 'rocket.npz'}")
     return report
+
+
+def load_manifest(path) -> dict:
+    """A manifest of kind ``"verification"``, checked: the header (`hjgym.boards.manifest.read_manifest`),
+    no key outside `VERIFICATION_KEYS`, the rocket as its problem, and ``value_function``, ``command``
+    and ``machine`` as strings; a `SpecError` names what is wrong."""
+    from hjgym.boards.manifest import HEADER_KEYS, read_manifest
+    from hjgym.harness.specs import SpecError
+
+    data = read_manifest(path, "verification")
+    unknown = sorted(set(data) - set(HEADER_KEYS) - set(VERIFICATION_KEYS))
+    if unknown:
+        raise SpecError(f"{path}: unknown keys {unknown}; a verification manifest has {list(VERIFICATION_KEYS)}")
+    if data.get("problem", "rocket") != "rocket":
+        raise SpecError(f"{path}: 'problem' {data['problem']!r}: only the rocket has a verification report")
+    missing = [k for k in ("value_function", "command", "machine") if not isinstance(data.get(k), str)]
+    if missing:
+        raise SpecError(f"{path}: {missing} must be given, as strings")
+    return data
+
+
+def run_verification_board(path, *, recompute: bool = False, echo=print) -> Path:
+    """``hjgym leaderboard`` for a manifest of kind ``"verification"`` (see the module): verify its
+    value function and write the page and the record beside the manifest. A stored record of the
+    same network (fingerprint and training) is reused unless ``recompute``, keeping its comparison
+    with the previous network; a record of another network is replaced. Returns the page's path."""
+    from hjgym.problems.neural import rocket
+    from hjgym.problems.shipped import WEIGHTS_DIR
+    from hjgym.reach.neural import io as nio
+
+    path = Path(path)
+    data = load_manifest(path)
+    given = data["value_function"]
+    source = WEIGHTS_DIR / "rocket.npz" if given == "shipped" else Path(given)
+    folder = path.parent
+    stored, record, previous = folder / "verification.json", None, None
+    if stored.is_file() and not recompute:
+        done = json.loads(stored.read_text())
+        meta = nio.load(source, rocket()).metadata
+        if done.get("fingerprint") == meta.get("fingerprint") and done.get("training") == meta.get("training"):
+            record, previous = stored, done.get("previous")
+        else:
+            echo(f"{stored} reports another network than {source}: verifying it again")
+    settings = {k: data[k] for k in ("samples", "conditional_rounds") if k in data}
+    verify_and_report(source, command=data["command"], machine=data["machine"], previous=previous, out_dir=folder,
+                      record=record, echo=echo, **settings)
+    return folder / "README.md"

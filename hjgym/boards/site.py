@@ -1,7 +1,7 @@
 """The boards as a static web site: every Markdown page under ``leaderboards/`` as HTML, sortable.
 
 `write_site` renders the pages the boards already write (``leaderboards/README.md``, each board's
-``README.md`` and any other ``*.md`` beside it, such as the rocket's ``verification.md``) with
+``README.md`` and any other ``*.md`` beside it, such as a board's notes page) with
 Python-Markdown, so the site and the READMEs are one text: the tables, the figures, the paper's
 findings and each entry's ``hjgym evaluate`` command. Links between pages point at the HTML pages;
 every file a page links or shows (figures, ``verification.json``) is copied beside it, and so are

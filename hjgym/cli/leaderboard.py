@@ -12,8 +12,8 @@ def add_parser(sub) -> None:
                        description="Run a board's manifest (leaderboards/BOARD/manifest.json) through the harness, "
                                    "resuming from its results.jsonl, and write its README.md, figures and the index "
                                    "leaderboards/README.md.")
-    p.add_argument("board", help="dubins, blimp, rocket, dubins_moving, training_under_filter, several joined by "
-                                 "commas, all, index (only the index), or a manifest path")
+    p.add_argument("board", help="dubins, blimp, rocket, dubins_moving, training_under_filter, rocket_verification, "
+                                 "several joined by commas, all, index (only the index), or a manifest path")
     p.add_argument("--quick", action="store_true", help="the manifest's reduced settings (coarse grid, few episodes)")
     p.add_argument("--root", default="leaderboards", help="the leaderboards folder (default ./leaderboards)")
     p.add_argument("--no-figures", action="store_true", help="write no figures (no matplotlib needed)")
@@ -21,7 +21,8 @@ def add_parser(sub) -> None:
                    help="the board's raw rows: results.jsonl (default) or results.parquet (needs pyarrow)")
     p.add_argument("--recompute", action="store_true",
                    help="ignore the stored rows and run every episode again (for instance after a value "
-                        "function was retrained: rows are keyed by configuration and hjgym version, not by weights)")
+                        "function was retrained: rows are keyed by configuration and hjgym version, not by weights); "
+                        "a verification board verifies its network again (minutes of rollouts)")
     p.add_argument("--allow-code", action="append", default=[], metavar="MODULE",
                    help="let the manifest's import paths into MODULE run (repeatable): a manifest's "
                         "'module:attribute' nominals and filters are code, refused unless allowed")
@@ -37,6 +38,7 @@ def run(args) -> int:
     from hjgym.boards.index import write_index
     from hjgym.boards.leaderboard import run_board
     from hjgym.boards.manifest import board_names, manifest_kind, manifest_path, read_manifest
+    from hjgym.boards.rocket import run_verification_board
     from hjgym.boards.training import run_training_board
     from hjgym.harness.specs import SpecError
     from hjgym.harness.sweep import Blocked
@@ -57,6 +59,14 @@ def run(args) -> int:
                     run_board(path, quick=args.quick, root=args.root, workers=args.workers, backend=args.backend,
                               address=args.address, figures=not args.no_figures, progress=not args.quiet,
                               format=args.format, recompute=args.recompute, allow_code=args.allow_code)
+                elif kind == "verification":  # the stored record is reused unless --recompute
+                    if args.quick:
+                        if not everything:
+                            raise ValueError(f"board {board!r} ({kind}) has no --quick: a verification at reduced "
+                                             "settings certifies nothing")
+                        print(f"leaderboard {board}: {kind}, skipped under --quick")
+                    else:
+                        print(f"wrote {run_verification_board(path, recompute=args.recompute)}")
                 elif args.quick or args.recompute or args.no_figures:  # train-then-evaluate (hours of training)
                     flag = "--quick" if args.quick else "--recompute" if args.recompute else "--no-figures"
                     if not everything:

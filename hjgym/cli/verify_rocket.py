@@ -9,8 +9,10 @@ def add_parser(sub) -> None:
     p = sub.add_parser("verify-rocket", help="verify a trained rocket value function and write its report",
                        description="Scenario verification of a rocket value function saved by hjgym train-value "
                                    "rocket, at several violation rates, with the error analysis of its learned set and "
-                                   "the paper's (y, z) slice; writes verification.{md,json} into --out-dir and, with "
-                                   "--ship, the weights the package ships (hjgym/problems/weights/rocket.npz).")
+                                   "the paper's (y, z) slice; writes README.md and verification.json into --out-dir "
+                                   "and, with --ship, the weights the package ships "
+                                   "(hjgym/problems/weights/rocket.npz). For the shipped network, `hjgym leaderboard "
+                                   "rocket_verification` runs the same from its manifest.")
     p.add_argument("value_function", help="a rocket value function saved by hjgym train-value (.npz)")
     p.add_argument("--samples", type=int, default=None, help="scenario states N (default: the report's 50,000)")
     p.add_argument("--command", required=True, help="the training command, for the record")
@@ -18,7 +20,8 @@ def add_parser(sub) -> None:
     p.add_argument("--previous", default=None, help="the previous verification.json, for a comparison")
     p.add_argument("--conditional-rounds", type=int, default=None,
                    help="rounds of the conditional certificate, each 36,825 in-set rollouts (default: the report's 3)")
-    p.add_argument("--out-dir", default="leaderboards/rocket", help="where verification.{md,json} go")
+    p.add_argument("--out-dir", default="leaderboards/rocket_verification",
+                   help="where the report (README.md) and its record (verification.json) go")
     p.add_argument("--ship", action="store_true", help="also write hjgym/problems/weights/rocket.npz")
     p.add_argument("--record", default=None,
                    help="a verification.json this command wrote for the same file: reuse its scenarios' results "

@@ -161,7 +161,7 @@ class RocketLandingEnv(HJEnv):
     for ``action_repeat`` simulation steps. The ground is z = 0.
     The value function is learned (DeepReach): ``value_function()`` gives the one passed in
     (``value_function=...``), else the shipped 3 x 256 network at its scenario-verified level
-    (``leaderboards/rocket/verification.md`` says how good it is: far smaller than the paper's).
+    (``leaderboards/rocket_verification/README.md`` says how good it is: far smaller than the paper's).
 
     ## Action Space
     ``Box(-250, 250, (2,), float32)``: the thrusts (u_y, u_z), the paper's box. Out-of-bounds or

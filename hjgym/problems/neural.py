@@ -41,7 +41,7 @@ def dubins_disk(speed: float = 0.6, turn_rate: float = 1.1, radius: float = 0.25
         horizon=horizon, mode="safety")
 
 
-#: the shipped rocket network's settings (see leaderboards/rocket/verification.md): 3 x 256 sine
+#: the shipped rocket network's settings (see leaderboards/rocket_verification/README.md): 3 x 256 sine
 #: layers, batch 8,192, Adam at 1e-4 halved every 3,000 steps, a 4,000-step time curriculum after
 #: 200 at t = T, 10,000 steps; the backward pass in float32 (the run was made on a CPU without
 #: bfloat16 matrix units, where float32 is faster: bench/RESULTS.md). The value scale is pinned

@@ -1,7 +1,7 @@
 """Value functions shipped with hjgym: trained weights under ``hjgym/problems/weights``.
 
 ``shipped_value_function("rocket")`` loads the rocket's network (trained with
-``hjgym train-value rocket``; leaderboards/rocket/verification.md has its record), checks that it
+``hjgym train-value rocket``; leaderboards/rocket_verification/ has its record), checks that it
 was trained for this version's rocket problem (dynamics, target, domain: the fingerprint), and
 by default returns it at its verified level, ``vf.with_level(delta)``, so that filters enforce
 the verified reach set {V <= delta}.

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from hjgym.boards import index, leaderboard, training
+from hjgym.boards import index, leaderboard, rocket, training
 from hjgym.boards.manifest import KINDS, board_names, manifest_kind, read_manifest
 from hjgym.cli import main
 from hjgym.harness.specs import SpecError
@@ -16,7 +16,8 @@ LEADERBOARDS = Path(__file__).resolve().parents[2] / "leaderboards"
 
 
 def test_every_shipped_manifest_declares_its_kind_and_its_loader_reads_it():
-    loaders = {"evaluate": leaderboard.load_manifest, "train-then-evaluate": training.load_manifest}
+    loaders = {"evaluate": leaderboard.load_manifest, "train-then-evaluate": training.load_manifest,
+               "verification": rocket.load_manifest}
     assert set(loaders) == set(KINDS) == set(index.ROWS)  # every kind has its loader and its row in the index
     seen = set()
     for name in board_names(LEADERBOARDS):
@@ -73,3 +74,55 @@ def test_leaderboard_runs_a_training_board_and_refuses_its_missing_options(capsy
     assert "has no --quick" in capsys.readouterr().err
     manifest = json.loads((LEADERBOARDS / "dubins" / "manifest.json").read_text())
     assert manifest["kind"] == "evaluate"
+
+
+def test_the_verification_board_rewrites_its_committed_page_from_its_record(tmp_path, capsys):
+    """`hjgym leaderboard rocket_verification` on a copy of the board: the shipped network is the one
+    its record reports, so nothing is rolled out and the page and the record come back as committed
+    (its entry for the previous network kept). --quick is refused by name."""
+    import shutil
+
+    root = tmp_path / "boards"
+    shutil.copytree(LEADERBOARDS / "rocket_verification", root / "rocket_verification")
+    assert main(["leaderboard", "rocket_verification", "--root", str(root)]) == 0
+    assert "wrote" in capsys.readouterr().out
+    board, committed = root / "rocket_verification", LEADERBOARDS / "rocket_verification"
+    assert (board / "README.md").read_text() == (committed / "README.md").read_text()
+    assert json.loads((board / "verification.json").read_text()) == json.loads(
+        (committed / "verification.json").read_text())
+    assert json.loads((board / "verification.json").read_text())["previous"]["fingerprint"]  # kept from the record
+    assert main(["leaderboard", "rocket_verification", "--quick", "--root", str(root)]) == 2
+    assert "has no --quick" in capsys.readouterr().err
+
+
+def test_a_verification_manifest_is_checked_and_another_network_s_record_is_not_reused(tmp_path, capsys):
+    import shutil
+
+    board = tmp_path / "rocket_verification"
+    shutil.copytree(LEADERBOARDS / "rocket_verification", board)
+    manifest = json.loads((board / "manifest.json").read_text())
+    for extra, message in (({"episodes": 3}, r"unknown keys \['episodes'\]"),
+                           ({"problem": "dubins"}, "only the rocket has a verification report"),
+                           ({"machine": None}, r"\['machine'\] must be given")):
+        (board / "manifest.json").write_text(json.dumps({**manifest, **extra}))
+        with pytest.raises(SpecError, match=message):
+            rocket.run_verification_board(board / "manifest.json")
+    # a stored record of another network: verified again (here refused at once, for its few samples)
+    record = json.loads((board / "verification.json").read_text())
+    (board / "verification.json").write_text(json.dumps({**record, "fingerprint": "0" * 64}))
+    (board / "manifest.json").write_text(json.dumps({**manifest, "samples": 2000}))
+    with pytest.raises(ValueError, match="2000 samples cannot certify"):
+        rocket.run_verification_board(board / "manifest.json")
+    assert "reports another network" in capsys.readouterr().out
+
+
+def test_the_report_never_overwrites_another_board_s_page(tmp_path):
+    import shutil
+
+    shutil.copytree(LEADERBOARDS / "dubins", tmp_path / "dubins", ignore=shutil.ignore_patterns("*.traces", "*.jsonl"))
+    record = LEADERBOARDS / "rocket_verification" / "verification.json"
+    from hjgym.problems.shipped import WEIGHTS_DIR
+
+    with pytest.raises(ValueError, match="holds a 'evaluate' board, whose README.md is its own page"):
+        rocket.verify_and_report(WEIGHTS_DIR / "rocket.npz", command="c", machine="m", record=record,
+                                 out_dir=tmp_path / "dubins")

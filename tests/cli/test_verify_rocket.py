@@ -9,7 +9,7 @@ from hjgym.cli import main
 from hjgym.problems.shipped import WEIGHTS_DIR
 
 ROOT = Path(__file__).resolve().parents[2]
-RECORD = ROOT / "leaderboards" / "rocket" / "verification.json"
+RECORD = ROOT / "leaderboards" / "rocket_verification" / "verification.json"
 SHIPPED = WEIGHTS_DIR / "rocket.npz"
 
 
@@ -34,7 +34,7 @@ def test_a_record_of_the_same_network_is_reused_and_rewritten(tmp_path, capsys):
     assert written["fingerprint"] == stored["fingerprint"]
     assert written["verification"] == stored["verification"] and written["errors"] == stored["errors"]
     assert written["machine"] == "test" and written["command"] == "hjgym train-value rocket"
-    assert "`hjgym verify-rocket`" in (tmp_path / "out" / "verification.md").read_text()
+    assert "`hjgym verify-rocket`" in (tmp_path / "out" / "README.md").read_text()
     # a record of another network is refused, naming both files
     other = dict(stored, fingerprint="0" * 16)
     (tmp_path / "other.json").write_text(json.dumps(other))
