@@ -19,6 +19,10 @@ As in ``hjgym train``, **the agent learns from the action it proposed**: the buf
 actor's (squashed, in-bounds) action, not the filter's; the environment receives the filtered one.
 A terminated episode does not bootstrap; a truncated one bootstraps from its last observation
 (``info["final_obs"]``).
+
+Written here, on optax and equinox, for the reason `hjgym.baselines.jax_ppo` gives (rejax, the
+maintained JAX SAC, pulls gymnax and its older Gymnasium pin); its module face is the PPO's, which
+`hjgym.baselines.jax_training` reads.
 """
 
 from __future__ import annotations
