@@ -69,18 +69,12 @@ class PPOConfig:
     seed: int = 0
 
     def __post_init__(self):
-        for name in ("total_steps", "num_envs", "num_steps", "epochs", "minibatches"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive integer; got {value!r}")
+        check_settings(self, ("total_steps", "num_envs", "num_steps", "epochs", "minibatches"),
+                       ("learning_rate", "gamma", "gae_lambda", "clip", "ent_coef", "vf_coef", "max_grad_norm",
+                        "log_std_init"))
         if (self.num_envs * self.num_steps) % self.minibatches:
             raise ValueError(f"num_envs * num_steps = {self.num_envs * self.num_steps} must be divisible by "
                              f"minibatches = {self.minibatches}")
-        for name in ("learning_rate", "gamma", "gae_lambda", "clip", "ent_coef", "vf_coef", "max_grad_norm",
-                     "log_std_init"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ValueError(f"{name} must be a finite number; got {value!r}")
         if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1 and self.learning_rate > 0 and self.clip > 0):
             raise ValueError("need 0 < gamma <= 1, 0 <= gae_lambda <= 1, learning_rate > 0 and clip > 0; got "
                              f"{self.gamma}, {self.gae_lambda}, {self.learning_rate}, {self.clip}")
@@ -105,6 +99,19 @@ class PPOConfig:
     def planned_steps(self) -> int:
         """The environment steps `train_ppo` takes: ``total_steps`` rounded up to whole rollouts."""
         return self.updates * self.round_steps
+
+
+def check_settings(config, positive_ints, finite_numbers) -> None:
+    """A ValueError naming the first of ``positive_ints`` that is not an integer >= 1, or of
+    ``finite_numbers`` that is not a finite number (the learners' settings dataclasses)."""
+    for name in positive_ints:
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be a positive integer; got {value!r}")
+    for name in finite_numbers:
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ValueError(f"{name} must be a finite number; got {value!r}")
 
 
 def _mlp(key, sizes, last_scale):

@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from hjgym.baselines.jax_ppo import _forward, _metrics_of, _mlp
+from hjgym.baselines.jax_ppo import _forward, _metrics_of, _mlp, check_settings
 
 __all__ = ["POLICY_KIND", "UPDATE_FIELDS", "Config", "SACActor", "SACConfig", "SACPolicyController", "controller",
            "load_policy", "load_sac_policy", "save_policy", "save_sac_policy", "train", "train_sac"]
@@ -80,17 +80,11 @@ class SACConfig:
     def __post_init__(self):
         if self.gradient_steps is None:
             self.gradient_steps = self.num_envs
-        for name in ("total_steps", "num_envs", "gradient_steps", "chunk", "buffer_size", "batch_size"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive integer; got {value!r}")
+        check_settings(self, ("total_steps", "num_envs", "gradient_steps", "chunk", "buffer_size", "batch_size"),
+                       ("learning_rate", "gamma", "tau", "ent_coef_init"))
         if isinstance(self.learning_starts, bool) or not isinstance(self.learning_starts, int) \
                 or self.learning_starts < 0:
             raise ValueError(f"learning_starts must be an integer >= 0; got {self.learning_starts!r}")
-        for name in ("learning_rate", "gamma", "tau", "ent_coef_init"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ValueError(f"{name} must be a finite number; got {value!r}")
         if not (0 < self.gamma <= 1 and 0 < self.tau <= 1 and self.learning_rate > 0 and self.ent_coef_init > 0):
             raise ValueError("need 0 < gamma <= 1, 0 < tau <= 1, learning_rate > 0 and ent_coef_init > 0; got "
                              f"{self.gamma}, {self.tau}, {self.learning_rate}, {self.ent_coef_init}")
