@@ -317,6 +317,12 @@ def markdown(record: dict, previous: dict | None = None) -> str:
     return "\n".join(parts)
 
 
+def _same_network(record: dict, meta: dict) -> bool:
+    """Whether a verification record reports the network whose file metadata is ``meta``: the same
+    fingerprint (problem + config) and the same training record."""
+    return record.get("fingerprint") == meta.get("fingerprint") and record.get("training") == meta.get("training")
+
+
 def verify_and_report(value_function, *, command: str, machine: str, samples: int = COMPARE_N,
                       previous=None, out_dir="leaderboards/rocket_verification", ship: bool = False, record=None,
                       conditional_rounds: int = CONDITIONAL_ROUNDS, echo=print) -> dict:
@@ -350,7 +356,7 @@ def verify_and_report(value_function, *, command: str, machine: str, samples: in
               "config": meta["config"], "command": command, "machine": machine}
     if record:
         done = json.loads(Path(record).read_text())
-        if done.get("fingerprint") != meta["fingerprint"] or done.get("training") != meta["training"]:
+        if not _same_network(done, meta):
             raise ValueError(f"{record} reports another value function than {value_function}")
         report.update({k: v for k, v in done.items() if k not in report and k != "previous"})
     else:
@@ -411,7 +417,7 @@ def run_verification_board(path, *, recompute: bool = False, echo=print) -> Path
     if stored.is_file() and not recompute:
         done = json.loads(stored.read_text())
         meta = nio.load(source, rocket()).metadata
-        if done.get("fingerprint") == meta.get("fingerprint") and done.get("training") == meta.get("training"):
+        if _same_network(done, meta):
             record, previous = stored, done.get("previous")
         else:
             echo(f"{stored} reports another network than {source}: verifying it again")
