@@ -30,6 +30,7 @@ def test_off_a_terminal_the_bar_is_a_few_plain_lines(mininterval, monkeypatch):
     assert "100%" in lines[-1] and "1000/1000" in lines[-1]
 
 
+@pytest.mark.slow  # 4 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_a_solve_that_converges_early_ends_its_bar_there(capsys):
     from hjgym.dynamics import Dubins3D
     from hjgym.reach import Grid, solve

@@ -40,6 +40,7 @@ def directions(rng, dim, n=8):
     return c.astype(np.float32)
 
 
+@pytest.mark.slow  # 8 s on 2 cores: past the fast loop's budget of 3 s a test
 @SETTINGS
 @given(boxes())
 def test_box_support_argmax_vs_vertices(box_rng):
@@ -61,6 +62,7 @@ def test_box_support_argmax_vs_vertices(box_rng):
     np.testing.assert_allclose(np.asarray(box.max_magnitudes()), np.maximum(abs(lo), abs(hi)), rtol=1e-6)
 
 
+@pytest.mark.slow  # 7 s on 2 cores: past the fast loop's budget of 3 s a test
 @SETTINGS
 @given(balls())
 def test_ball_support_argmax_vs_samples(ball_rng):
@@ -214,6 +216,7 @@ def test_bad_inputs_raise_value_error(make, match):
         make()
 
 
+@pytest.mark.slow  # 5 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_target_gradients_are_finite_and_match_finite_differences():
     """jax.grad of every target is finite everywhere -- inside a box (where the exact distance's
     outside part is the norm of a zero vector), at a sphere's centre, on faces -- and equals central
@@ -248,6 +251,7 @@ def test_target_gradients_are_finite_and_match_finite_differences():
         assert smooth.mean() > 0.97, f"{name}: gradient differs from differences at {(~smooth).sum()} points"
 
 
+@pytest.mark.slow  # 3 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_ball_support_has_a_finite_gradient_at_zero():
     """The support function's gradient at c = 0 was NaN (a bare square root): a disk control set
     (Rocket6D.with_disk_control) then gave a non-finite training loss at step 0. Away from 0 it is

@@ -132,6 +132,7 @@ def test_configs_validate():
 SYSTEMS = [hjgym.dynamics.Blimp4D(), hjgym.dynamics.Rocket6D(), hjgym.dynamics.Dubins3D()]
 
 
+@pytest.mark.slow  # 11 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize("dyn", SYSTEMS, ids=lambda d: type(d).__name__)
 def test_polynomial_trig_is_the_same_model_without_xla_sin_cos(dyn):
     import jax
@@ -202,6 +203,7 @@ def test_mppi_with_polynomial_trig_gives_the_same_plan(case):
 
 
 # ---- MPPI ------------------------------------------------------------------------------------
+@pytest.mark.slow  # 7 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_mppi_update_is_pure_and_improves_on_its_warm_start():
     import jax
 
@@ -261,6 +263,7 @@ def _dubins_fast(ids):
     return [e if "Dubins" in e else pytest.param(e, marks=pytest.mark.slow) for e in ids]
 
 
+@pytest.mark.slow  # 8 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize("env_id", _dubins_fast(ENV_IDS))
 def test_mppi_lowers_the_cost_against_a_random_controller(env_id):
     kwargs = {} if "Rocket" in env_id else {"terminate_on_collision": False}
@@ -341,6 +344,7 @@ def test_zero_thrust_is_the_true_optimum_of_the_paper_rocket_cost():
     assert float(info.plan_cost) <= j0 * (1 + 1e-6) and float(jnp.max(jnp.abs(plan))) < 1.0
 
 
+@pytest.mark.slow  # 4 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_shooting_mpc_reaches_the_goal_when_the_obstacles_are_ignored():
     env = gym.make("hjgym/DubinsClutter-v0", terminate_on_collision=False)
     ctrl = default_nominal(env)

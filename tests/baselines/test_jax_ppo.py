@@ -72,6 +72,7 @@ def test_saved_policy_loads_bitwise_and_damage_is_refused(tmp_path):
         load_jax_policy(tmp_path / "bad.npz")
 
 
+@pytest.mark.slow  # 14 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize("filter_name", [pytest.param("lr", marks=pytest.mark.slow), "none"])
 def test_cli_trains_with_the_jax_backend_and_the_agent_loads(filter_name, tmp_path, capsys, dubins_vf):
     """The command trains, writes and loads; with the filter (slow: its compilation) no step violates."""

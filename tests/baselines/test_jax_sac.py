@@ -49,6 +49,7 @@ def test_config_names_bad_settings_and_counts_steps():
     assert SACConfig(total_steps=10, num_envs=8, chunk=64, learning_starts=1000).chunks == 3  # one learning chunk
 
 
+@pytest.mark.slow  # 7 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_actor_actions_lie_in_the_box_and_its_log_probability_is_a_density():
     """Sampled actions lie in [low, high]; the log-probability ``sample`` gives is that of the
     squashed value's density, which integrates to 1 over (-1, 1): checked against its definition
@@ -72,6 +73,7 @@ def test_actor_actions_lie_in_the_box_and_its_log_probability_is_a_density():
     assert abs(np.sum(np.exp(log_density(y[:-1], mean[0], log_std[0])) * np.diff(y)) - 1.0) < 1e-3
 
 
+@pytest.mark.slow  # 6 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_saved_policy_loads_bitwise_and_damage_is_refused(tmp_path):
     actor = SACActor.init(jax.random.key(0), -np.ones(3), np.ones(3), -np.ones(2), np.ones(2), (8, 8))
     path = save_sac_policy(actor, tmp_path / "policy.npz", {"note": "test"})

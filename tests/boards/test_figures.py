@@ -30,6 +30,7 @@ def _summary(label, min_distance, successes=1):
                    0.0 if min_distance > 0 else 5.0, 100)
 
 
+@pytest.mark.slow  # 4 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_every_figure_draws(tmp_path, dubins_vf):
     from hjgym.problems import get_problem
 

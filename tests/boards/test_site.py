@@ -189,6 +189,7 @@ def _number(text: str) -> float:
     return float(text.split()[0].split("/")[0].rstrip("%"))
 
 
+@pytest.mark.slow  # 10 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_site_in_headless_chromium(site):
     """Every page loads with no console error and every figure decodes; clicking a column header
     sorts the table by it, ascending then descending, keeping its rows."""

@@ -71,6 +71,7 @@ def batched(dyn, mode):
     return jax.jit(jax.vmap(one))
 
 
+@pytest.mark.slow  # 9 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("name", sorted(SYSTEMS))
 def test_hamiltonian_is_attained_by_optimal_inputs(name, mode):
@@ -86,6 +87,7 @@ def test_hamiltonian_is_attained_by_optimal_inputs(name, mode):
         assert np.all(np.asarray(dyn.disturbance_set.contains(d, atol=1e-4)))
 
 
+@pytest.mark.slow  # 16 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("name", sorted(SYSTEMS))
 def test_optimal_inputs_form_a_saddle_point(name, mode):
@@ -117,6 +119,7 @@ def test_optimal_inputs_form_a_saddle_point(name, mode):
         assert np.all(np.abs(brute - h) <= 0.05 * (1 + np.abs(beta).sum(1) + np.abs(gamma).sum(1)))
 
 
+@pytest.mark.slow  # 6 s on 2 cores: past the fast loop's budget of 3 s a test
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), mode=st.sampled_from(MODES), speed=st.floats(0.05, 3.0))
 def test_dubins_hamiltonian_closed_form(seed, mode, speed):
@@ -131,6 +134,7 @@ def test_dubins_hamiltonian_closed_form(seed, mode, speed):
     assert u == pytest.approx(mode_sign(mode) * 0.6 * np.sign(p[2]))
 
 
+@pytest.mark.slow  # 4 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_zero_costate_picks_the_centre_and_gives_zero():
     x = np.array([0.1, 0.2, 0.3, 0.4], np.float32)
     dyn = Blimp4D()
@@ -153,6 +157,7 @@ def test_blimp_disturbance_opposes_the_controller():
     assert float(dyn.hamiltonian(x, p, "liveness")) == pytest.approx(drift + 0.5 * 5.0, rel=1e-6)
 
 
+@pytest.mark.slow  # 20 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("name", sorted(SYSTEMS))
 def test_dissipation_bound_dominates_hamiltonian_gradient(name, mode):

@@ -54,6 +54,7 @@ class RocketStandIn(ValueFunction):
 
 
 
+@pytest.mark.slow  # 9 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_import_registers_ids_without_loading_jax_or_pymunk():
     code = ("import sys, hjgym, gymnasium as gym; "
             f"assert all(i in gym.registry for i in {IDS!r}), 'not registered'; "
@@ -76,6 +77,7 @@ def test_gym_make_without_importing_hjgym_first():
         == "(1,)"
 
 
+@pytest.mark.slow  # 17 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize("env_id", IDS)
 def test_checkers_on_the_bare_environment(env_id):
     from stable_baselines3.common.env_checker import check_env as sb3_check_env

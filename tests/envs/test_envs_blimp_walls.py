@@ -45,6 +45,7 @@ def towards_nearest_wall(x) -> np.ndarray:
     return np.array([0.0, np.clip(4.0 * error, -math.pi, math.pi)], np.float32)
 
 
+@pytest.mark.slow  # 12 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_registered_with_a_native_vector_env_and_its_own_problem(blimp_walls_vf):
     assert gym.spec(WALLS).vector_entry_point is not None
     vec = gym.make_vec(WALLS, num_envs=2, vectorization_mode="vector_entry_point")
@@ -147,6 +148,7 @@ def test_the_value_function_has_a_band_along_the_walls(blimp_walls_vf):
     assert v[0] < 0 < v[1] and v[2] > 0 and v[3] < 0 < v[4], v
 
 
+@pytest.mark.slow  # 4 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize("disturbance", ["random", pytest.param("adversarial", marks=pytest.mark.slow)])
 def test_least_restrictive_keeps_a_wall_seeking_policy_inside(blimp_walls_vf, disturbance):
     """Under LR (epsilon = 0.12, sampled-data ``step="env"``) the policy that flies straight at the

@@ -96,6 +96,7 @@ def test_a_second_env_of_one_id_shares_the_compilation_and_traces_nothing(env_id
     assert all(a is b for a, b in zip(compiled_of(first), compiled_of(vec), strict=True))
 
 
+@pytest.mark.slow  # 5 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize("env_id", [  # the Dubins car's case in the fast loop, the others slow
     i if i == "hjgym/DubinsClutter-v0" else pytest.param(i, marks=pytest.mark.slow)
     for i in IDS if i != "hjgym/DubinsClutterPhysics-v0"])

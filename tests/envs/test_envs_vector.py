@@ -54,6 +54,7 @@ def rollouts(env_id, kwargs, mode, steps=25, n=3):
     return native, out
 
 
+@pytest.mark.slow  # 7 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
 @pytest.mark.parametrize("env_id,kwargs", CASES)
 def test_native_vector_env_matches_single_envs(env_id, kwargs, mode):

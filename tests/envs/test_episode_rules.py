@@ -42,6 +42,7 @@ def test_truth_table_in_numpy_and_jax(terminate_on_collision, unfinished_is_cost
         **kwargs, "horizon_steps": None})["truncated"].any()
 
 
+@pytest.mark.slow  # 8 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_the_rocket_costs_one_on_the_step_an_unlanded_episode_ends_in_both_forms():
     """The rocket's constraint is liveness: with no thrust from a start beside the pad, the episode
     ends (it falls out or the horizon truncates it) without landing, and that step -- only that one --

@@ -61,6 +61,7 @@ def _compare_with_gymnasium(env_id, params, n, steps, seed, **kwargs):
     return worst, differ, compared, seen
 
 
+@pytest.mark.slow  # 21 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize("env_id, kwargs, events", [
     ("hjgym/DubinsClutter-v0", {}, ("collision",)),
     ("hjgym/Blimp-v0", {}, ("collision",)),
@@ -89,6 +90,7 @@ def test_adversarial_wind_is_d_star_of_the_value_function_as_in_the_gymnasium_en
     assert float(jnp.linalg.norm(d(params))) == pytest.approx(0.5, rel=1e-5)
 
 
+@pytest.mark.slow  # 5 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_random_wind_is_uniform_in_the_disk():
     params = make("hjgym/Blimp-v0", disturbance="random")
     _, state = _reset(jax.random.key(0), params)
@@ -103,6 +105,7 @@ def test_random_wind_is_uniform_in_the_disk():
     assert np.histogram(angle, bins=8, range=(-math.pi, math.pi))[0].min() > 20000 / 8 * 0.9
 
 
+@pytest.mark.slow  # 12 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize("env_id", ["hjgym/DubinsClutter-v0", "hjgym/Blimp-v0", "hjgym/RocketLanding-v0"],
                          ids=["dubins", "blimp", "rocket"])
 def test_starts_have_the_gymnasium_env_distribution(env_id):
@@ -136,6 +139,7 @@ def test_step_resets_an_ended_episode_and_keeps_its_last_observation():
     np.testing.assert_allclose(np.asarray(obs), np.asarray(state.x))
 
 
+@pytest.mark.slow  # 4 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_truncates_at_the_horizon():
     params = make("hjgym/DubinsClutter-v0", horizon=1.0)  # 20 steps of 0.05 s
     _, state = _reset(jax.random.key(0), params)
@@ -144,6 +148,7 @@ def test_truncates_at_the_horizon():
     assert np.flatnonzero(done).tolist() == [19, 39] and np.array_equal(done, truncated)
 
 
+@pytest.mark.slow  # 14 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_first_episode_summarises_the_steps_before_the_first_reset():
     params = make("hjgym/DubinsClutter-v0", horizon=1.0)  # episodes of 20 steps
     policy = lambda o, k: jnp.full(1, 0.75)  # noqa: E731  (circles: the clearance changes every step)

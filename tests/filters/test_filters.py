@@ -118,6 +118,7 @@ def _obstacle_seeking(turn):
 
 
 # ---- invariants ------------------------------------------------------------------------------
+@pytest.mark.slow  # 6 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_least_restrictive_returns_nominal_exactly_above_epsilon(dubins_small):
     problem, vf = dubins_small
     rng = np.random.default_rng(0)
@@ -137,6 +138,7 @@ def test_least_restrictive_returns_nominal_exactly_above_epsilon(dubins_small):
     np.testing.assert_array_equal(np.asarray(u)[~above], np.asarray(u_star)[~above])
 
 
+@pytest.mark.slow  # 12 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize("name,params", [
     ("least_restrictive", {"epsilon": EPS}),
     ("smooth_least_restrictive", {"epsilon": EPS}),

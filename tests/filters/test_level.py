@@ -130,6 +130,7 @@ def test_level_is_refused_for_what_it_does_not_cover(wall):
         LevelSettings(screen=float("nan"))
 
 
+@pytest.mark.slow  # 6 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_filters_switch_and_settle_at_level_plus_epsilon(wall):
     """LR hands over to pi* at V <= level + epsilon (not at epsilon); SB's bound is
     -gamma (V - level - epsilon)."""

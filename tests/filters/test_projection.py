@@ -245,6 +245,7 @@ def check_box_result(res, problem):
     return u_ref
 
 
+@pytest.mark.slow  # 5 s on 2 cores: past the fast loop's budget of 3 s a test
 @SETTINGS
 @given(box_problems())
 def test_box_matches_float64_references(problem):
@@ -399,6 +400,7 @@ def check_ball_result(res, problem):
         assert float(res.multiplier) >= 0
 
 
+@pytest.mark.slow  # 5 s on 2 cores: past the fast loop's budget of 3 s a test
 @SETTINGS
 @given(ball_problems())
 def test_ball_matches_bisection(problem):

@@ -90,6 +90,7 @@ def well_posed(draw):
     return u0, a, c, lo, hi, equality
 
 
+@pytest.mark.slow  # 7 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize("solver", SOLVERS)
 @settings(max_examples=150, deadline=None)
 @given(problem=well_posed())
@@ -110,6 +111,7 @@ def test_agrees_with_exact_solver(solver, problem):
     assert (abs(slack) if equality else slack) <= 1e-7 * scale * (1 + np.abs(a).sum())
 
 
+@pytest.mark.slow  # 4 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_proxqp_settings_never_call_a_feasible_problem_empty():
     """Regression for the ProxQP settings: at tight tolerances alone it called ~1-2 % of these
     feasible problems infeasible (and at its defaults returned wrong optima)."""

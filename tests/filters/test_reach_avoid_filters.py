@@ -137,6 +137,7 @@ def test_the_reach_avoid_level_is_found_from_fallback_rollouts(problem, level):
     assert "reach-avoid level c = " in level.summary()
 
 
+@pytest.mark.slow  # 4 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_the_reach_avoid_level_is_cached_under_the_obstacle_s_values(problem, level, tmp_path):
     dyn, vf = problem
     first = cached_safe_level(dyn, vf, target, DT, tmp_path, settings=LEVEL_SETTINGS, obstacle=obstacle)

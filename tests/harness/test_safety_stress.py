@@ -29,6 +29,7 @@ def test_default_filters_keep_the_dubins_car_out(dubins_vf, name, params, nomina
     assert r.intervention_rate > 0.05  # the nominal did push: the filter had work to do
 
 
+@pytest.mark.slow  # 5 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_the_stress_run_catches_the_continuous_filter(dubins_vf):
     venv = DubinsClutterVectorEnv(num_envs=EPISODES, value_function=dubins_vf, horizon=10.0)
     r = stress_cell(venv, "smooth_blending", "greedy", EPISODES, gamma=4.0, step=None, level=0)

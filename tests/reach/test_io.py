@@ -87,6 +87,7 @@ def load_outcome(path, reference):
     return "same"
 
 
+@pytest.mark.slow  # 4 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_every_flipped_byte_is_detected_or_harmless(tmp_path):
     """Flip each byte of a file (and every fifth one completely): loading raises ValueFunctionFileError (never
     another exception) or, for bytes zip does not use (timestamps, ...), gives the same content."""
@@ -425,6 +426,7 @@ def test_processes_filling_one_cache_file_at_once_compute_it_once(tmp_path):
         assert "io.fill_lock(path)" in inspect.getsource(fn)
 
 
+@pytest.mark.slow  # 6 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_solve_command_says_whether_it_solved_or_loaded(tmp_path, capsys):
     from hjgym.cli import main
 

@@ -39,6 +39,7 @@ def exact_moving_target(x, t, centre0, velocity, radius, horizon):
     return np.maximum(d, 0.0).min(axis=-1) - radius
 
 
+@pytest.mark.slow  # 7 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_a_moving_target_matches_the_moving_frame():
     c0, v, r, horizon = (-0.5, 0.0), (0.5, 0.0), 0.3, 1.0
     vf = solve(SimpleMotion(), GRID, moving_disk(c0, v, r), horizon, "liveness", times=3, progress=False)
@@ -57,6 +58,7 @@ def test_a_moving_target_matches_the_moving_frame():
                                atol=1e-5)
 
 
+@pytest.mark.slow  # 4 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_a_moving_obstacle_keeps_v_at_its_l_when_the_evader_is_faster():
     """Safety against a disk moving at half the evader's speed: the evader can always open the
     distance (at 1 - 0.5 per second), so V(x, t) = l(x, t) = |x - c(t)| - r at every t."""

@@ -49,6 +49,7 @@ def datasets():
     yield "constant_plus_noise", 1.0 + 1e-4 * rng.standard_normal(n), dx  # below the WENO epsilon
 
 
+@pytest.mark.slow  # 12 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize("name", sorted(REFERENCE))
 @pytest.mark.parametrize(("label", "phi", "dx"), list(datasets()), ids=[d[0] for d in datasets()])
 def test_matches_hj_reachability(name, label, phi, dx):
@@ -61,6 +62,7 @@ def test_matches_hj_reachability(name, label, phi, dx):
     assert np.max(np.abs(right - ref_right)) <= tol
 
 
+@pytest.mark.slow  # 4 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize("name", sorted(REFERENCE))
 def test_exact_for_linear_data_and_upwind_sides(name):
     """Linear data: both sides give the slope. A kink |x|: the left side sees -1, the right +1."""
@@ -91,6 +93,7 @@ def test_steep_data_stays_finite_and_bounded(name, scale):
         assert np.abs(left).max() <= bound and np.abs(right).max() <= bound
 
 
+@pytest.mark.slow  # 4 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_weno5_is_fifth_order_on_smooth_data():
     errors = []
     for n in (16, 32, 64):
@@ -105,6 +108,7 @@ def test_weno5_is_fifth_order_on_smooth_data():
     assert errors[-1] < 1e-5
 
 
+@pytest.mark.slow  # 4 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize(("name", "order"), [("first_order", 1), ("eno2", 2), ("weno3", 2)])
 def test_lower_order_schemes_converge(name, order):
     errors = []

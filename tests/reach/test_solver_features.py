@@ -31,6 +31,7 @@ FAST_DUBINS = Dubins3D.with_turn_rate(1.0, speed=1.0)
 # ---- output times and monotonicity ------------------------------------------------------------
 
 
+@pytest.mark.slow  # 6 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize("mode", ["safety", pytest.param("liveness", marks=pytest.mark.slow)])
 def test_times_count_gives_ascending_snapshots_ending_at_the_target(mode):
     grid = dubins_grid()
@@ -53,6 +54,7 @@ def test_times_count_gives_ascending_snapshots_ending_at_the_target(mode):
     assert single.metadata["mode"] == mode and single.metadata["horizon"] == 0.6
 
 
+@pytest.mark.slow  # 12 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize("mode", ["safety", "liveness"])
 @pytest.mark.parametrize(("semantics", "accuracy"), [("hj_reachability", "very_high"), ("vi", "low")])
 def test_value_is_nonincreasing_in_the_time_to_go(mode, semantics, accuracy):
@@ -70,6 +72,7 @@ def test_value_is_nonincreasing_in_the_time_to_go(mode, semantics, accuracy):
     assert np.any(v[0] < v[-1] - 0.05)
 
 
+@pytest.mark.slow  # 7 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_explicit_times_are_kept_exactly():
     vf = solve(SimpleMotion(), PLANE, DISK, 1.0, "liveness", times=[0.25, 1.0, 0.0, 0.7], progress=False)
     np.testing.assert_allclose(np.asarray(vf.times), [0.0, 0.25, 0.7, 1.0], atol=1e-6)
@@ -103,6 +106,7 @@ def test_value_is_positively_homogeneous_in_the_target():
 # ---- convergence ---------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # 8 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_convergence_stops_when_the_value_settles():
     """Disturbance faster than the control (1.5 vs 0.5): V falls to -r everywhere once the front has
     crossed the domain (corner distance 2.83 at speed 1), then stops changing."""
@@ -197,6 +201,7 @@ def wrapped_disk(phi0, r=0.6, x_dim=0, phi_dim=1):
     return target
 
 
+@pytest.mark.slow  # 7 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize("n_phi", [9, pytest.param(16, marks=SLOW), pytest.param(27, marks=SLOW)])
 def test_periodic_shift_equivariance(n_phi):
     """Shifting the target by k nodes along the periodic axis shifts V by k nodes, also when the
@@ -213,6 +218,7 @@ def test_periodic_shift_equivariance(n_phi):
     assert (a <= 0).sum() > 1.5 * (evaluate_target(wrapped_disk(phi0), grid) <= 0).sum()
 
 
+@pytest.mark.slow  # 6 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize("n_phi", [9, pytest.param(27, marks=SLOW)])
 def test_periodic_axis_first_or_last_gives_the_same_value(n_phi):
     """The layout (which axis is periodic, which one is padded to the lane width) does not matter."""
@@ -224,6 +230,7 @@ def test_periodic_axis_first_or_last_gives_the_same_value(n_phi):
     np.testing.assert_allclose(np.asarray(a.values[0]), np.asarray(b.values[0]).T, atol=1e-5)
 
 
+@pytest.mark.slow  # 6 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_dubins_value_independent_of_angle_when_target_is():
     """A target that depends on the heading alone gives a V that does not depend on x, y (the
     problem is invariant under translations), and that is symmetric about phi = 0 like the target."""
@@ -250,6 +257,7 @@ def test_semantics_vi_and_hj_reachability_give_the_same_brt():
     assert hjr.metadata["settings"]["semantics"] == "hj_reachability"
 
 
+@pytest.mark.slow  # 3 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_all_accuracy_presets_agree_and_are_recorded():
     grid = dubins_grid(24)
     reference = np.asarray(solve(FAST_DUBINS, grid, DISK, 0.8, "safety", accuracy="very_high",

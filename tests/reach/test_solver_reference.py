@@ -32,6 +32,7 @@ def simple_motion_liveness(n, horizon=0.5, r=0.5, settings=None):
     return grid, np.asarray(vf.values[0], np.float64), exact, rho
 
 
+@pytest.mark.slow  # 4 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_simple_motion_liveness_closed_form():
     horizon, r = 0.5, 0.5
     grid, v, exact, rho = simple_motion_liveness(81, horizon, r)
@@ -46,6 +47,7 @@ def test_simple_motion_liveness_closed_form():
     np.testing.assert_allclose(v[rho < horizon - 0.15], -r, atol=2e-3)
 
 
+@pytest.mark.slow  # 4 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_simple_motion_liveness_intermediate_times():
     """V(x, t) for several t, from one solve: the cone shrinks linearly with the time to go."""
     horizon, r = 0.6, 0.3
@@ -88,6 +90,7 @@ def test_control_dominates_safety_keeps_the_obstacle():
     assert np.array_equal(v <= 0, rho - 0.55 <= 0)
 
 
+@pytest.mark.slow  # 4 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_double_integrator_liveness_closed_form():
     horizon, r = 0.5, 0.2
     grid = Grid((-2.0, -2.5), (2.0, 2.5), (81, 101))
@@ -124,6 +127,7 @@ def test_first_order_scheme_keeps_the_maximum_principle():
     assert v[inner].min() <= -r + 1e-6  # and the reachable region is at -r
 
 
+@pytest.mark.slow  # 3 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize(("accuracy", "min_ratio", "finest"), [
     # the fast loop keeps the default scheme; the lower orders are under the slow marker
     pytest.param("low", 1.8, 0.015, marks=pytest.mark.slow),  # first order

@@ -96,6 +96,7 @@ class HJDubinsDrift(hj.dynamics.ControlAndDisturbanceAffineDynamics):
         return jnp.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]])
 
 
+@pytest.mark.slow  # 6 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_dubins_with_a_velocity_disturbance_matches_hj_reachability():
     """The disturbance of the physics twin's problem: the BRT grows past the undisturbed one."""
     lo, hi, shape, horizon = (-1.5, -1.5, -math.pi), (1.5, 1.5, math.pi), (31, 31, 27), 1.0

@@ -117,6 +117,7 @@ def test_periodic_wrap_around():
     np.testing.assert_allclose(g[1], np.broadcast_to(np.cos(phi + 0.4) * np.sin(h) / h, grid.shape), rtol=1e-4)
 
 
+@pytest.mark.slow  # 6 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_time_varying_value_is_linear_between_snapshots():
     times = [0.0, 1.0, 3.0]
     base = on_grid(bilinear, GRID2)
@@ -175,6 +176,7 @@ def test_check_domain_names_the_bad_state():
         vf.check_domain(np.array([[0.0, 1.0], [0.0, -0.5], [5.0, 5.0]]))
 
 
+@pytest.mark.slow  # 5 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_jit_vmap_and_batch_shapes():
     vf = GridValueFunction(GRID2, on_grid(bilinear, GRID2), times=[0.0])
     x = random_states(GRID2, 12, seed=4)

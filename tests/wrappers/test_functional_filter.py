@@ -111,6 +111,7 @@ def test_random_episodes_never_collide_on_a_coarse_grid(name, dubins_vf):
     assert collided.sum() == 0 and clearance.min() > 0.0, (collided.sum(), clearance.min(), env.filter.level)
 
 
+@pytest.mark.slow  # 5 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_the_step_reports_what_the_filter_did(dubins_vf):
     env = make_filtered(ENV, "least_restrictive", value_function=dubins_vf)
     # heading straight at the first disk's edge, close: the filter must take over

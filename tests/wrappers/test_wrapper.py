@@ -164,6 +164,7 @@ def test_user_environment_with_state_fn(problem_vf):
     assert info["safety_filter"]["value"] == pytest.approx(float(vf.value(np.array([1.0, 0.6, 0.0]))), abs=1e-6)
 
 
+@pytest.mark.slow  # 3 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_vector_wrapper_matches_single_decisions(problem_vf):
     problem, vf = problem_vf
     n = 4
@@ -284,6 +285,7 @@ def test_wrappers_share_one_compilation_and_keep_their_own_parameters(problem_vf
     assert compiled[1] == compiled[0]  # the second step compiled nothing new
 
 
+@pytest.mark.slow  # 8 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_defaults_are_sampled_data_at_the_safe_level(problem_vf, tmp_path, monkeypatch):
     """With no argument but the filter's name, a wrapper filters at the environment's control step
     and at the safe level of hjgym.filters.level (computed once, then read from the cache);
@@ -327,6 +329,7 @@ def test_sampled_data_filter_on_the_rocket_network():
     assert np.all(np.abs(info["safety_filter"]["action"]) <= 250.0)
 
 
+@pytest.mark.slow  # 7 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_info_says_when_the_state_leaves_the_value_functions_domain():
     """The rocket's network is trained on vy, vz in [-200, 200]; a state beyond that is filtered with
     an untrained V, and info says so (single and vector wrappers)."""

@@ -80,6 +80,7 @@ def test_bfloat16_backward_is_close_to_float32():
     np.testing.assert_array_equal(g16, g32)
 
 
+@pytest.mark.slow  # 4 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_siren_initialisation_bounds():
     net = SineNetwork.init(jax.random.PRNGKey(3), 7, 64, 3, w0=30.0)
     assert float(jnp.max(jnp.abs(net.weights[0]))) <= 1 / 7
@@ -97,6 +98,7 @@ def neural_dubins_vf():
     return problem, vf.with_network(net)
 
 
+@pytest.mark.slow  # 19 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_exact_form_meets_the_boundary_condition(neural_dubins_vf):
     problem, vf = neural_dubins_vf
     x = np.random.default_rng(0).uniform(problem.lo, problem.hi, (50, 3)).astype(np.float32)
@@ -104,6 +106,7 @@ def test_exact_form_meets_the_boundary_condition(neural_dubins_vf):
     assert not np.allclose(vf.value(x, 0.0), jax.vmap(problem.target)(x), atol=1e-3)
 
 
+@pytest.mark.slow  # 10 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_derivatives_match_finite_differences(neural_dubins_vf):
     problem, vf = neural_dubins_vf
     x = jnp.asarray([[0.3, -0.4, 0.7], [-0.6, 0.5, -2.0]], jnp.float32)
@@ -135,6 +138,7 @@ def test_periodic_in_angles_and_levels(neural_dubins_vf):
     assert bool(vf.in_domain(jnp.asarray([0.0, 0.0, 7.0]))) and not bool(vf.in_domain(jnp.asarray([1.5, 0, 0])))
 
 
+@pytest.mark.slow  # 6 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_residual_is_the_variational_inequality(neural_dubins_vf):
     problem, vf = neural_dubins_vf
     x = jnp.asarray(np.random.default_rng(1).uniform(problem.lo, problem.hi, (32, 3)), jnp.float32)
@@ -242,6 +246,7 @@ def test_additive_form_trains_with_the_boundary_loss():
     assert res.value_function.form == "additive" and np.all(np.isfinite(res.history[:, 1]))
 
 
+@pytest.mark.slow  # 8 s on 2 cores: over the fast loop's 3 s a test
 def test_save_and_load_with_fingerprint(tmp_path, neural_dubins_vf):
     problem, _ = neural_dubins_vf
     res = train(problem, TINY, progress=False)
@@ -345,6 +350,7 @@ def disk_reach_problem():
                          lo=(-2.0, -2.0), hi=(2.0, 2.0), horizon=1.0, mode="liveness")
 
 
+@pytest.mark.slow  # 4 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_verification_shrinks_an_optimistic_reach_set(disk_reach_problem):
     vf = _constant_rate_vf(disk_reach_problem, 1.2)  # claims {|x| <= 1.4}; the truth is {|x| <= 1.2}
     rep = verify(vf, disk_reach_problem.dynamics, 20_000, epsilon=1e-2, beta=1e-6, dt=0.01, batch_size=4096)
@@ -511,6 +517,7 @@ def test_batch_split_across_two_cpu_devices(tmp_path):
     assert "the batch split across 2 device(s), chunks of 2048, 1 at a time" in cli.stdout
 
 
+@pytest.mark.slow  # 7 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_out_of_domain_policies_of_the_neural_value_function():
     """The grid value functions' out_of_domain choice, for the network: extrapolate (the default,
     what training uses), clamp to the box, or raise."""
@@ -543,6 +550,7 @@ def _constant_offset(vf, offset):
     return vf.with_network(eqx.tree_at(lambda n: (n.weights, n.biases), net, (weights, biases)))
 
 
+@pytest.mark.slow  # 5 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_impossible_values_are_values_no_value_function_of_l_can_have():
     """min l <= V <= l for every value function of l: V = l passes, V = l + 0.1 lies above l
     everywhere, and V = l - (the range of l) lies below min l wherever l is below its mean."""
@@ -570,6 +578,7 @@ def test_training_logs_the_impossible_values_and_records_them():
     assert record["above_l"] == pytest.approx(result.checks[-1, 2])
 
 
+@pytest.mark.slow  # 4 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_verification_samples_the_verification_box_inside_the_training_box():
     """A problem trained on a larger box than the one it is verified on: verification draws its
     states in the verification box; the box is not part of the network's fingerprint."""
@@ -639,6 +648,7 @@ def test_auto_backward_precision_is_chosen_by_the_hardware(monkeypatch):
         TrainConfig(backward_precision="half")
 
 
+@pytest.mark.slow  # 3 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_conditional_certificate_draws_inside_the_set_and_allows_no_violation(disk_reach_problem):
     """The verification code's certificate: N = ceil(log beta / log(1 - eps)) states drawn inside
     the set, zero violations. An optimistic reach set (claims |x| <= 1.4, the truth is 1.2) is
