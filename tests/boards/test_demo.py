@@ -81,7 +81,7 @@ class Turn:
 '''
 
 
-@pytest.mark.slow  # 18 s on 2 cores: over the fast loop's 3 s a test
+@pytest.mark.slow  # 18 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_evaluate_command_with_an_import_path(tmp_path, monkeypatch, capsys):
     (tmp_path / "hjgym_cli_plugin.py").write_text(textwrap.dedent(PLUGIN))
     monkeypatch.syspath_prepend(str(tmp_path))

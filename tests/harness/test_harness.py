@@ -134,7 +134,7 @@ def test_filters_intervene_and_traces_agree_with_rows(cache):
     assert row.metrics.filter_time.mean > 0 and row.metrics.nominal_time.mean > 0
 
 
-@pytest.mark.slow  # 11 s on 2 cores: over the fast loop's 3 s a test
+@pytest.mark.slow  # 11 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_start_states_and_determinism_under_a_seed(cache):
     starts = [(1.0, 0.6, 0.1), (0.8, 0.7, -0.2)]
     a = evaluate(ENV, "zero", "sb", gamma=2.0, start_states=starts, env_kwargs=SMALL)

@@ -246,7 +246,7 @@ def test_additive_form_trains_with_the_boundary_loss():
     assert res.value_function.form == "additive" and np.all(np.isfinite(res.history[:, 1]))
 
 
-@pytest.mark.slow  # 8 s on 2 cores: over the fast loop's 3 s a test
+@pytest.mark.slow  # 8 s on 2 cores: past the fast loop's budget of 3 s a test
 def test_save_and_load_with_fingerprint(tmp_path, neural_dubins_vf):
     problem, _ = neural_dubins_vf
     res = train(problem, TINY, progress=False)
