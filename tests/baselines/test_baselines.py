@@ -264,7 +264,7 @@ def _dubins_fast(ids):
 
 
 @pytest.mark.slow  # 8 s on 2 cores: past the fast loop's budget of 3 s a test
-@pytest.mark.parametrize("env_id", _dubins_fast(ENV_IDS))
+@pytest.mark.parametrize("env_id", ENV_IDS)
 def test_mppi_lowers_the_cost_against_a_random_controller(env_id):
     kwargs = {} if "Rocket" in env_id else {"terminate_on_collision": False}
     env = gym.make(env_id, **kwargs)

@@ -73,9 +73,9 @@ def test_saved_policy_loads_bitwise_and_damage_is_refused(tmp_path):
 
 
 @pytest.mark.slow  # 14 s on 2 cores: past the fast loop's budget of 3 s a test
-@pytest.mark.parametrize("filter_name", [pytest.param("lr", marks=pytest.mark.slow), "none"])
+@pytest.mark.parametrize("filter_name", ["lr", "none"])
 def test_cli_trains_with_the_jax_backend_and_the_agent_loads(filter_name, tmp_path, capsys, dubins_vf):
-    """The command trains, writes and loads; with the filter (slow: its compilation) no step violates."""
+    """The command trains, writes and loads; with the filter no step violates."""
     out = tmp_path / "dubins-jax"
     rc = main(["train", "dubins", "--backend", "jax", "--filter", filter_name, "--steps", "5000", "--n-envs", "16",
                "--value-grid", ",".join(map(str, dubins_vf.grid.shape)), "--algo-kwargs", "num_steps=64",

@@ -149,7 +149,7 @@ def test_the_value_function_has_a_band_along_the_walls(blimp_walls_vf):
 
 
 @pytest.mark.slow  # 4 s on 2 cores: past the fast loop's budget of 3 s a test
-@pytest.mark.parametrize("disturbance", ["random", pytest.param("adversarial", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("disturbance", ["random", "adversarial"])
 def test_least_restrictive_keeps_a_wall_seeking_policy_inside(blimp_walls_vf, disturbance):
     """Under LR (epsilon = 0.12, sampled-data ``step="env"``) the policy that flies straight at the
     nearest wall stays inside for whole episodes, from the usual starts and from two near the

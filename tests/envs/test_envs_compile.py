@@ -97,9 +97,7 @@ def test_a_second_env_of_one_id_shares_the_compilation_and_traces_nothing(env_id
 
 
 @pytest.mark.slow  # 5 s on 2 cores: past the fast loop's budget of 3 s a test
-@pytest.mark.parametrize("env_id", [  # the Dubins car's case in the fast loop, the others slow
-    i if i == "hjgym/DubinsClutter-v0" else pytest.param(i, marks=pytest.mark.slow)
-    for i in IDS if i != "hjgym/DubinsClutterPhysics-v0"])
+@pytest.mark.parametrize("env_id", [i for i in IDS if i != "hjgym/DubinsClutterPhysics-v0"])
 def test_shared_step_is_the_closure_it_replaced(env_id):
     core = gym.make(env_id).unwrapped.core
     reference = closure_stepper(core.dynamics, core.dt / core.substeps, core.substeps, core.summary)

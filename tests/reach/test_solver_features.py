@@ -32,7 +32,7 @@ FAST_DUBINS = Dubins3D.with_turn_rate(1.0, speed=1.0)
 
 
 @pytest.mark.slow  # 6 s on 2 cores: past the fast loop's budget of 3 s a test
-@pytest.mark.parametrize("mode", ["safety", pytest.param("liveness", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("mode", ["safety", "liveness"])
 def test_times_count_gives_ascending_snapshots_ending_at_the_target(mode):
     grid = dubins_grid()
     vf = solve(FAST_DUBINS, grid, DISK, 0.6, mode, times=4, progress=False)

@@ -129,10 +129,9 @@ def test_first_order_scheme_keeps_the_maximum_principle():
 
 @pytest.mark.slow  # 3 s on 2 cores: past the fast loop's budget of 3 s a test
 @pytest.mark.parametrize(("accuracy", "min_ratio", "finest"), [
-    # the fast loop keeps the default scheme; the lower orders are under the slow marker
-    pytest.param("low", 1.8, 0.015, marks=pytest.mark.slow),  # first order
-    pytest.param("medium", 3.0, 1e-3, marks=pytest.mark.slow),  # ENO2 + RK2: second order
-    pytest.param("high", 3.0, 2e-4, marks=pytest.mark.slow),
+    ("low", 1.8, 0.015),  # first order
+    ("medium", 3.0, 1e-3),  # ENO2 + RK2: second order
+    ("high", 3.0, 2e-4),
     ("very_high", 5.0, 2e-5),  # WENO5 + RK3: down to float32 rounding on the 161 grid
 ])
 def test_error_shrinks_under_refinement(accuracy, min_ratio, finest):
